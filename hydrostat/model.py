@@ -1,0 +1,94 @@
+"""The description of a finite-element muscular hydrostat (no solver in it)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from .errors import ModelError
+from .forcelength import PassiveExponential
+from .kernels import Incompressibility
+from .materials import MooneyRivlin
+from .mesh import HexMesh
+from .muscles import MuscleSystem
+
+
+@dataclass(frozen=True)
+class RayleighDamping:
+    """D = α M + β K (K: tissue tangent stiffness at the start of the step)."""
+
+    alpha: float = 40.0
+    """Mass-proportional coefficient α, 1/s."""
+    beta: float = 0.03
+    """Stiffness-proportional coefficient β, s."""
+
+
+@dataclass
+class Model:
+    """A hydrostat: mesh, tissue, muscles, boundary conditions.
+
+    Defaults are the paper's tongue tissue (SPEC §1). Lumped mass is the
+    default: a diagonal M keeps the step matrix's pattern that of K, costs
+    nothing to assemble, and for trilinear hexes the row-sum lumping is
+    positive; use ``mass="consistent"`` to compare.
+    """
+
+    mesh: HexMesh
+    """Hexahedral mesh (metres)."""
+    material: MooneyRivlin = field(default_factory=MooneyRivlin)
+    """Tissue constitutive law."""
+    incompressibility: Incompressibility = field(default_factory=Incompressibility)
+    """Hard constraints, soft bulk term, formulation."""
+    density: float = 1040.0
+    """Tissue density, kg/m³."""
+    damping: RayleighDamping = field(default_factory=RayleighDamping)
+    """Rayleigh damping coefficients."""
+    mass: Literal["lumped", "consistent"] = "lumped"
+    """Mass matrix type."""
+    fixed_nodes: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    """Indices of non-dynamic (attached) nodes."""
+    muscles: MuscleSystem = field(default_factory=MuscleSystem)
+    """Muscle groups and exciters."""
+    passive_fibres: PassiveExponential = field(default_factory=PassiveExponential)
+    """Passive fibre curve (off by default: P1 = 0)."""
+    gravity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Gravitational acceleration, m/s²; off in the reference tasks."""
+    name: str = "model"
+    """A label for summaries and file names."""
+
+    def __post_init__(self):
+        fixed = np.unique(np.asarray(self.fixed_nodes, dtype=np.int64))
+        bad = fixed[(fixed < 0) | (fixed >= self.mesh.n_nodes)]
+        if len(bad):
+            raise ModelError(
+                f"fixed node index {int(bad[0])} is out of range: the mesh has nodes 0…{self.mesh.n_nodes - 1}"
+            )
+        self.fixed_nodes = fixed
+        orphan = np.flatnonzero(~self.mesh.nodes_in_elements())
+        loose = np.setdiff1d(orphan, fixed)
+        if len(loose):
+            raise ModelError(
+                f"node {self.mesh.node_name(int(loose[0]))} belongs to no element and is not fixed: "
+                "it would have no mass; add it to fixed_nodes"
+            )
+        if self.density <= 0:
+            raise ModelError(f"density must be positive, got {self.density}")
+        if self.mass not in ("lumped", "consistent"):
+            raise ModelError(f"mass must be 'lumped' or 'consistent', got {self.mass!r}")
+
+    @property
+    def free_nodes(self) -> np.ndarray:
+        return np.setdiff1d(np.arange(self.mesh.n_nodes), self.fixed_nodes)
+
+    @property
+    def n_dof(self) -> int:
+        return 3 * len(self.free_nodes)
+
+    @property
+    def n_constraints(self) -> int:
+        return self.mesh.n_elements if self.incompressibility.hard else 0
+
+    @property
+    def exciter_names(self) -> list[str]:
+        return self.muscles.exciter_names
