@@ -90,7 +90,9 @@ class CasadiLinsol(LinearSolver):
         self.ls.nfact(self.A)
 
     def _solve(self, B):
-        return np.asarray(self.ls.solve(self.A, B))
+        import casadi as ca
+
+        return np.asarray(self.ls.solve(self.A, ca.DM(B)))
 
 
 class Pardiso(LinearSolver):
@@ -123,8 +125,10 @@ def available() -> list[str]:
     return names
 
 
-#: measured default (see results/bench_linsolve.json)
-DEFAULT = "superlu"
+#: measured default: on the step's saddle-point matrix (740 hexes) MUMPS's LU
+#: factorises 5× faster than SuperLU; the symmetric-indefinite modes of MUMPS
+#: and PARDISO lose accuracy on its zero block (see the engine issue's note)
+DEFAULT = "mumps"
 
 
 def make_solver(name: str = "auto") -> LinearSolver:
