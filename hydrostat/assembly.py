@@ -10,6 +10,7 @@ over elements or quadrature points.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 import scipy.sparse as sp
@@ -19,12 +20,23 @@ from .jit import compile_function
 from .model import Model
 
 
+_COMPILED: dict[tuple, object] = {}
+
+
+def _compiled(factory, key: tuple, jit: bool):
+    """Build and compile a kernel once per process for each physics key."""
+    if (key, jit) not in _COMPILED:
+        _COMPILED[key, jit] = compile_function(factory(), enabled=jit)
+    return _COMPILED[key, jit]
+
+
 class _Kernel:
     """A mapped CasADi Function evaluated into preallocated numpy buffers."""
 
-    def __init__(self, fn, n: int, jit: bool):
+    def __init__(self, factory, key: tuple, n: int, jit: bool):
         self.n = n
-        self.fn = compile_function(fn.map(n, "serial"), enabled=jit) if n > 0 else None
+        # compile the one-element kernel (its cache entry serves every mesh size), map at run time
+        self.fn = _compiled(factory, key, jit).map(n, "serial") if n > 0 else None
         if self.fn is not None:
             self._buf, self._run = self.fn.buffer()
             self.out = [np.zeros((n, self.fn.size1_out(i))) for i in range(self.fn.n_out())]
@@ -110,11 +122,12 @@ class Discretisation:
         self.m = self.excitation.shape[1]
 
         mat, inc, pas = model.material, model.incompressibility, model.passive_fibres
-        self.element_kernel = _Kernel(kernels.element_kernel_function(mat, inc), E, jit)
+        self.element_kernel = _Kernel(partial(kernels.element_kernel_function, mat, inc),
+                                      ("hex", mat.key(), inc.key(mat)), E, jit)
         self.element_kernel.set_arg(1, self.dNdX)
         self.element_kernel.set_arg(2, self.wdet)
         self.element_kernel.set_arg(3, self.V0[:, None])
-        self.segment_kernel = _Kernel(kernels.segment_kernel_function(pas), S, jit)
+        self.segment_kernel = _Kernel(partial(kernels.segment_kernel_function, pas), ("segment", pas.key()), S, jit)
         if S:
             self.segment_kernel.set_arg(2, self.segments.rest_length[:, None])
 

@@ -112,7 +112,7 @@ class HexMesh:
         if bad.any():
             idx = np.flatnonzero(bad)
             e = int(idx[0])
-            kind = "inverted" if (det[e] < 0).any() else "degenerate"
+            kind = "inverted" if (det[e] < -DEGENERATE_RTOL * scale[e]).any() else "degenerate"
             names = ", ".join(self.element_name(int(i)) for i in idx[:10])
             more = f" and {len(idx) - 10} more" if len(idx) > 10 else ""
             raise MeshError(

@@ -56,6 +56,8 @@ class Model:
     """Gravitational acceleration, m/s²; off in the reference tasks."""
     name: str = "model"
     """A label for summaries and file names."""
+    node_sets: dict[str, np.ndarray] = field(default_factory=dict)
+    """Named node sets, e.g. ``"tip"`` (target nodes) or ``"jaw"`` (attachments)."""
 
     def __post_init__(self):
         fixed = np.unique(np.asarray(self.fixed_nodes, dtype=np.int64))

@@ -1,0 +1,19 @@
+import numpy as np
+import pytest
+
+from hydrostat.mesh import box
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(20121212)
+
+
+def distorted_patch(rng, n=3, size=0.03, amount=0.2):
+    """An n×n×n box whose interior nodes are moved randomly (faces stay planar grids)."""
+    mesh = box((size, size, size), (n, n, n))
+    X = mesh.nodes.copy()
+    h = size / n
+    interior = ((X > 1e-12) & (X < size - 1e-12)).all(axis=1)
+    X[interior] += rng.uniform(-amount * h, amount * h, size=(interior.sum(), 3))
+    return type(mesh)(X, mesh.elements)
