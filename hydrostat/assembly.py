@@ -217,7 +217,8 @@ class Discretisation:
         xe = x[self.mesh.elements].reshape(self.n_elements, 24)
         f_e, K_e, V, dV, W = self.element_kernel(xe)
         f = np.bincount(self.el_dofs_full.ravel(), weights=f_e.ravel(), minlength=3 * self.n_nodes)
-        return TissueState(f, K_e, V[:, 0].copy(), dV, float(W.sum()))
+        # copies: the kernel's output buffers are overwritten by the next call
+        return TissueState(f, K_e.copy(), V[:, 0].copy(), dV.copy(), float(W.sum()))
 
     def fibres(self, x: np.ndarray) -> FibreState:
         if self.n_segments == 0:
@@ -225,7 +226,7 @@ class Discretisation:
             return FibreState(z, np.zeros((0, 36)), z, np.zeros((0, 36)), np.zeros(0))
         s = self.segments.nodes
         fa, Ka, fp, Kp, l = self.segment_kernel(x[s[:, 0]], x[s[:, 1]])
-        return FibreState(fa, Ka, fp, Kp, l[:, 0])
+        return FibreState(fa.copy(), Ka.copy(), fp.copy(), Kp.copy(), l[:, 0].copy())
 
     def scatter_full(self, seg_vals: np.ndarray) -> np.ndarray:
         """Sum per-segment 6-vectors into a 3N vector."""

@@ -42,6 +42,13 @@ class StepSettings:
     """Sparse direct solver: 'auto', 'superlu', 'mumps', 'ldl', 'pardiso'."""
     max_speed: float = 100.0
     """A nodal speed above this (m/s) is taken as divergence and stops the run."""
+    volume_tolerance: float = 1e-9
+    """Hard constraints: after the linearised step, chord iterations with the same
+    factorisation drive every element volume to within this relative error of
+    rest (the implicit constraint V(q + h u⁺) = V₀). The linearised step alone
+    leaves an O((h u⁺/L)²) error; 0 iterations reproduce the paper's step."""
+    constraint_iterations: int = 8
+    """Maximum chord iterations for ``volume_tolerance`` (0 disables them)."""
 
 
 @dataclass
@@ -206,6 +213,7 @@ class Simulator:
                 ls = LinearisedStep(self.disc, self.state, a if stiffness_activation is None else stiffness_activation,
                                     self.settings.h, self.solver, f_ext)
                 sol = ls.solve(ls.rhs(a))
+                sol = self._project_volumes(ls, sol)
             new = ls.advance(sol, a)
             self._check(new)
         except (FloatingPointError, ArithmeticError, RuntimeError, np.linalg.LinAlgError, ValueError) as e:
@@ -217,6 +225,26 @@ class Simulator:
         self.last_step = ls
         self.steps_taken += 1
         return new
+
+    def _project_volumes(self, ls: LinearisedStep, sol: np.ndarray) -> np.ndarray:
+        """Chord iterations on R_λ = (V(q + h u⁺) − V₀)/h = 0 with the step's factorisation.
+
+        Each solves [M̂ Gᵀ; G 0] [δu; δμ] = [0; −R_λ]: the M̂-weighted smallest
+        velocity correction that removes the remaining volume error.
+        """
+        disc, h = self.disc, self.settings.h
+        if disc.n_constraints == 0 or self.settings.constraint_iterations == 0:
+            return sol
+        V0, mesh, x0 = disc.V0, self.model.mesh, self.state.x
+        rhs = np.zeros(disc.kkt_size)
+        for _ in range(self.settings.constraint_iterations):
+            V = mesh.element_volumes(x0 + h * disc.expand(sol[: disc.n]).reshape(-1, 3))
+            err = V0 - V
+            if np.abs(err / V0).max() <= self.settings.volume_tolerance:
+                break
+            rhs[disc.n :] = err / h
+            sol = sol + ls.solve(rhs)
+        return sol
 
     def _check(self, s: State):
         if not (np.isfinite(s.x).all() and np.isfinite(s.u).all()):
