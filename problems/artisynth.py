@@ -100,8 +100,9 @@ def _strip_comment(text: str) -> str:
     return text
 
 
-def _content_lines(path: Path) -> Iterator[tuple[int, str]]:
-    """(1-based line number, stripped text) of the non-blank lines, comments removed.
+def _content_lines(path: Path, comments: bool = True) -> Iterator[tuple[int, str]]:
+    """(1-based line number, stripped text) of the non-blank lines, ``!`` comments removed
+    unless ``comments`` is False (ArtiSynth .art files have none).
 
     Bytes are decoded as Latin-1 (every byte decodes), lines split on LF only
     with a trailing CR dropped, so that line numbers match what an editor shows.
@@ -111,7 +112,8 @@ def _content_lines(path: Path) -> Iterator[tuple[int, str]]:
     except OSError as exc:
         raise ArtisynthError(f"cannot read ArtiSynth data file {path}: {exc.strerror or exc}") from exc
     for number, raw in enumerate(data.split("\n"), start=1):
-        text = _strip_comment(raw.rstrip("\r")).strip()
+        text = raw.rstrip("\r")
+        text = (_strip_comment(text) if comments else text).strip()
         if text:
             yield number, text
 
@@ -596,7 +598,7 @@ _ART_TOKEN = re.compile(r'\s*(\[|\]|=|"[^"]*"|[^\s\[\]="]+)')
 def _art_tokens(path: Path) -> list[tuple[str, int]]:
     """(token, line) of an ArtiSynth component file: brackets, '=', "strings", words."""
     out = []
-    for line, text in _content_lines_plain(path):
+    for line, text in _content_lines(path, comments=False):
         pos = 0
         while pos < len(text):
             m = _ART_TOKEN.match(text, pos)
@@ -607,18 +609,6 @@ def _art_tokens(path: Path) -> list[tuple[str, int]]:
             while pos < len(text) and text[pos].isspace():
                 pos += 1
     return out
-
-
-def _content_lines_plain(path: Path) -> Iterator[tuple[int, str]]:
-    """Non-blank lines of a file without ``!`` comments (ArtiSynth files have none)."""
-    try:
-        data = path.read_bytes().decode("latin-1")
-    except OSError as exc:
-        raise ArtisynthError(f"cannot read ArtiSynth data file {path}: {exc.strerror or exc}") from exc
-    for number, raw in enumerate(data.split("\n"), start=1):
-        text = raw.rstrip("\r").strip()
-        if text:
-            yield number, text
 
 
 def read_exciter(path: str | Path, segments_per_bundle: Sequence[int] | None = None) -> tuple[str, np.ndarray]:
