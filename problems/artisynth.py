@@ -160,7 +160,8 @@ def read_nodes(path: str | Path, consecutive: bool = True) -> tuple[np.ndarray, 
         if nid in seen:
             raise ArtisynthFormatError(path, line, f"duplicate node id {nid} (first on line {seen[nid]})")
         if consecutive and nid != len(ids) + 1:
-            raise ArtisynthFormatError(path, line, f"node ids must run 1, 2, … in order; expected {len(ids) + 1}, got {nid}")
+            raise ArtisynthFormatError(
+                path, line, f"node ids must run 1, 2, … in order; expected {len(ids) + 1}, got {nid}")
         seen[nid] = line
         ids.append(nid)
         xyz.append([_float(path, line, t, "coordinate") for t in tok[1:]])
@@ -215,12 +216,21 @@ def _check_corners(path: Path, line: int, eid: int, corners: list[int], known: s
 # -- ANSYS macros -----------------------------------------------------------------
 @dataclass
 class _Assign:
-    """``name(index) = value`` (name lower-cased, index 1-based or None)."""
+    """``name(index) = value`` (index 1-based or None); ANSYS names are case-insensitive."""
 
     line: int
     name: str
     index: tuple[int, ...] | None
     value: int | float | str
+
+    @property
+    def key(self) -> str:
+        return self.name.lower()
+
+    @property
+    def label(self) -> str:
+        """``NAME(i,j)`` as written, for messages."""
+        return self.name if self.index is None else f"{self.name}({','.join(map(str, self.index))})"
 
 
 @dataclass
@@ -230,6 +240,11 @@ class _Command:
     line: int
     name: str
     args: list[str]
+
+    @property
+    def text(self) -> str:
+        """The command as written (fields stripped), for messages."""
+        return _show(",".join([self.name, *self.args]))
 
 
 def _macro_statements(path: Path) -> Iterator[_Assign | _Command]:
@@ -259,7 +274,7 @@ def _parse_assign(path: Path, line: int, m: re.Match) -> _Assign:
         value = _float(path, line, value_text, f"value of {name}")
     else:
         raise ArtisynthFormatError(path, line, f"unsupported value for {name}: {_show(value_text)}")
-    return _Assign(line, name.lower(), index, value)
+    return _Assign(line, name, index, value)
 
 
 @dataclass
@@ -289,7 +304,8 @@ class _Parameters:
         if kind not in ("ARRAY", "CHAR", "STRING"):
             raise ArtisynthFormatError(self.path, st.line, f"unsupported *DIM type {kind}")
         if name in self.arrays:
-            raise ArtisynthFormatError(self.path, st.line, f"array {name} declared twice (first on line {self.arrays[name].line})")
+            raise ArtisynthFormatError(
+                self.path, st.line, f"array {name} declared twice (first on line {self.arrays[name].line})")
         sizes = st.args[2:5]
         while sizes and not sizes[-1]:
             sizes.pop()
@@ -302,7 +318,8 @@ class _Parameters:
         if _INT.fullmatch(text):
             return _int(self.path, line, text, "array size", minimum=1)
         if not _IDENT.fullmatch(text):
-            raise ArtisynthFormatError(self.path, line, f"array size must be an integer or a parameter, got {_show(text)}")
+            raise ArtisynthFormatError(
+                self.path, line, f"array size must be an integer or a parameter, got {_show(text)}")
         value = self.scalars.get(text.lower())
         if value is None:
             return None
@@ -313,11 +330,11 @@ class _Parameters:
     def assign(self, st: _Assign) -> None:
         """Store a scalar or an array entry; array entries are bounds-checked and set once."""
         if st.index is None:
-            if st.name in self.arrays:
+            if st.key in self.arrays:
                 raise ArtisynthFormatError(self.path, st.line, f"array {st.name} assigned without an index")
-            self.scalars[st.name] = st.value
+            self.scalars[st.key] = st.value
             return
-        arr = self.arrays.get(st.name)
+        arr = self.arrays.get(st.key)
         if arr is None:
             raise ArtisynthFormatError(self.path, st.line, f"array {st.name} used before its *DIM")
         index = self._index(st, arr)
@@ -326,17 +343,17 @@ class _Parameters:
             raise ArtisynthFormatError(self.path, st.line, f"{st.name} is {arr.kind}: value must be {want}")
         if index in arr.entries:
             first = arr.entries[index][1]
-            raise ArtisynthFormatError(self.path, st.line, f"duplicate entry {st.name}{index} (first on line {first})")
+            raise ArtisynthFormatError(self.path, st.line, f"duplicate entry {st.label} (first on line {first})")
         arr.entries[index] = (st.value, st.line)
 
     def _index(self, st: _Assign, arr: _Array) -> tuple[int, ...]:
         """The full index of an entry (missing trailing indices are 1, as in ANSYS)."""
         if len(st.index) > len(arr.dims):
-            raise ArtisynthFormatError(self.path, st.line, f"{st.name} has {len(arr.dims)} dimension(s), got index {st.index}")
+            raise ArtisynthFormatError(self.path, st.line, f"{st.label}: {st.name} has {len(arr.dims)} dimension(s)")
         index = st.index + (1,) * (len(arr.dims) - len(st.index))
         for i, n in zip(index, arr.dims):
             if n is not None and i > n:
-                raise ArtisynthFormatError(self.path, st.line, f"index {st.index} of {st.name} exceeds its size {arr.dims}")
+                raise ArtisynthFormatError(self.path, st.line, f"{st.label} exceeds the size {arr.dims} of {st.name}")
         return index
 
     def array(self, name: str) -> _Array:
@@ -366,7 +383,8 @@ class _Selection:
         if kind not in ("S", "R", "A", "U"):
             raise ArtisynthFormatError(self.path, st.line, f"unsupported ESEL type {_show(kind)} (S, R, A, U, NONE)")
         if len(st.args) < 4 or st.args[1].upper() != "ELEM" or st.args[2] or len(st.args) > 6:
-            raise ArtisynthFormatError(self.path, st.line, f"expected ESEL,{kind},ELEM,,VMIN[,VMAX[,VINC]], got {_show(','.join(['ESEL'] + st.args))}")
+            raise ArtisynthFormatError(
+                self.path, st.line, f"expected ESEL,{kind},ELEM,,VMIN[,VMAX[,VINC]], got {st.text}")
         ids = self._range(st)
         if kind == "S":
             self.current = ids
@@ -387,24 +405,28 @@ class _Selection:
         ids = range(lo, hi + 1, step)
         if self.element_ids is None and len(ids) > _MAX_RANGE:
             raise ArtisynthFormatError(self.path, st.line, f"range {lo}…{hi} is implausibly large")
-        for e in ids:
-            if self.element_ids is not None and e not in self.element_ids:
-                raise ArtisynthFormatError(self.path, st.line, f"element id {e} is not defined")
+        if self.element_ids is not None:
+            missing = next((e for e in ids if e not in self.element_ids), None)
+            if missing is not None:
+                raise ArtisynthFormatError(self.path, st.line, f"element id {missing} is not defined")
         return set(ids)
 
     def cm(self, st: _Command) -> None:
         """``CM,Cname,ELEM``: the current selection becomes a component."""
         if len(st.args) != 2 or not _IDENT.fullmatch(st.args[0]) or st.args[1].upper() != "ELEM":
-            raise ArtisynthFormatError(self.path, st.line, f"expected CM,name,ELEM, got {_show(','.join(['CM'] + st.args))}")
+            raise ArtisynthFormatError(
+                self.path, st.line, f"expected CM,name,ELEM, got {st.text}")
         name = st.args[0].upper()
         if name in self.components:
-            raise ArtisynthFormatError(self.path, st.line, f"component {name} defined twice (first on line {self.components[name][1]})")
+            raise ArtisynthFormatError(
+                self.path, st.line, f"component {name} defined twice (first on line {self.components[name][1]})")
         self.components[name] = (np.array(sorted(self.current), dtype=np.int64), st.line)
 
     def cmgrp(self, st: _Command, groups: dict[str, int]) -> None:
         """``CMGRP,Aname,Cnam1,…``: every member must be a known component or assembly."""
         if len(st.args) < 2 or not all(_IDENT.fullmatch(a) for a in st.args):
-            raise ArtisynthFormatError(self.path, st.line, f"expected CMGRP,name,component,…, got {_show(','.join(['CMGRP'] + st.args))}")
+            raise ArtisynthFormatError(
+                self.path, st.line, f"expected CMGRP,name,component,…, got {st.text}")
         for member in st.args[1:]:
             if member.upper() not in self.components and member.upper() not in groups:
                 raise ArtisynthFormatError(self.path, st.line, f"CMGRP names unknown component {member}")
@@ -492,6 +514,8 @@ def read_fibres(path: str | Path, node_ids: Iterable[int] | None = None) -> list
             raise ArtisynthFormatError(path, arr.line, f"expected a numeric array with {rank} dimension(s)")
     known = None if node_ids is None else set(int(i) for i in node_ids)
     n_muscles = counts.dims[0] if counts.dims[0] is not None else max((i[0] for i in counts.entries), default=0)
+    if n_muscles < 1:
+        raise ArtisynthFormatError(path, counts.line, "no muscles")
     muscles = [_muscle_fibres(path, i, fiber, nodes, counts, known) for i in range(1, n_muscles + 1)]
     _refuse_extra(path, fiber, nodes, counts, muscles)
     return muscles
@@ -521,9 +545,11 @@ def _muscle_fibres(path: Path, i: int, fiber: _Array, nodes: _Array, counts: _Ar
             nid = _count(path, fiber, (k, j, i), f"FIBER({k},{j},{i})", 1, at_nodes)
             line = fiber.entries[(k, j, i)][1]
             if known is not None and nid not in known:
-                raise ArtisynthFormatError(path, line, f"fibre {j} of muscle {i} passes through node id {nid}, which is not defined")
+                raise ArtisynthFormatError(
+                    path, line, f"fibre {j} of muscle {i} passes through node id {nid}, which is not defined")
             if chain and chain[-1] == nid:
-                raise ArtisynthFormatError(path, line, f"fibre {j} of muscle {i} repeats node id {nid}: zero-length segment")
+                raise ArtisynthFormatError(
+                    path, line, f"fibre {j} of muscle {i} repeats node id {nid}: zero-length segment")
             chain.append(nid)
         out.append(np.array(chain, dtype=np.int64))
     return out
@@ -566,7 +592,8 @@ def read_max_forces(path: str | Path, groups: Iterable[str] | None = None) -> di
         if name in out:
             raise ArtisynthFormatError(path, line, f"duplicate entry {name} (first on line {lines[name]})")
         if allowed is not None and name not in allowed:
-            raise ArtisynthFormatError(path, line, f"unknown muscle group {name}; groups are {', '.join(sorted(allowed))}")
+            raise ArtisynthFormatError(
+                path, line, f"unknown muscle group {name}; groups are {', '.join(sorted(allowed))}")
         out[name], lines[name] = force, line
     return out
 
@@ -769,12 +796,12 @@ def _bilateral(groups: list[MuscleGroup]) -> list[Exciter]:
 def _unilateral(root: Path, groups: list[MuscleGroup]) -> list[Exciter]:
     """One exciter per paired group; an unpaired group G is split by exciters/G_L.art and G_R.art."""
     paired = {_base(g.name) for g in groups if _base(g.name) != g.name}
+    sizes = [g.n_segments for g in groups]
     out: list[Exciter] = []
     for b, g in enumerate(groups):
         if g.name in paired or _base(g.name) != g.name:
             out.append(Exciter.of_groups(g.name, g.name))
             continue
-        sizes = [grp.n_segments for grp in groups]
         for side in ("L", "R"):
             out.append(_side_exciter(root / "exciters" / f"{g.name}_{side}.art", b, groups, sizes))
     return out
@@ -792,7 +819,8 @@ def _side_exciter(path: Path, b: int, groups: list[MuscleGroup], sizes: list[int
     g = groups[b]
     if (targets[:, 0] != b).any():
         other = int(targets[targets[:, 0] != b][0, 0])
-        raise ArtisynthError(f"{path.name}: targets bundle {other} ({groups[other].name}), expected only {b} ({g.name})")
+        raise ArtisynthError(
+            f"{path.name}: targets bundle {other} ({groups[other].name}), expected only {b} ({g.name})")
     fasc = np.repeat(np.arange(len(g.fascicles)), [len(f) - 1 for f in g.fascicles])
     hit = np.zeros(len(fasc), dtype=bool)
     hit[targets[:, 1]] = True

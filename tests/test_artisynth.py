@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from hydrostat.errors import HydrostatError, ModelError
+from hydrostat.errors import HydrostatError, MeshError, ModelError
 from hydrostat.mesh import box
 from problems.artisynth import (
     ENV_VAR,
@@ -254,10 +254,15 @@ def test_element_naming_missing_node(data_dir, tmp_path):
 @pytest.mark.artisynth
 def test_unknown_group_name(data_dir, tmp_path):
     d = _copy(data_dir, tmp_path)
-    _edit(d / "CreateMuscles.mac", rb"CM,GGP_L,ELEM", b"CM,GGX_L,ELEM")
-    name_line = _edit(d / "CreateMuscles.mac", rb"muscleName\(1\)", b"muscleName(1) = 'GGP_L'")
-    with pytest.raises(ArtisynthFormatError, match=rf"^CreateMuscles\.mac line {name_line}: muscle GGP_L has no CM"):
+    _edit(d / "CreateMuscles.mac", rb"CM,SL,ELEM", b"CM,SLX,ELEM")
+    name_line = _edit(d / "CreateMuscles.mac", rb"muscleName\(21\)", b"muscleName(21)= 'SL'")
+    with pytest.raises(ArtisynthFormatError, match=rf"^CreateMuscles\.mac line {name_line}: muscle SL has no CM"):
         load_artisynth(d)
+    d1 = _copy(data_dir, tmp_path / "a")
+    _edit(d1 / "CreateMuscles.mac", rb"CM,GGP_L,ELEM", b"CM,GGX_L,ELEM")
+    line = _edit(d1 / "CreateMuscles.mac", rb"CMGRP,GGP,", b"CMGRP,GGP,GGP_L,GGP_R")
+    with pytest.raises(ArtisynthFormatError, match=rf"^CreateMuscles\.mac line {line}: CMGRP names unknown component GGP_L"):
+        load_artisynth(d1)
     d2 = _copy(data_dir, tmp_path / "b")
     line = _edit(d2 / "MuscleMaxForce.txt", rb"GGM ", b"GGX 12")
     with pytest.raises(ArtisynthFormatError, match=rf"^MuscleMaxForce\.txt line {line}: unknown muscle group GGX"):
@@ -381,21 +386,21 @@ def test_synthetic_tolerates_crlf_latin1_comments(tmp_path):
     ("tongue.node", rb"3 ", b"3 0.01 0.0", r"expected 'id x y z'"),
     ("tongue.node", rb"3 ", b"2 0.01 0.0 0.0", r"duplicate node id 2 \(first on line 2\)"),
     ("tongue.node", rb"3 ", b"3 0.01 nan 0.0", r"coordinate must be a number"),
-    ("tongue.elem", rb"1 2 ", b"1 2 5 4 10 11 14 13 1 1 1 1 0 1", None),
+    ("tongue.elem", rb"1 2 ", b"1 4 5 2 10 13 14 11 1 1 1 1 0 1", None),
     ("tongue.elem", rb"2 3 ", b"2 3 6 5 11 12 15 99 1 1 1 1 0 2", r"element 2 names node id 99"),
     ("tongue.elem", rb"2 3 ", b"2 3 6 5 11 12 15 14 1 1 1 1 0 1", r"duplicate element id 1"),
     ("tongue.elem", rb"2 3 ", b"2 3 6 6 11 12 15 14 1 1 1 1 0 2", r"repeats a node"),
-    ("CreateMuscles.mac", rb"CM,M_R", b"CM,M_X,ELEM", r"muscle M_R has no CM component"),
     ("CreateMuscles.mac", rb"ESEL,S,ELEM,,3", b"ESEL,S,ELEM,,30", r"element id 30 is not defined"),
     ("CreateMuscles.mac", rb"ESEL,S,ELEM,,3", b"ESEL,Q,ELEM,,3", r"unsupported ESEL type"),
     ("CreateMuscles.mac", rb"muscleName\(2\)", b"muscleName(2) = 'M_L'", r"duplicate muscle name M_L"),
-    ("CreateMuscles.mac", rb"muscleName\(2\)", b"muscleName(4) = 'M_R'", r"exceeds its size"),
+    ("CreateMuscles.mac", rb"muscleName\(2\)", b"muscleName(4) = 'M_R'", r"muscleName\(4\) exceeds the size"),
     ("CreateMuscles.mac", rb"ESEL,A", b"ESEL,A,ELEM,,4 = 5", r"not an ANSYS command or assignment"),
     ("Fibers.mac", rb"FIBER\(2,1,2\)", b"FIBER(2,1,2)=77", r"fibre 1 of muscle 2 passes through node id 77"),
     ("Fibers.mac", rb"FIBER\(2,1,2\)", b"FIBER(2,1,2)=7", r"repeats node id 7"),
-    ("Fibers.mac", rb"FIBER\(2,1,2\)", b"FIBER(1,1,2)=7", r"duplicate entry fiber\(1, 1, 2\)"),
-    ("Fibers.mac", rb"NB_NODES_FIBER\(1,1\)", b"NB_NODES_FIBER(1,1)=2", r"FIBER\(3,1,1\) beyond"),
-    ("Fibers.mac", rb"NB_FIBERS\(3\)", b"NB_FIBERS(3)=4", r"index \(3\) of nb_fibers|NB_NODES_FIBER\(4,3\) is never"),
+    ("Fibers.mac", rb"FIBER\(2,1,2\)", b"FIBER(1,1,2)=7", r"duplicate entry FIBER\(1,1,2\) \(first on line 15\)"),
+    ("Fibers.mac", rb"NB_NODES_FIBER\(1,1\)", b"NB_NODES_FIBER(1,1)=1", r"NB_NODES_FIBER\(1,1\) must be an integer ≥ 2"),
+    ("Fibers.mac", rb"NB_FIBERS\(3\)", b"NB_FIBERS(3)=4", r"NB_NODES_FIBER\(4,3\) is never assigned"),
+    ("Fibers.mac", rb"NB_FIBERS\(3\)", b"NB_FIBERS(4)=3", r"NB_FIBERS\(4\) exceeds the size"),
     ("MuscleMaxForce.txt", rb"SL", b"SL 3 4", r"expected 'NAME force'"),
     ("MuscleMaxForce.txt", rb"SL", b"M 3", r"duplicate entry M"),
     ("hyoidAttachments.txt", rb"7", b"7 x", r"node index must be an integer"),
@@ -407,13 +412,33 @@ def test_synthetic_errors_name_file_and_line(tmp_path, name, find, new, message)
     d = _write(tmp_path, SYNTH)
     line = _edit(d / name, find, new)
     base = re.escape(Path(name).name)
-    if message is None:  # a valid edit: an element with a different (still valid) ANSYS id order
-        with pytest.raises(HydrostatError):
+    if message is None:  # well-formed but inverted element: the mesh check refuses it
+        with pytest.raises(MeshError, match="inverted"):
             load_artisynth(d, "unilateral", tip_nodes=[2])
         return
-    with pytest.raises(ArtisynthFormatError, match=rf"^{base} line {line}: ({message})") as info:
+    with pytest.raises(ArtisynthFormatError, match=rf"^{base} line {line}: .*({message})") as info:
         load_artisynth(d, "unilateral", tip_nodes=[2])
     assert info.value.file == Path(name).name and info.value.line == line
+
+
+@pytest.mark.parametrize("cm, at, message", [
+    (b"CM,SL", rb"muscleName\(3\)", "muscle SL has no CM component"),
+    (b"CM,M_R", rb"CMGRP", "CMGRP names unknown component M_R"),
+])
+def test_synthetic_unknown_group_name(tmp_path, cm, at, message):
+    d = _write(tmp_path, SYNTH)
+    _edit(d / "CreateMuscles.mac", re.escape(cm), cm + b"X,ELEM")
+    line = _edit(d / "CreateMuscles.mac", at, next(ln for ln in SYNTH["CreateMuscles.mac"].split(CRLF) if re.match(at, ln)))
+    with pytest.raises(ArtisynthFormatError, match=rf"^CreateMuscles\.mac line {line}: {message}"):
+        load_artisynth(d, tip_nodes=[2])
+
+
+def test_fibre_entry_beyond_counts(tmp_path):
+    d = _write(tmp_path, SYNTH)
+    _edit(d / "Fibers.mac", rb"NB_NODES_FIBER\(1,1\)", b"NB_NODES_FIBER(1,1)=2")
+    line = SYNTH["Fibers.mac"].split(b"\n").index(b"FIBER(3,1,1)=3\r") + 1
+    with pytest.raises(ArtisynthFormatError, match=rf"^Fibers\.mac line {line}: FIBER\(3,1,1\) beyond"):
+        read_fibres(d / "Fibers.mac")
 
 
 def test_exciter_of_part_of_a_fascicle(tmp_path):
@@ -489,10 +514,10 @@ def test_parsers_raise_only_format_errors(tmp_path, case):
 
 
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(corrupted(), st.integers(0, 10**6))
-def test_loader_raises_only_hydrostat_errors(tmp_path, case, salt):
+@given(corrupted())
+def test_loader_raises_only_hydrostat_errors(tmp_path, case):
     name, data = case
-    d = _write(tmp_path / str(salt), {**SYNTH, name: data})
+    d = _write(tmp_path, {**SYNTH, name: data})
     try:
         load_artisynth(d, "unilateral", tip_nodes=[2])
     except HydrostatError:
