@@ -18,7 +18,6 @@ def _summary(model) -> str:
     d = Discretisation(model)
     lines = [f"model {model.name}: {model.mesh.n_nodes} nodes, {model.mesh.n_elements} hexes, "
              f"{d.n} DOF, {d.n_constraints} constraints, {len(model.fixed_nodes)} fixed nodes"]
-    seg = d.segments
     for gi, g in enumerate(model.muscles.groups):
         lines.append(f"  {g.name:8s} {len(g.fascicles):4d} fascicles {g.n_segments:5d} segments "
                      f"F_max {g.max_force:7.2f} N")

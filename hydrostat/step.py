@@ -210,8 +210,7 @@ class Simulator:
         good = self.state.copy()
         try:
             with np.errstate(divide="raise", over="raise", invalid="raise"):
-                ls = LinearisedStep(self.disc, self.state, a if stiffness_activation is None else stiffness_activation,
-                                    self.settings.h, self.solver, f_ext)
+                ls = self.linearise(a if stiffness_activation is None else stiffness_activation, f_ext)
                 sol = ls.solve(ls.rhs(a))
                 sol = self._project_volumes(ls, sol)
             new = ls.advance(sol, a)
