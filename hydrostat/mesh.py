@@ -76,12 +76,19 @@ class HexMesh:
         """Jacobian matrices ∂x/∂ξ (e, p, 3, 3) at natural points ``xi`` (p, 3)."""
         x = self.nodes if x is None else x
         dN = hex8.shape_gradients(xi)  # (p, 8, 3)
-        return np.einsum("eai,pak->epik", x[self.elements], dN)
+        # J[e, p, i, k] = Σ_a x[e, a, i] dN[p, a, k], as one BLAS product (einsum does not use BLAS here)
+        xe = x[self.elements].transpose(0, 2, 1).reshape(-1, 8)  # (e·3, 8)
+        J = (xe @ dN.transpose(1, 0, 2).reshape(8, -1)).reshape(len(self.elements), 3, len(xi), 3)
+        return J.transpose(0, 2, 1, 3)
+
+    def jacobian_determinants(self, xi: np.ndarray, x: np.ndarray | None = None) -> np.ndarray:
+        """det ∂x/∂ξ (e, p) at natural points ``xi``, by the closed-form 3×3 determinant."""
+        return det3(self.jacobians(xi, x))
 
     def element_volumes(self, x: np.ndarray | None = None) -> np.ndarray:
         """V_e = Σ_q w_q det J(ξ_q), exact for trilinear hexes."""
         xi, w = hex8.gauss_points()
-        return np.linalg.det(self.jacobians(xi, x)) @ w
+        return self.jacobian_determinants(xi, x) @ w
 
     def quadrature(self) -> tuple[np.ndarray, np.ndarray]:
         """Reference shape gradients ∂N_a/∂X (e, q, 8, 3) and weights w_q det J₀ (e, q)."""
@@ -106,7 +113,7 @@ class HexMesh:
         Returns the mesh so that calls can be chained.
         """
         xi = np.vstack([hex8.gauss_points()[0], hex8.CORNERS])
-        det = np.linalg.det(self.jacobians(xi))
+        det = self.jacobian_determinants(xi)
         scale = self.edge_length_scale() ** 3
         bad = (det <= DEGENERATE_RTOL * scale[:, None]).any(axis=1)
         if bad.any():
@@ -141,6 +148,13 @@ class HexMesh:
         m = np.zeros(self.n_nodes, dtype=bool)
         m[self.elements.ravel()] = True
         return m
+
+
+def det3(J: np.ndarray) -> np.ndarray:
+    """Determinants of stacked 3×3 matrices (..., 3, 3) by the rule of Sarrus (vectorised)."""
+    return (J[..., 0, 0] * (J[..., 1, 1] * J[..., 2, 2] - J[..., 1, 2] * J[..., 2, 1])
+            - J[..., 0, 1] * (J[..., 1, 0] * J[..., 2, 2] - J[..., 1, 2] * J[..., 2, 0])
+            + J[..., 0, 2] * (J[..., 1, 0] * J[..., 2, 1] - J[..., 1, 1] * J[..., 2, 0]))
 
 
 def box(size=(1.0, 1.0, 1.0), divisions=(1, 1, 1), origin=(0.0, 0.0, 0.0)) -> HexMesh:

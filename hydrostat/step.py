@@ -28,6 +28,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .assembly import Discretisation
+from .element import gauss_points
 from .errors import HydrostatError, SimulationError
 from .linsolve import make_solver
 
@@ -139,9 +140,10 @@ class LinearisedStep:
         out[: disc.n] = self.h * self.activation_forces[disc.free_dofs_full]
         return out
 
-    def solve(self, rhs: np.ndarray) -> np.ndarray:
+    def solve(self, rhs: np.ndarray, refine: bool = True) -> np.ndarray:
+        """The step's solution (u⁺, −λ) for one or several right-hand sides (columns)."""
         t = time.perf_counter()
-        sol = self.solver.solve(rhs)
+        sol = self.solver.solve(rhs, refine)
         self.timings.solve += time.perf_counter() - t
         return sol
 
@@ -175,12 +177,13 @@ class Simulator:
         self.settings = settings
         self.disc = discretisation or Discretisation(model, jit=jit)
         self.model = model
-        self.solver = make_solver(settings.linear_solver)
+        self.solver = make_solver(settings.linear_solver, n=self.disc.n)
         N = self.disc.n_nodes
         self.state = State(0.0, model.mesh.nodes.copy(), np.zeros((N, 3)), np.zeros(self.disc.m),
                            np.zeros(self.disc.n_constraints))
         self.steps_taken = 0
         self.last_step: LinearisedStep | None = None
+        self._gauss = gauss_points()[0]
 
     @property
     def m(self) -> int:
@@ -242,13 +245,21 @@ class Simulator:
             if np.abs(err / V0).max() <= self.settings.volume_tolerance:
                 break
             rhs[disc.n :] = err / h
-            sol = sol + ls.solve(rhs)
+            sol = sol + ls.solve(rhs, refine=False)
         return sol
 
     def _check(self, s: State):
         if not (np.isfinite(s.x).all() and np.isfinite(s.u).all()):
             node = int(np.flatnonzero(~np.isfinite(s.u).all(axis=1) | ~np.isfinite(s.x).all(axis=1))[0])
             raise FloatingPointError(f"non-finite position or velocity at node {self.model.mesh.node_name(node)}")
+        mesh = self.model.mesh
+        det = mesh.jacobian_determinants(self._gauss, s.x).min(axis=1)
+        if (det <= 0).any():
+            e = int(np.argmin(det))
+            raise FloatingPointError(
+                f"element {mesh.element_name(e)} inverted (det J = {det[e]:.3g} at a quadrature point, "
+                f"nodes {mesh.elements[e].tolist()}): the step was too violent for the mesh; "
+                "ramp the activations up or take a smaller step h")
         speed = np.linalg.norm(s.u, axis=1)
         if speed.max() > self.settings.max_speed:
             node = int(speed.argmax())
