@@ -201,8 +201,21 @@ class Simulator:
 
         ``f_ext`` (3N,) are external nodal forces held over the step;
         ``stiffness_activation`` sets the activation at which the fibre
-        stiffness enters M̂ (default: ``a``, the consistent linearisation).
+        stiffness enters M̂ (default: ``a``, the consistent linearisation; the
+        tracking controller uses the previous step's activation, and replaying
+        its run passes that to reproduce it).
         """
+        a = self.check_activation(a)
+        aK = a if stiffness_activation is None else stiffness_activation
+
+        def solve():
+            ls = self.linearise(aK, f_ext)
+            return ls, ls.solve(ls.rhs(a)), a
+
+        return self.guarded(solve)
+
+    def check_activation(self, a) -> np.ndarray:
+        """``a`` as a float vector of length m, or a clear error naming the exciters."""
         a = np.zeros(self.m) if a is None else np.asarray(a, dtype=float).ravel()
         if a.shape != (self.m,):
             raise HydrostatError(
@@ -210,11 +223,20 @@ class Simulator:
             )
         if not np.isfinite(a).all():
             raise HydrostatError(f"activation vector has non-finite entries: {a}")
+        return a
+
+    def guarded(self, solve) -> State:
+        """Run ``solve() -> (LinearisedStep, solution, a)``, finish the step and commit it.
+
+        Any numerical failure (non-finite numbers, a singular system, an
+        inverted element, a diverging speed) raises :class:`SimulationError`
+        with the simulator left at the last good state. Callers that solve the
+        step system themselves (the tracking controller) use this too.
+        """
         good = self.state.copy()
         try:
             with np.errstate(divide="raise", over="raise", invalid="raise"):
-                ls = self.linearise(a if stiffness_activation is None else stiffness_activation, f_ext)
-                sol = ls.solve(ls.rhs(a))
+                ls, sol, a = solve()
                 sol = self._project_volumes(ls, sol)
             new = ls.advance(sol, a)
             self._check(new)
