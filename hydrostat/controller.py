@@ -119,8 +119,8 @@ class TrackingController:
         def solve():
             ls = sim.linearise(stiffness_activation=a_prev)
             t1 = time.perf_counter()
-            X = ls.solve(np.column_stack([ls.rhs0, ls.rhs_activation]))
-            U0, HU = X[: disc.n, 0], X[: disc.n, 1:]
+            x0, H = ls.activation_response()
+            U0, HU = x0[: disc.n], H[: disc.n]
             H_m = self.J @ HU
             v_star = self.target_velocity(s0.t, s0.x)
             v_bar = v_star - self.J @ U0
@@ -128,7 +128,7 @@ class TrackingController:
             qp = self.solver.solve(H_m, v_bar, a_prev, step_index)
             t3 = time.perf_counter()
             out.update(qp=qp, predicted=self.J @ U0 + H_m @ qp.a, t=(t1, t2, t3), ls=ls)
-            return ls, X[:, 0] + X[:, 1:] @ qp.a, qp.a
+            return ls, x0 + H @ qp.a, qp.a
 
         state = sim.guarded(solve)
         t_end = time.perf_counter()

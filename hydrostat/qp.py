@@ -33,7 +33,8 @@ _OPTIONS = {
     "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 20000, "polish": True}},
     "proxqp": {"proxqp": {"eps_abs": 1e-10, "eps_rel": 0.0, "max_iter": 20000}},
     "daqp": {},
-    "highs": {"highs": {"output_flag": False}},
+    "highs": {"highs": {"output_flag": False, "dual_feasibility_tolerance": 1e-10,
+                        "primal_feasibility_tolerance": 1e-10, "qp_regularization_value": 0.0}},
     "ipopt": {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": 1e-12,
               "ipopt.acceptable_tol": 1e-10},
 }
@@ -89,18 +90,29 @@ class ActivationProblem:
             i = int(np.flatnonzero(lower > upper)[0])
             raise HydrostatError(f"bounds of exciter {exciter_names[i]} are empty: {lower[i]} > {upper[i]}")
         self.lower, self.upper = lower, upper
-        self.nlp = {"x": a, "p": ca.vertcat(ca.vec(H_m), v_bar, a_prev), "f": f}
+        # the objective is scaled per step so that its Hessian's largest diagonal
+        # entry is 1: solver tolerances are absolute, the data's units are not
+        scale = ca.SX.sym("scale")
+        p = ca.vertcat(ca.vec(H_m), v_bar, a_prev)
+        self.hessian_diagonal = ca.Function("hessian_diagonal", [p], [ca.diag(ca.hessian(f, a)[0])])
+        self.nlp = {"x": a, "p": ca.vertcat(p, scale), "f": scale * f}
         if g:
             self.nlp["g"] = ca.vertcat(*g)
         self.lbg = np.concatenate(lbg) if g else np.zeros(0)
         self.ubg = np.concatenate(ubg) if g else np.zeros(0)
-        self.objective = ca.Function("objective", [a, self.nlp["p"]], [f])
+        self.objective = ca.Function("objective", [a, p], [f])
 
     def parameters(self, H_m: np.ndarray, v_bar: np.ndarray, a_prev: np.ndarray) -> np.ndarray:
         H_m = np.asarray(H_m, dtype=float)
         if H_m.shape != (self.k, self.m):
             raise HydrostatError(f"H_m has shape {H_m.shape}, the problem expects ({self.k}, {self.m})")
         return np.concatenate([H_m.ravel(order="F"), np.ravel(v_bar), np.ravel(a_prev)])
+
+    def scale(self, p: np.ndarray) -> float:
+        """1 / the largest Hessian diagonal entry of the objective at parameters p."""
+        d = np.abs(np.asarray(self.hessian_diagonal(p)).ravel())
+        top = d.max(initial=0.0)
+        return 1.0 / top if top > 0 else 1.0
 
 
 class ActivationSolver:
@@ -129,11 +141,12 @@ class ActivationSolver:
         pb = self.problem
         p = pb.parameters(H_m, v_bar, a_prev)
         t0 = time.perf_counter()
+        scale = pb.scale(p)
         failures = []
         for name in self.order:
             try:
                 fn = self._function(name)
-                args = dict(p=p, lbx=pb.lower, ubx=pb.upper, lbg=pb.lbg, ubg=pb.ubg, **self._warm.get(name, {}))
+                args = dict(p=np.r_[p, scale], lbx=pb.lower, ubx=pb.upper, lbg=pb.lbg, ubg=pb.ubg, **self._warm.get(name, {}))
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
                     sol = fn(**args)

@@ -147,6 +147,17 @@ class LinearisedStep:
         self.timings.solve += time.perf_counter() - t
         return sol
 
+    def activation_response(self) -> tuple[np.ndarray, np.ndarray]:
+        """(x₀, H) with the step's solution x(a) = x₀ + H a exactly (SPEC §2).
+
+        x = (u⁺, −λ) stacks velocities on the free dofs and constraint
+        multipliers; x₀ (n + c,) solves the step at a = 0 and column j of H
+        (n + c, m) the right-hand side (h A(q) e_j, 0). One multi-right-hand-side
+        solve with this step's factorisation: m + 1 back-solves.
+        """
+        X = self.solve(np.column_stack([self.rhs0, self.rhs_activation]))
+        return X[:, 0], X[:, 1:]
+
     def rhs(self, a: np.ndarray) -> np.ndarray:
         """Right-hand side for activations a, from the fibre forces directly."""
         disc = self.disc
