@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .controller import ControllerSettings as ControllerDefaults
 from .errors import HydrostatError, SimulationError
 from .io import write_json, write_npz
 
@@ -75,6 +76,96 @@ def cmd_simulate(args) -> int:
     return 0 if status == "finished" else 1
 
 
+def _model_for(spec: str, exciters: str | None):
+    """The model named ``spec`` with the exciter set a task asks for (the beam has one set only)."""
+    from problems import get_model
+
+    key = spec.partition(":")[0]
+    if key in ("tongue", "artisynth") and exciters is not None:
+        return get_model(spec, exciters=exciters)
+    return get_model(spec)
+
+
+def _print_run(record, out) -> None:
+    peaks = record.peak_activation()
+    top = sorted(peaks.items(), key=lambda kv: -kv[1])
+    print(f"{record.task} on {record.model}: {record.n_steps} steps, RMS tip error "
+          f"{record.rms_tip_error * 1e3:.2f} mm (peak target displacement {record.peak_displacement * 1e3:.1f} mm)")
+    print("peak activation: " + ", ".join(f"{n} {100 * v:.0f}%" for n, v in top if v >= 0.005))
+    t = record.median_timings()
+    if t:
+        print(f"median per step: total {t['total']:.1f} ms (assembly {t['assembly']:.1f}, factor {t['factor']:.1f}, "
+              f"H {t['h']:.1f}, QP {t['qp']:.2f}, finish {t['finish']:.1f})")
+    for line in record.log:
+        print(f"  log: {line}")
+    if out is not None:
+        print(f"wrote {out}")
+
+
+def cmd_track(args) -> int:
+    """Track a task with the per-step controller; writes the run and its figures."""
+    from problems.tasks import TASK_EXCITERS, TASK_NAMES, get_task
+
+    from .controller import ControllerSettings
+    from .run import track
+    from .step import Simulator, StepSettings
+
+    if args.task not in TASK_NAMES:
+        raise HydrostatError(f"unknown task {args.task!r}; choose one of: {', '.join(TASK_NAMES)}")
+    model = _model_for(args.model, TASK_EXCITERS[args.task])
+    task = get_task(args.task, model)
+    sim = Simulator(model, StepSettings(h=args.h, linear_solver=args.linear_solver))
+    settings = ControllerSettings(w_m=args.wm, w_a=args.wa, solver=args.solver,
+                                  feedback_time=None if args.feedback <= 0 else args.feedback)
+    out = Path(args.out) if args.out else Path("out") / f"{args.task}_{model.name}"
+    status = 0
+    try:
+        record = track(sim, task, out=out, settings=settings, steps=args.steps, progress=not args.quiet,
+                       frames=not args.no_frames, resume=args.resume,
+                       meta={"model_spec": args.model.partition(":")[0]})
+    except SimulationError as e:
+        print(f"hydrostat: {e}; every finished step is in {out}", file=sys.stderr)
+        return 1
+    if not args.no_figures:
+        status = _figures(model, record, out, animation=not args.no_animation)
+    _print_run(record, out)
+    return status
+
+
+def _figures(model, record, out, animation: bool) -> int:
+    try:
+        from .figures import save_run_figures
+    except ImportError:  # pragma: no cover - figures are part of the package
+        return 0
+    save_run_figures(model, record, out, animation=animation)
+    return 0
+
+
+def cmd_replay(args) -> int:
+    """Re-run a recorded run's activations open loop and report how far it strays."""
+    from .run import RunRecord, replay
+    from .step import Simulator, StepSettings
+
+    record = RunRecord.load(args.run)
+    spec = args.model or record.settings.get("model_spec")
+    if spec is None:
+        raise HydrostatError(f"{args.run} does not say which model it ran on; pass --model")
+    exciters = "unilateral" if any(n.endswith(("_L", "_R")) for n in record.exciter_names) else "bilateral"
+    model = _model_for(spec, exciters)
+    if list(model.exciter_names) != list(record.exciter_names):
+        raise HydrostatError(f"model {model.name} has exciters {model.exciter_names}, the run {record.exciter_names}")
+    step = record.settings.get("step", {})
+    sim = Simulator(model, StepSettings(**step) if step else StepSettings(h=record.h))
+    states = replay(sim, record, progress=not args.quiet)
+    dev = np.array([np.abs(s.x - x).max() for s, x in zip(states, record.positions)])
+    result = {"run": str(args.run), "steps": len(states) - 1, "max_deviation_m": float(dev.max()),
+              "deviation_per_step_m": dev.tolist()}
+    write_json(Path(args.run) / "replay.json", result)
+    print(f"replayed {len(states) - 1} steps open loop: largest deviation from the controlled run "
+          f"{dev.max():.3e} m (written to {Path(args.run) / 'replay.json'})")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hydrostat", description="Muscle activations for FE muscular hydrostats")
     sub = p.add_subparsers(dest="command", required=True)
@@ -90,6 +181,29 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="out/simulate")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_simulate)
+    s = sub.add_parser("track", help="predict the activations that make the tip follow a task")
+    s.add_argument("task", help="protrusion, upward-bending, left-lateral-bending or right-lateral-bending")
+    s.add_argument("--model", default="tongue", help="tongue (built-in), artisynth[:PATH] or beam")
+    s.add_argument("--solver", default="qpoases", help="qpoases, daqp, osqp, proxqp, highs or ipopt")
+    s.add_argument("--wm", type=float, default=ControllerDefaults.w_m, help="weight of the motion target")
+    s.add_argument("--wa", type=float, default=ControllerDefaults.w_a, help="weight of the L2 regulariser")
+    s.add_argument("--feedback", type=float, default=ControllerDefaults.feedback_time,
+                   help="position feedback time constant τ, s (0 turns it off)")
+    s.add_argument("--h", type=float, default=0.01, help="time step, s")
+    s.add_argument("--steps", type=int, default=None, help="number of steps (default: the task's duration)")
+    s.add_argument("--linear-solver", default="auto")
+    s.add_argument("--out", default=None, help="run directory (default out/TASK_MODEL)")
+    s.add_argument("--resume", action="store_true", help="continue the run in --out from its last step")
+    s.add_argument("--no-frames", action="store_true", help="do not write the ParaView time series")
+    s.add_argument("--no-figures", action="store_true", help="do not draw the run's figures")
+    s.add_argument("--no-animation", action="store_true", help="draw the figures but not the animation")
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=cmd_track)
+    s = sub.add_parser("replay", help="re-run a recorded run's activations open loop")
+    s.add_argument("run", help="run directory written by hydrostat track")
+    s.add_argument("--model", default=None, help="model (default: the one the run names)")
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=cmd_replay)
     return p
 
 

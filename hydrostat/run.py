@@ -198,7 +198,8 @@ class RunRecord:
 
 def track(sim: Simulator, task, out: str | Path | None = None, settings: ControllerSettings = ControllerSettings(),
           terms=None, steps: int | None = None, progress: bool = True, frames: bool = True,
-          checkpoint_every: int = 10, resume: bool = False, warn_ratio: float = 0.25) -> RunRecord:
+          checkpoint_every: int = 10, resume: bool = False, warn_ratio: float = 0.25,
+          meta: dict | None = None) -> RunRecord:
     """Run the tracking controller over a task (``task.nodes``, ``task.position``, ``task.duration``).
 
     With ``out`` the run is written there (see the module docstring) every
@@ -206,7 +207,8 @@ def track(sim: Simulator, task, out: str | Path | None = None, settings: Control
     error or Ctrl-C, so every finished step is kept. ``resume=True``
     continues the run found in ``out`` from its last step. A run whose RMS
     tip error exceeds ``warn_ratio`` × the peak target displacement ends
-    with a :class:`TrackingWarning` stating the error.
+    with a :class:`TrackingWarning` stating the error. ``meta`` is stored
+    with the settings (e.g. how to rebuild the model for a replay).
     """
     ctl = TrackingController.for_task(sim, task, terms=terms, settings=settings)
     h = sim.settings.h
@@ -218,7 +220,7 @@ def track(sim: Simulator, task, out: str | Path | None = None, settings: Control
     if record is None:
         record = RunRecord(sim.model.name, task.name, list(sim.model.exciter_names), list(ctl.targets.labels),
                            ctl.targets.nodes, h, {"controller": asdict(settings), "step": asdict(sim.settings),
-                                                  "terms": [repr(t) for t in ctl.terms]})
+                                                  "terms": [repr(t) for t in ctl.terms], **(meta or {})})
         record.times.append(sim.state.t)
         record.positions.append(sim.state.x.copy())
         record.targets.append(ctl.reference(sim.state.t))

@@ -44,7 +44,7 @@ import meshio
 import numpy as np
 
 from .errors import HydrostatError, ModelError
-from .io import write_atomic
+from .io import publish, write_atomic
 from .model import Model
 from .summary import base_group_name
 
@@ -168,7 +168,7 @@ def _write_atomic_mesh(path: Path, mesh: meshio.Mesh) -> None:
             if data.count(tag) != 1:
                 raise HydrostatError(f"unexpected VTU layout from meshio {meshio.__version__}")
             Path(tmp).write_bytes(data.replace(tag, tag + b"\n" + _field_data_xml(mesh.field_data), 1))
-        os.replace(tmp, path)
+        publish(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise

@@ -20,3 +20,24 @@ def test_unknown_exciter_and_model_name_list_the_valid_ones(tmp_path, capsys):
     assert "UL_L, UL_R" in capsys.readouterr().err
     assert main(["show", "nosuchmodel"]) == 2
     assert "choose one of: beam" in capsys.readouterr().err
+
+
+def test_track_and_replay_on_the_beam(tmp_path, capsys):
+    """The CLI's main job end to end on the smallest model: a run directory with
+    the documented files, then an open-loop replay that reproduces it."""
+    out = tmp_path / "run"
+    assert main(["track", "upward-bending", "--model", "beam", "--steps", "8", "--quiet", "--out", str(out),
+                 "--no-animation"]) == 0
+    text = capsys.readouterr().out
+    assert "RMS tip error" in text and "peak activation" in text
+    for f in ("activations.csv", "tracking.csv", "summary.json", "trajectory.npz", "frames.pvd"):
+        assert (out / f).is_file(), f
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["steps"] == 8 and summary["settings"]["model_spec"] == "beam"
+    assert main(["replay", str(out), "--quiet"]) == 0
+    assert json.loads((out / "replay.json").read_text())["max_deviation_m"] < 1e-6
+
+
+def test_track_unknown_task_lists_the_valid_ones(capsys):
+    assert main(["track", "swallow", "--model", "beam"]) == 2
+    assert "protrusion, upward-bending" in capsys.readouterr().err
