@@ -115,8 +115,13 @@ def cmd_track(args) -> int:
     model = _model_for(args.model, TASK_EXCITERS[args.task])
     task = get_task(args.task, model)
     sim = Simulator(model, StepSettings(h=args.h, linear_solver=args.linear_solver))
-    settings = ControllerSettings(w_m=args.wm, w_a=args.wa, solver=args.solver,
-                                  feedback_time=None if args.feedback <= 0 else args.feedback)
+    from problems.tasks import controller_defaults
+
+    chosen = {"w_m": args.wm, "w_a": args.wa, "feedback_time": args.feedback}
+    values = {**controller_defaults(model), **{k: v for k, v in chosen.items() if v is not None}}
+    if values.get("feedback_time") is not None and values["feedback_time"] <= 0:
+        values["feedback_time"] = None
+    settings = ControllerSettings(solver=args.solver, **values)
     out = Path(args.out) if args.out else Path("out") / f"{args.task}_{model.name}"
     status = 0
     try:
@@ -185,10 +190,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("task", help="protrusion, upward-bending, left-lateral-bending or right-lateral-bending")
     s.add_argument("--model", default="tongue", help="tongue (built-in), artisynth[:PATH] or beam")
     s.add_argument("--solver", default="qpoases", help="qpoases, daqp, osqp, proxqp, highs or ipopt")
-    s.add_argument("--wm", type=float, default=ControllerDefaults.w_m, help="weight of the motion target")
-    s.add_argument("--wa", type=float, default=ControllerDefaults.w_a, help="weight of the L2 regulariser")
-    s.add_argument("--feedback", type=float, default=ControllerDefaults.feedback_time,
-                   help="position feedback time constant τ, s (0 turns it off)")
+    s.add_argument("--wm", type=float, default=None,
+                   help=f"weight of the motion target (default {ControllerDefaults.w_m})")
+    s.add_argument("--wa", type=float, default=None,
+                   help=f"weight of the L2 regulariser (default {ControllerDefaults.w_a}; the model's own where it has one)")
+    s.add_argument("--feedback", type=float, default=None,
+                   help=f"position feedback time constant τ, s; 0 turns it off (default {ControllerDefaults.feedback_time})")
     s.add_argument("--h", type=float, default=0.01, help="time step, s")
     s.add_argument("--steps", type=int, default=None, help="number of steps (default: the task's duration)")
     s.add_argument("--linear-solver", default="auto")

@@ -39,9 +39,12 @@ class ControllerSettings:
 
     w_m: float = 1.0
     """Weight of the motion-target term, (w_m/2)‖v̄ − H_m a‖² with v in m/s."""
-    w_a: float = 1e-5
-    """Weight of the L2 regulariser (w_a/2)‖a‖². Relative to w_m it trades tracking
-    (m/s)² against activation²: 1e-5 ↔ 3 mm/s of velocity error per unit activation."""
+    w_a: float = 0.3
+    """Weight of the L2 regulariser (w_a/2)‖a‖². Relative to w_m it trades squared
+    velocity error summed over the target rows, (m/s)², against activation². Chosen
+    on the ArtiSynth tongue (studies/weights.py): from 0.1 to 1 the recruitment
+    pattern is stable and matches the paper's; below 1e-3 a few muscles saturate
+    and the semi-implicit step can become unstable as activations jump."""
     feedback_time: float | None = 0.05
     """τ (s) of the position feedback v* += (p* − p)/τ; None turns it off."""
     solver: str = "qpoases"

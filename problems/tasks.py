@@ -529,3 +529,18 @@ def get_task(name: str, model: Model, data_dir: str | Path | None = None,
         source += f", beam analogue (half turn about z, × {length / BEAM_REFERENCE_LENGTH:.3g})"
     keys = np.stack([rest, rest + d, rest])
     return Task(name, TASK_EXCITERS[name], np.array(SPEC_TIMES), keys, SPEC_DURATION, tip, source)
+
+
+#: regulariser weights that suit each model's scale (SPEC §2's w_a multiplies
+#: activation², w_m squared velocity error summed over target rows): the
+#: tongues' value was chosen on the ArtiSynth tongue (studies/weights.py); the
+#: beam's muscles are ~10× weaker and it is tracked on fewer rows
+_CONTROLLER_DEFAULTS = {"beam": {"w_a": 1e-5}}
+
+
+def controller_defaults(model: Model) -> dict:
+    """Controller settings (ControllerSettings field → value) recommended for ``model``."""
+    for prefix, values in _CONTROLLER_DEFAULTS.items():
+        if model.name.startswith(prefix):
+            return dict(values)
+    return {}

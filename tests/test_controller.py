@@ -223,6 +223,11 @@ def _beam_for_tracking():
     return beam(longitudinal_force=2.0, transverse_force=2.0, vertical_force=2.0)
 
 
+#: the beam's muscles are 10× weaker and it has 3 target rows, not 42: its
+#: regulariser weight is correspondingly smaller (problems.tasks.controller_defaults)
+BEAM = ControllerSettings(w_a=1e-5)
+
+
 def _tip_centre(model):
     """The centre node of the beam's tip face."""
     X = model.mesh.nodes
@@ -248,7 +253,7 @@ def test_beam_tip_follows_the_target(name):
     model = _beam_for_tracking()
     task = _CentreTask(get_task(name, model), _tip_centre(model))
     sim = Simulator(model)
-    rec = track(sim, task, progress=False, frames=False)
+    rec = track(sim, task, settings=BEAM, progress=False, frames=False)
     assert rec.rms_tip_error < 0.10 * rec.peak_displacement
     A = np.asarray(rec.activations)
     assert (A >= 0).all() and (A <= 1).all()
@@ -263,7 +268,7 @@ def test_rigid_tip_face_targets_leave_a_shape_error():
     the paper's observation for the tongue tip."""
     model = _beam_for_tracking()
     task = get_task("protrusion", model)
-    rec = track(Simulator(model), task, progress=False, frames=False, warn_ratio=1.0)
+    rec = track(Simulator(model), task, settings=BEAM, progress=False, frames=False, warn_ratio=1.0)
     assert 0.02 * rec.peak_displacement < rec.rms_tip_error < 0.25 * rec.peak_displacement
 
 
@@ -280,7 +285,7 @@ def test_unreachable_target_gives_bounded_activations_and_a_warning():
             return (1 - s) * model.mesh.nodes[[node]] + s * far[None]
 
     with pytest.warns(TrackingWarning, match="RMS tip error"):
-        rec = track(Simulator(model), Far(), progress=False, frames=False)
+        rec = track(Simulator(model), Far(), settings=BEAM, progress=False, frames=False)
     A = np.asarray(rec.activations)
     assert (A >= 0).all() and (A <= 1).all() and np.isfinite(A).all()
     assert A.max() == pytest.approx(1.0)  # it tries as hard as the bounds allow
@@ -289,10 +294,10 @@ def test_unreachable_target_gives_bounded_activations_and_a_warning():
 def test_interrupted_run_continues_to_the_same_result(tmp_path):
     model = _beam_for_tracking()
     task = _CentreTask(get_task("upward-bending", model), _tip_centre(model))
-    full = track(Simulator(model), task, steps=30, progress=False, frames=False)
+    full = track(Simulator(model), task, settings=BEAM, steps=30, progress=False, frames=False)
     out = tmp_path / "run"
-    track(Simulator(model), task, out=out, steps=12, progress=False, checkpoint_every=5)
-    resumed = track(Simulator(model), task, out=out, steps=30, progress=False, resume=True)
+    track(Simulator(model), task, settings=BEAM, out=out, steps=12, progress=False, checkpoint_every=5)
+    resumed = track(Simulator(model), task, settings=BEAM, out=out, steps=30, progress=False, resume=True)
     assert resumed.n_steps == 30
     np.testing.assert_allclose(np.asarray(resumed.positions), np.asarray(full.positions), rtol=0, atol=1e-9)
     header = (out / "activations.csv").read_text().splitlines()[0]
