@@ -1,0 +1,117 @@
+"""Benchmark of the tracking controller against the paper's timings (SPEC §4).
+
+For each model (ArtiSynth tongue when its data are available, the built-in
+tongue) and activation count (11 bilateral: protrusion; 22 unilateral: left
+lateral bending) it runs the whole task under control, then replays the
+recorded activations open loop in the same process, and reports medians
+over the run (first step excluded: one-off symbolic analysis) of
+
+- ``forward_ms``: one forward step (assembly, factorisation, solve, volume
+  iterations, checks), from the replay;
+- ``h_ms``: the controller's m + 1 back-solves and H_m = J_m H_u;
+- ``qp_ms``: the activation QP;
+- ``total_ms``: one controlled step, everything included;
+- ``controller_over_forward``: (h_ms + qp_ms) / forward_ms, the cost the
+  controller adds per step relative to simulating it (the paper's
+  controller/forward ratio: 386/104 = 3.7 with 11 and 643/104 = 6.2 with 22
+  activations; the ideal is the cost of m + 1 back-solves, far below 1);
+- ``realtime_factor``: total_ms / 10 ms (below 1 is faster than real time).
+
+Writes results/bench_inverse.json. Usage:
+python studies/bench_inverse.py [--artisynth PATH] [--models artisynth tongue]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from hydrostat.io import write_json
+from hydrostat.run import replay, track
+from hydrostat.step import Simulator
+
+PAPER = {"forward_ms": 104.0, "controller_ms": {"11": 386.0, "22": 643.0}, "dof": 2493,
+         "cpu": "2.2 GHz Core i7 (2012)"}
+CASES = {11: "protrusion", 22: "left-lateral-bending"}
+
+
+def _model(name: str, exciters: str, artisynth: str | None):
+    from problems import get_model
+
+    return get_model("artisynth" + (f":{artisynth}" if artisynth else ""), exciters=exciters) \
+        if name == "artisynth" else get_model(name, exciters=exciters)
+
+
+def run_case(name: str, m: int, artisynth: str | None) -> dict:
+    from problems.tasks import TASK_EXCITERS, get_task
+
+    task_name = CASES[m]
+    model = _model(name, TASK_EXCITERS[task_name], artisynth)
+    task = get_task(task_name, model, data_dir=artisynth if name == "artisynth" else None)
+    sim = Simulator(model)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rec = track(sim, task, progress=True, frames=False)
+    # the forward step with the same activations, timed step by step
+    fwd = Simulator(model, discretisation=sim.disc)
+    times = []
+    untimed = fwd.step
+
+    def timed_step(*a, **kw):  # replay() steps internally: time each of its steps
+        t0 = time.perf_counter()
+        out = untimed(*a, **kw)
+        times.append(time.perf_counter() - t0)
+        return out
+
+    fwd.step = timed_step
+    replay(fwd, rec)
+    t = rec.median_timings()
+    forward = float(np.median(times[1:])) * 1e3
+    return {
+        "model": name, "model_name": model.name, "task": task_name, "activations": m,
+        "dof": sim.disc.n, "hexes": model.mesh.n_elements, "steps": rec.n_steps,
+        "forward_ms": forward, "h_ms": t["h"], "qp_ms": t["qp"], "total_ms": t["total"],
+        "assembly_ms": t["assembly"], "factor_ms": t["factor"], "finish_ms": t["finish"],
+        "controller_over_forward": (t["h"] + t["qp"]) / forward,
+        "total_over_forward": t["total"] / forward,
+        "realtime_factor": t["total"] / (rec.h * 1e3),
+        "rms_tip_error_m": rec.rms_tip_error,
+        "solvers_used": sorted(set(rec.solvers)),
+    }
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
+    p.add_argument("--models", nargs="*", default=["artisynth", "tongue"])
+    p.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results" / "bench_inverse.json"))
+    args = p.parse_args()
+    rows = []
+    for name in args.models:
+        if name == "artisynth" and not args.artisynth:
+            print("skipping the ArtiSynth tongue: pass --artisynth PATH or set HYDROSTAT_ARTISYNTH_DIR")
+            continue
+        for m in (11, 22):
+            r = run_case(name, m, args.artisynth)
+            rows.append(r)
+            print(f"{r['model_name']:28s} m={m:2d} {r['dof']:5d} DOF: forward {r['forward_ms']:6.1f}  "
+                  f"H {r['h_ms']:5.1f}  QP {r['qp_ms']:5.2f}  total {r['total_ms']:6.1f} ms/step  "
+                  f"controller/forward {r['controller_over_forward']:.2f}  real time ×{r['realtime_factor']:.1f}",
+                  flush=True)
+    print(f"paper ({PAPER['cpu']}, {PAPER['dof']} DOF): forward {PAPER['forward_ms']:.0f} ms, controller "
+          f"{PAPER['controller_ms']['11']:.0f} ms (11) / {PAPER['controller_ms']['22']:.0f} ms (22): "
+          f"controller/forward 3.7 / 6.2, real time ×{(104 + 386) / 10:.0f} / ×{(104 + 643) / 10:.0f}")
+    write_json(Path(args.out), {
+        "cases": rows, "paper": PAPER,
+        "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+                    "python": platform.python_version()},
+    })
+
+
+if __name__ == "__main__":
+    main()
