@@ -1,3 +1,6 @@
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -17,3 +20,14 @@ def distorted_patch(rng, n=3, size=0.03, amount=0.2):
     interior = ((X > 1e-12) & (X < size - 1e-12)).all(axis=1)
     X[interior] += rng.uniform(-amount * h, amount * h, size=(interior.sum(), 3))
     return type(mesh)(X, mesh.elements)
+
+
+@pytest.fixture(scope="session")
+def data_dir() -> Path:
+    """The ArtiSynth tongue folder from $HYDROSTAT_ARTISYNTH_DIR: tests that use it
+    skip when the variable is unset and fail (in their own checks) when it is set
+    but the data are missing or broken."""
+    env = os.environ.get("HYDROSTAT_ARTISYNTH_DIR", "").strip()
+    if not env:
+        pytest.skip("HYDROSTAT_ARTISYNTH_DIR not set: ArtiSynth tongue data absent")
+    return Path(env)

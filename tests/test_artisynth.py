@@ -6,7 +6,6 @@ or broken. The other tests use small synthetic files written to tmp_path.
 """
 from __future__ import annotations
 
-import os
 import re
 from pathlib import Path
 
@@ -52,14 +51,6 @@ def _base(name: str) -> str:
 
 
 # -- real data ------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def data_dir() -> Path:
-    env = os.environ.get(ENV_VAR, "").strip()
-    if not env:
-        pytest.skip("HYDROSTAT_ARTISYNTH_DIR not set: ArtiSynth tongue data absent")
-    return Path(env)
-
-
 @pytest.fixture(scope="module")
 def bilateral(data_dir):
     return load_artisynth(data_dir, "bilateral")

@@ -29,7 +29,6 @@ from problems.tasks import (
     mirror_partners,
     read_probe,
 )
-from test_artisynth import data_dir  # noqa: F401  (fixture: skip if unset, fail if broken)
 
 SPEC_MM = {"protrusion": (-8.5, 0.0, 0.0), "upward-bending": (17.7, 0.0, 23.6),
            "left-lateral-bending": (4.3, -20.9, None), "right-lateral-bending": (4.3, 20.9, None)}
@@ -297,13 +296,13 @@ def test_corrupt_probe_raises_only_format_errors(tmp_path, data):
 
 # -- the real probe files ---------------------------------------------------------------------
 @pytest.mark.artisynth
-def test_probe_files_present(data_dir):  # noqa: F811
+def test_probe_files_present(data_dir):
     missing = [f for f in PROBE_FILES.values() if not (data_dir / "tasks" / f).is_file()]
     assert not missing, f"{ENV_VAR}={data_dir} lacks tasks/{missing}"
 
 
 @pytest.mark.artisynth
-def test_real_probe_files_parse(data_dir):  # noqa: F811
+def test_real_probe_files_parse(data_dir):
     for name, f in PROBE_FILES.items():
         probe = read_probe(data_dir / "tasks" / f, n_values=42)
         assert (probe.start, probe.stop, probe.scale, probe.interpolation) == (0.0, 1.0, 1.0, "Cubic"), f
@@ -312,12 +311,12 @@ def test_real_probe_files_parse(data_dir):  # noqa: F811
 
 
 @pytest.fixture(scope="module")
-def tongue(data_dir):  # noqa: F811
+def tongue(data_dir):
     return load_artisynth(data_dir, "bilateral")
 
 
 @pytest.mark.artisynth
-def test_probe_means_reproduce_spec(data_dir):  # noqa: F811
+def test_probe_means_reproduce_spec(data_dir):
     means = mean_displacements(data_dir)
     for name, want in SPEC_MM.items():
         got = means[name] * 1e3
@@ -328,7 +327,7 @@ def test_probe_means_reproduce_spec(data_dir):  # noqa: F811
 
 
 @pytest.mark.artisynth
-def test_artisynth_tasks(data_dir, tongue):  # noqa: F811
+def test_artisynth_tasks(data_dir, tongue):
     rest = tongue.mesh.nodes[TIP_NODES]
     for name in TASK_NAMES:
         task = get_task(name, tongue, data_dir)
@@ -340,7 +339,7 @@ def test_artisynth_tasks(data_dir, tongue):  # noqa: F811
 
 
 @pytest.mark.artisynth
-def test_right_is_mirror_of_left(data_dir, tongue):  # noqa: F811
+def test_right_is_mirror_of_left(data_dir, tongue):
     left = get_task("left-lateral-bending", tongue, data_dir)
     right = get_task("right-lateral-bending", tongue, data_dir)
     partner = mirror_partners(tongue.mesh.nodes[TIP_NODES])
@@ -354,7 +353,7 @@ def test_right_is_mirror_of_left(data_dir, tongue):  # noqa: F811
 
 
 @pytest.mark.artisynth
-def test_non_artisynth_model_uses_probe_means(data_dir):  # noqa: F811
+def test_non_artisynth_model_uses_probe_means(data_dir):
     m = beam()
     task = get_task("upward-bending", m, data_dir, frame="tongue")
     np.testing.assert_allclose(task.mean_displacement(), mean_displacements(data_dir)["upward-bending"])
@@ -371,7 +370,7 @@ def test_artisynth_tasks_need_the_data(tongue, monkeypatch, tmp_path):
 
 
 @pytest.mark.artisynth
-def test_broken_real_probe_names_file_and_line(data_dir, tongue, tmp_path):  # noqa: F811
+def test_broken_real_probe_names_file_and_line(data_dir, tongue, tmp_path):
     (tmp_path / "tasks").mkdir()
     for f in PROBE_FILES.values():
         (tmp_path / "tasks" / f).write_bytes((data_dir / "tasks" / f).read_bytes())
