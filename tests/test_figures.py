@@ -59,7 +59,9 @@ def _gid(ax, gid):
 
 # -- tip tracking ---------------------------------------------------------------------------
 def test_tip_tracking_lines_are_the_mean_over_nodes_in_mm(tracked):
-    rec = tracked
+    rec = copy.deepcopy(tracked)
+    rng = np.random.default_rng(5)  # targets that differ per node, so that a mean is not any other statistic
+    rec.targets = [p + rng.normal(0.0, 1e-3, len(p)) for p in rec.targets]
     fig = tip_tracking_figure(rec)
     assert len(fig.axes) == 4  # x, y, z, error
     t = np.asarray(rec.times)
