@@ -8,7 +8,6 @@ from matplotlib.colors import to_hex
 from hydrostat.plot import GROUP_COLOURS, group_colour, model_figure, save_model_figure
 from problems.artisynth import load_artisynth
 from problems.beam import beam
-from test_artisynth import data_dir  # noqa: F401  (fixture: skip if unset, fail if broken)
 
 
 def _fibres(ax) -> dict[str, LineCollection]:
@@ -86,7 +85,7 @@ def test_save_png(tmp_path):
 
 
 @pytest.mark.artisynth
-def test_artisynth_figure(data_dir):  # noqa: F811
+def test_artisynth_figure(data_dir):
     m = load_artisynth(data_dir)
     _check_figure(m, model_figure(m))
     fib = _fibres(model_figure(m).axes[2])

@@ -10,7 +10,6 @@ from hydrostat.assembly import Discretisation
 from hydrostat.summary import base_group_name, model_summary, summary_markdown
 from problems.artisynth import load_artisynth
 from problems.beam import beam
-from test_artisynth import data_dir  # noqa: F401  (fixture: skip if unset, fail if broken)
 
 
 def test_beam_summary_counts():
@@ -53,7 +52,7 @@ def test_base_group_name():
 
 
 @pytest.mark.artisynth
-def test_artisynth_summary(data_dir):  # noqa: F811
+def test_artisynth_summary(data_dir):
     s = model_summary(load_artisynth(data_dir))
     assert (s["nodes"], s["elements"], s["dof"], s["fixed_nodes"]) == (948, 740, 2493, 117)
     assert (s["fascicles"], s["segments"]) == (308, 1574)

@@ -14,7 +14,6 @@ from hydrostat.muscles import MuscleGroup, MuscleSystem
 from hydrostat.vtk import VTK_HEX_FACES, TimeSeriesWriter, read_pvd, write_pvd, write_vtu
 from problems.artisynth import load_artisynth
 from problems.beam import beam
-from test_artisynth import data_dir  # noqa: F401  (fixture: skip if unset, fail if broken)
 
 
 def hex_volumes_vtk(points: np.ndarray, hexes: np.ndarray) -> np.ndarray:
@@ -166,7 +165,7 @@ def test_fibre_to_node_outside_elements(tmp_path):
 
 
 @pytest.mark.artisynth
-def test_artisynth_export(data_dir, tmp_path):  # noqa: F811
+def test_artisynth_export(data_dir, tmp_path):
     model = load_artisynth(data_dir, "unilateral")
     m, blocks, cd = _read(write_vtu(tmp_path / "t.vtu", model, activations=np.ones(22)))
     assert blocks["hexahedron"].shape == (740, 8) and blocks["line"].shape == (1574, 2)
