@@ -615,11 +615,14 @@ def _save(fig: Figure, path: Path, dpi: int) -> Path:
 
 
 def save_run_figures(model: Model, record: RunRecord, out_dir: str | Path, animation: bool = True,
-                     dpi: int = 150, progress: bool = True) -> dict[str, Path]:
+                     dpi: int = 150, progress: bool = True, animation_every: int = 1,
+                     animation_dpi: int = 80) -> dict[str, Path]:
     """Write a run's figures into ``out_dir``, each atomically; returns {name: path}.
 
-    ``tip_tracking.png``, ``activations.png``, ``posture.png`` (final state)
-    and, with ``animation``, ``movement.gif``. A run without steps has no
+    ``tip_tracking.png``, ``activations.png``, ``posture.png`` (the state
+    whose targets are farthest from rest: the deformed posture of a
+    rest → deformed → rest task), ``posture_final.png`` (the last state) and,
+    with ``animation``, ``movement.gif``. A run without steps has no
     activations figure and no animation (nothing moved).
     """
     out = Path(out_dir)
@@ -627,7 +630,12 @@ def save_run_figures(model: Model, record: RunRecord, out_dir: str | Path, anima
     paths = {"tip_tracking": _save(tip_tracking_figure(record), out / "tip_tracking.png", dpi)}
     if record.n_steps:
         paths["activations"] = _save(activations_figure(record), out / "activations.png", dpi)
-    paths["posture"] = _save(posture_figure(model, record), out / "posture.png", dpi)
+    p = np.asarray(record.targets)
+    peak = int(np.argmax(np.abs(p - p[0]).sum(axis=1))) if len(p) else -1
+    paths["posture"] = _save(posture_figure(model, record, step=peak), out / "posture.png", dpi)
+    paths["posture_final"] = _save(posture_figure(model, record), out / "posture_final.png", dpi)
     if animation and record.n_steps:
-        paths["movement"] = animate(model, record, out / "movement.gif", progress=progress)
+        paths["movement"] = animate(model, record, out / "movement.gif", progress=progress,
+                                    every=animation_every, fps=max(1, round(20 / animation_every)),
+                                    dpi=animation_dpi)
     return paths

@@ -56,7 +56,8 @@ def run_model(name: str, artisynth: str | None, runs: Path, results: Path, anima
         rec.save(run_dir)
         dest = results / name / task_name
         dest.mkdir(parents=True, exist_ok=True)
-        for path in save_run_figures(model, rec, dest, animation=animation).values():
+        for path in save_run_figures(model, rec, dest, animation=animation, animation_every=4,
+                                     animation_dpi=60).values():
             print(f"  wrote {path}")
         for f in LIGHT:
             shutil.copyfile(run_dir / f, dest / f)

@@ -223,12 +223,12 @@ def test_animation_writes_a_gif_with_the_expected_frames(model, record, tmp_path
 def test_save_run_figures_writes_every_file(model, record, tmp_path):
     out = tmp_path / "run"
     paths = save_run_figures(model, record, out, dpi=60, progress=False)
-    assert set(paths) == {"tip_tracking", "activations", "posture", "movement"}
+    assert set(paths) == {"tip_tracking", "activations", "posture", "posture_final", "movement"}
     for name, p in paths.items():
         assert p.parent == out and p.stat().st_size > 0
         with Image.open(p) as im:
             assert im.format == ("GIF" if name == "movement" else "PNG")
     assert sorted(p.name for p in out.iterdir()) == ["activations.png", "movement.gif", "posture.png",
-                                                     "tip_tracking.png"]
+                                                     "posture_final.png", "tip_tracking.png"]
     with Image.open(paths["movement"]) as im:
         assert im.n_frames == STEPS + 1
