@@ -1,4 +1,4 @@
-"""Concrete models and tasks, reachable by name: ``problems.get_model("beam")``."""
+"""Concrete models and tasks, reachable by name: ``problems.get_model("tongue")``."""
 from __future__ import annotations
 
 from hydrostat.errors import ModelError
@@ -10,11 +10,18 @@ def _beam(**kw):
     return beam(**kw)
 
 
-MODELS = {"beam": _beam}
+def _tongue(**kw):
+    from .tongue import tongue
+
+    return tongue(**kw)
+
+
+MODELS = {"beam": _beam, "tongue": _tongue}
 
 
 def get_model(name: str, **options):
-    """Build a model by name (``beam``); ``artisynth[:PATH]`` once its importer is installed."""
+    """Build a model by name (``tongue``, the procedural default, or ``beam``); ``artisynth[:PATH]``
+    reads the ArtiSynth tongue."""
     key, _, arg = name.partition(":")
     if key == "artisynth":
         try:
