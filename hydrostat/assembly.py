@@ -16,6 +16,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from . import kernels
+from .forcelength import blemker_active_slope
 from .jit import compile_function
 from .model import Model
 
@@ -80,6 +81,8 @@ class FibreState:
     fp: np.ndarray
     Kp: np.ndarray
     length: np.ndarray
+    direction: np.ndarray | None = None
+    """Unit vectors n = (x_j − x_i)/l (S, 3)."""
 
 
 class Discretisation:
@@ -226,7 +229,9 @@ class Discretisation:
             return FibreState(z, np.zeros((0, 36)), z, np.zeros((0, 36)), np.zeros(0))
         s = self.segments.nodes
         fa, Ka, fp, Kp, l = self.segment_kernel(x[s[:, 0]], x[s[:, 1]])
-        return FibreState(fa.copy(), Ka.copy(), fp.copy(), Kp.copy(), l[:, 0].copy())
+        length = l[:, 0].copy()
+        direction = (x[s[:, 1]] - x[s[:, 0]]) / length[:, None]
+        return FibreState(fa.copy(), Ka.copy(), fp.copy(), Kp.copy(), length, direction)
 
     def scatter_full(self, seg_vals: np.ndarray) -> np.ndarray:
         """Sum per-segment 6-vectors into a 3N vector."""
@@ -254,12 +259,27 @@ class Discretisation:
         aseg = self.segment_activation(a)
         return self.scatter_full((fm * aseg)[:, None] * fib.fa + fm[:, None] * fib.fp)
 
-    def fibre_stiffness_blocks(self, fib: FibreState, a: np.ndarray) -> np.ndarray:
+    def fibre_stiffness_blocks(self, fib: FibreState, a: np.ndarray, nonnegative: bool = False) -> np.ndarray:
+        """Segment stiffness blocks (S, 36) at activations a.
+
+        ``nonnegative`` drops the negative axial part −F_max a f_L'(r)/l_opt · n nᵀ
+        that a segment on a falling limb of the force–length curve (r > 1, or
+        r ≤ 0.4 … ) contributes: it makes M̂ indefinite and the semi-implicit
+        step unstable, while the geometric part (F/l)(I − n nᵀ) stays.
+        """
         if self.n_segments == 0:
             return np.zeros((0, 36))
         fm = self.segments.max_force
         aseg = self.segment_activation(a)
-        return (fm * aseg)[:, None] * fib.Ka + fm[:, None] * fib.Kp
+        K = (fm * aseg)[:, None] * fib.Ka + fm[:, None] * fib.Kp
+        if nonnegative:
+            lopt = self.segments.rest_length
+            slope = blemker_active_slope(fib.length / lopt) / lopt
+            drop = fm * aseg * np.maximum(-slope, 0.0)
+            nn = np.einsum("si,sj->sij", fib.direction, fib.direction)
+            block = np.block([[nn, -nn], [-nn, nn]])  # (S, 6, 6), symmetric, so layout-independent
+            K = K + drop[:, None] * block.reshape(-1, 36)
+        return K
 
     def reduce(self, v_full: np.ndarray) -> np.ndarray:
         return v_full[self.free_dofs_full]

@@ -27,6 +27,16 @@ def blemker_active(r):
     )
 
 
+def blemker_active_slope(r: np.ndarray) -> np.ndarray:
+    """d f_L / d r of :func:`blemker_active`, numerically (numpy arrays)."""
+    r = np.asarray(r, dtype=float)
+    return np.select(
+        [(r > 0.4) & (r <= 0.6), (r > 0.6) & (r < 1.4), (r >= 1.4) & (r < 1.6)],
+        [18 * (r - 0.4), 8 * (1 - r), 18 * (r - 1.6)],
+        0.0,
+    )
+
+
 @dataclass(frozen=True)
 class PassiveExponential:
     """Passive fibre force f_P(r) = P1 (exp(P2 (r − 1)) − 1) for r > 1, else 0.

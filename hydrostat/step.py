@@ -50,6 +50,11 @@ class StepSettings:
     leaves an O((h u⁺/L)²) error; 0 iterations reproduce the paper's step."""
     constraint_iterations: int = 8
     """Maximum chord iterations for ``volume_tolerance`` (0 disables them)."""
+    fibre_stiffness: str = "nonnegative"
+    """'exact': M̂ holds the full fibre tangent (the step is one Newton iteration on
+    the implicit residual). 'nonnegative': the negative axial stiffness of segments
+    on a falling limb of f_L is left out of M̂ (a quasi-Newton step with the same
+    right-hand side): stable when strongly activated fibres are stretched."""
 
 
 @dataclass
@@ -84,7 +89,7 @@ class LinearisedStep:
     """
 
     def __init__(self, disc: Discretisation, state: State, stiffness_activation: np.ndarray, h: float,
-                 solver, f_ext: np.ndarray | None = None):
+                 solver, f_ext: np.ndarray | None = None, fibre_stiffness: str = "exact"):
         t0 = time.perf_counter()
         self.disc, self.state, self.h = disc, state, h
         model = disc.model
@@ -97,7 +102,7 @@ class LinearisedStep:
         el_blocks = cK * tissue.K
         if disc.mass_blocks is not None:
             el_blocks = el_blocks + cM * disc.mass_blocks
-        seg_blocks = (h * h) * disc.fibre_stiffness_blocks(fib, aK)
+        seg_blocks = (h * h) * disc.fibre_stiffness_blocks(fib, aK, nonnegative=fibre_stiffness == "nonnegative")
         hard = disc.n_constraints > 0
         dV = tissue.dV if hard else np.zeros((disc.n_elements, 24))
         self.matrix = disc.kkt_matrix(cM * disc.mass_diag, el_blocks, seg_blocks, dV)
@@ -185,6 +190,8 @@ class Simulator:
 
     def __init__(self, model, settings: StepSettings = StepSettings(), jit: bool = True,
                  discretisation: Discretisation | None = None):
+        if settings.fibre_stiffness not in ("exact", "nonnegative"):
+            raise HydrostatError(f"fibre_stiffness must be 'exact' or 'nonnegative', got {settings.fibre_stiffness!r}")
         self.settings = settings
         self.disc = discretisation or Discretisation(model, jit=jit)
         self.model = model
@@ -205,7 +212,8 @@ class Simulator:
         aK = self.state.a if stiffness_activation is None else stiffness_activation
         if len(aK) != self.m:
             aK = np.zeros(self.m)
-        return LinearisedStep(self.disc, self.state, aK, self.settings.h, self.solver, f_ext)
+        return LinearisedStep(self.disc, self.state, aK, self.settings.h, self.solver, f_ext,
+                              self.settings.fibre_stiffness)
 
     def step(self, a=None, f_ext: np.ndarray | None = None, stiffness_activation=None) -> State:
         """Advance by one step with activations ``a`` (m,), default all zero.

@@ -21,7 +21,7 @@ from problems.tasks import get_task
 def moving():
     """A beam in motion with some muscles active (a realistic linearisation point)."""
     model = beam(divisions=(6, 2, 2), longitudinal_force=0.3, transverse_force=0.3, vertical_force=0.3)
-    sim = Simulator(model)
+    sim = Simulator(model, StepSettings(fibre_stiffness="exact"))  # the exact Newton linearisation
     a = np.array([0.4, 0.1, 0.0, 0.2, 0.3, 0.0, 0.1])
     for _ in range(4):
         sim.step(a)

@@ -48,3 +48,36 @@ def test_beam_bends_towards_active_side():
     assert down[2] < -1e-3
     left = _tip_motion(["UL_L", "LL_L"])
     assert left[1] > 1e-3 and abs(left[2]) < 1e-3 * abs(left[1])
+
+
+def test_nonnegative_fibre_stiffness_drops_exactly_the_falling_limb_axial_part(rng):
+    """StepSettings(fibre_stiffness='nonnegative'): segments with f_L' < 0 lose
+    their negative axial stiffness F_max a f_L'/l_opt n nᵀ (then exactly zero
+    axial stiffness); segments on the rising limb keep the exact block."""
+    from hydrostat.forcelength import blemker_active_slope
+
+    model = beam(divisions=(4, 2, 2))
+    d = Discretisation(model)
+    x = model.mesh.nodes.copy()
+    x[:, 0] *= rng.uniform(0.7, 1.3)  # stretch or shorten the longitudinal fibres
+    x += 2e-4 * rng.standard_normal(x.shape)
+    fib = d.fibres(x)
+    a = rng.uniform(0.2, 1.0, d.m)
+    exact = d.fibre_stiffness_blocks(fib, a).reshape(-1, 6, 6)
+    clamped = d.fibre_stiffness_blocks(fib, a, nonnegative=True).reshape(-1, 6, 6)
+    r = fib.length / d.segments.rest_length
+    falling = blemker_active_slope(r) < 0
+    assert falling.any() and (~falling).any()
+    np.testing.assert_array_equal(clamped[~falling], exact[~falling])
+    n = fib.direction
+    ax = np.concatenate([n, -n], axis=1)  # the axial mode of each segment
+    k_axial = np.einsum("si,sij,sj->s", ax, clamped, ax)
+    assert np.abs(k_axial[falling]).max() < 1e-9 * np.abs(exact).max()
+    # what was dropped is a rank-one, positive semi-definite correction
+    diff = clamped[falling] - exact[falling]
+    eig = np.linalg.eigvalsh(0.5 * (diff + diff.transpose(0, 2, 1)))
+    assert eig.min() > -1e-9 * np.abs(diff).max() and (np.sum(eig > 1e-9 * np.abs(diff).max(), axis=1) == 1).all()
+    # the slope itself against central differences of f_L
+    rr = np.array([0.45, 0.7, 0.95, 1.05, 1.3, 1.5])
+    fd = (evaluate(blemker_active, rr + 1e-6) - evaluate(blemker_active, rr - 1e-6)) / 2e-6
+    np.testing.assert_allclose(blemker_active_slope(rr), fd, rtol=0, atol=1e-6)

@@ -11,7 +11,7 @@ from problems.beam import beam
 @pytest.fixture(scope="module")
 def moving_beam():
     model = beam(divisions=(6, 2, 2), longitudinal_force=0.05, mass="lumped")
-    sim = Simulator(model)
+    sim = Simulator(model, StepSettings(fibre_stiffness="exact"))
     for _ in range(3):
         sim.step(np.r_[1.0, 0.0, 0.0, 0.0, 0.3, 0.0, 0.0])
     return sim
@@ -34,7 +34,7 @@ def test_step_matrix_and_rhs_equal_ad_of_residual(moving_beam, mass, rng):
     sim = moving_beam
     if mass == "consistent":
         model = beam(divisions=(6, 2, 2), longitudinal_force=0.05, mass="consistent")
-        s2 = Simulator(model)
+        s2 = Simulator(model, StepSettings(fibre_stiffness="exact"))
         s2.state = sim.state.copy()
         sim = s2
     a = rng.uniform(0, 1, sim.m)
