@@ -10,6 +10,9 @@ fallback list is tried and the event is recorded.
 """
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -54,6 +57,25 @@ class QPResult:
     failures: list[str] = field(default_factory=list)
     """Messages of solvers that failed before ``solver`` succeeded."""
     objective: float = float("nan")
+
+
+@contextlib.contextmanager
+def _silenced_stdout():
+    """Silence C-level stdout: qpOASES prints its licence banner when its
+    problem object is created and first solved, whatever printLevel says."""
+    try:
+        sys.stdout.flush()
+        fd = os.dup(1)
+    except (OSError, ValueError):  # no real file descriptor 1: nothing to silence
+        yield
+        return
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 1)
+            yield
+    finally:
+        os.dup2(fd, 1)
+        os.close(fd)
 
 
 class ActivationProblem:
@@ -131,10 +153,11 @@ class ActivationSolver:
     def _function(self, name: str) -> ca.Function:
         if name not in self._solvers:
             opts = dict(_OPTIONS[name], error_on_fail=False)
-            if name == "ipopt":
-                self._solvers[name] = ca.nlpsol(f"activations_{name}", "ipopt", self.problem.nlp, opts)
-            else:
-                self._solvers[name] = ca.qpsol(f"activations_{name}", name, self.problem.nlp, opts)
+            with _silenced_stdout():
+                if name == "ipopt":
+                    self._solvers[name] = ca.nlpsol(f"activations_{name}", "ipopt", self.problem.nlp, opts)
+                else:
+                    self._solvers[name] = ca.qpsol(f"activations_{name}", name, self.problem.nlp, opts)
         return self._solvers[name]
 
     def solve(self, H_m, v_bar, a_prev, step: int | None = None) -> QPResult:
@@ -147,7 +170,8 @@ class ActivationSolver:
             try:
                 fn = self._function(name)
                 args = dict(p=np.r_[p, scale], lbx=pb.lower, ubx=pb.upper, lbg=pb.lbg, ubg=pb.ubg, **self._warm.get(name, {}))
-                with warnings.catch_warnings():
+                first = name not in self._warm
+                with warnings.catch_warnings(), (_silenced_stdout() if first else contextlib.nullcontext()):
                     warnings.simplefilter("ignore")
                     sol = fn(**args)
                 stats = fn.stats()
