@@ -13,23 +13,22 @@ from .errors import HydrostatError, SimulationError
 from .io import write_json, write_npz
 
 
-def _summary(model) -> str:
-    from .assembly import Discretisation
-
-    d = Discretisation(model)
-    lines = [f"model {model.name}: {model.mesh.n_nodes} nodes, {model.mesh.n_elements} hexes, "
-             f"{d.n} DOF, {d.n_constraints} constraints, {len(model.fixed_nodes)} fixed nodes"]
-    for gi, g in enumerate(model.muscles.groups):
-        lines.append(f"  {g.name:8s} {len(g.fascicles):4d} fascicles {g.n_segments:5d} segments "
-                     f"F_max {g.max_force:7.2f} N")
-    lines.append(f"  exciters ({d.m}): {', '.join(model.exciter_names)}")
-    return "\n".join(lines)
-
-
 def cmd_show(args) -> int:
-    from problems import get_model
+    """A model's summary (nodes, elements, DOF, constraints, groups), optionally its
+    Fig. 1-like picture (PNG) and a ParaView file of mesh and fibres (VTU)."""
+    from .summary import summary_markdown
 
-    print(_summary(get_model(args.model)))
+    model = _model_for(args.model, args.exciters)
+    print(summary_markdown(model))
+    print(f"\nexciters ({len(model.exciter_names)}): {', '.join(model.exciter_names)}")
+    if args.png:
+        from .plot import save_model_figure
+
+        print(f"wrote {save_model_figure(model, args.png)}")
+    if args.vtu:
+        from .vtk import write_vtu
+
+        print(f"wrote {write_vtu(args.vtu, model)}")
     return 0
 
 
@@ -174,8 +173,12 @@ def cmd_replay(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hydrostat", description="Muscle activations for FE muscular hydrostats")
     sub = p.add_subparsers(dest="command", required=True)
-    s = sub.add_parser("show", help="summary of a model")
-    s.add_argument("model", nargs="?", default="beam", help="beam (built-in) or artisynth[:PATH]")
+    s = sub.add_parser("show", help="summary of a model, its picture (--png) and a ParaView file (--vtu)")
+    s.add_argument("model", nargs="?", default="tongue", help="tongue (built-in), beam or artisynth[:PATH]")
+    s.add_argument("--exciters", choices=("bilateral", "unilateral"), default=None,
+                   help="exciter set of the tongues (default bilateral)")
+    s.add_argument("--png", default=None, help="write a Fig. 1-like picture here")
+    s.add_argument("--vtu", default=None, help="write mesh and fibres for ParaView here")
     s.set_defaults(func=cmd_show)
     s = sub.add_parser("simulate", help="forward simulation with constant activations")
     s.add_argument("--model", default="beam")

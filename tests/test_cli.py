@@ -41,3 +41,15 @@ def test_track_and_replay_on_the_beam(tmp_path, capsys):
 def test_track_unknown_task_lists_the_valid_ones(capsys):
     assert main(["track", "swallow", "--model", "beam"]) == 2
     assert "protrusion, upward-bending" in capsys.readouterr().err
+
+
+def test_show_prints_the_summary_and_writes_picture_and_vtu(tmp_path, capsys):
+    png, vtu = tmp_path / "beam.png", tmp_path / "beam.vtu"
+    assert main(["show", "beam", "--png", str(png), "--vtu", str(vtu)]) == 0
+    text = capsys.readouterr().out
+    assert "| hexahedra |" in text and "UL_L" in text
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    import meshio
+
+    mesh = meshio.read(vtu)
+    assert {c.type for c in mesh.cells} == {"hexahedron", "line"}
