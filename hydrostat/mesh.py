@@ -35,6 +35,10 @@ class HexMesh:
             raise MeshError(f"nodes must have shape (n, 3), got {nodes.shape}")
         if elements.ndim != 2 or elements.shape[1] != 8:
             raise MeshError(f"elements must have shape (e, 8), got {elements.shape}")
+        for what, labels, n in (("node", self.node_labels, len(nodes)), ("element", self.element_labels,
+                                                                          len(elements))):
+            if labels is not None and len(labels) != n:
+                raise MeshError(f"{len(labels)} {what} labels for {n} {what}s")
         bad = ~np.isfinite(nodes).all(axis=1)
         if bad.any():
             raise MeshError(f"node {self.node_name(int(np.flatnonzero(bad)[0]))} has a non-finite coordinate")

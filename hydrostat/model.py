@@ -74,6 +74,27 @@ class Model:
                 f"node {self.mesh.node_name(int(loose[0]))} belongs to no element and is not fixed: "
                 "it would have no mass; add it to fixed_nodes"
             )
+        if self.incompressibility.hard and len(fixed):
+            is_fixed = np.zeros(self.mesh.n_nodes, dtype=bool)
+            is_fixed[fixed] = True
+            rigid = np.flatnonzero(is_fixed[self.mesh.elements].all(axis=1))
+            if len(rigid):
+                raise ModelError(
+                    f"element {self.mesh.element_name(int(rigid[0]))} has all 8 nodes fixed "
+                    f"({len(rigid)} such element(s)): its volume constraint would be an empty row; "
+                    "free one of its nodes or use Incompressibility(hard=False)")
+        for g in self.muscles.groups:
+            if g.elements is not None and len(g.elements):
+                els = np.asarray(g.elements)
+                if els.min() < 0 or els.max() >= self.mesh.n_elements:
+                    bad = int(els[(els < 0) | (els >= self.mesh.n_elements)][0])
+                    raise ModelError(f"group {g.name} lists element index {bad}; the mesh has elements "
+                                     f"0…{self.mesh.n_elements - 1}")
+            for j, f in enumerate(g.fascicles):
+                if f.min() < 0 or f.max() >= self.mesh.n_nodes:
+                    bad = int(f[(f < 0) | (f >= self.mesh.n_nodes)][0])
+                    raise ModelError(f"group {g.name}, fascicle {j} passes through node index {bad}; the mesh "
+                                     f"has nodes 0…{self.mesh.n_nodes - 1}")
         if self.density <= 0:
             raise ModelError(f"density must be positive, got {self.density}")
         if self.mass not in ("lumped", "consistent"):

@@ -53,3 +53,18 @@ def test_divergence_keeps_last_good_state():
     if states:
         np.testing.assert_array_equal(sim.state.x, states[-1].x)
     assert f"step {err.step}" in str(err)
+
+
+def test_fully_fixed_element_and_bad_muscle_indices_are_refused_when_the_model_is_built():
+    from hydrostat.errors import ModelError
+    from hydrostat.mesh import box
+    from hydrostat.model import Model
+    from hydrostat.muscles import MuscleGroup, MuscleSystem
+
+    mesh = box((0.01, 0.01, 0.01), (2, 1, 1))
+    with pytest.raises(ModelError, match="element 0 has all 8 nodes fixed"):
+        Model(mesh, fixed_nodes=mesh.elements[0])
+    with pytest.raises(ModelError, match="fascicle 0 passes through node index 99"):
+        Model(mesh, muscles=MuscleSystem([MuscleGroup("G", [np.array([0, 99])], 1.0)]))
+    with pytest.raises(ModelError, match="lists element index 5"):
+        Model(mesh, muscles=MuscleSystem([MuscleGroup("G", [np.array([0, 1])], 1.0, elements=np.array([5]))]))
