@@ -312,3 +312,21 @@ def test_interrupted_run_continues_to_the_same_result(tmp_path):
     from hydrostat.vtk import read_pvd
 
     assert len(read_pvd(out / "frames.pvd")) == 31
+
+
+def test_direction_targets_are_projections_of_node_targets(moving):
+    """J_m is general: a row along direction d equals d · (the x, y, z rows) — an identity."""
+    sim = moving
+    node = int(sim.model.node_sets["tip"][0])
+    d = np.array([0.3, -0.5, 0.8])
+    xyz = Targets.of_nodes([node])
+    along = Targets.along([node], d)
+    J_xyz = xyz.matrix(sim.disc.n_nodes)[:, sim.disc.free_dofs_full]
+    J_d = along.matrix(sim.disc.n_nodes)[:, sim.disc.free_dofs_full]
+    _, H = _response(sim, sim.state.a)
+    Hn = H[: sim.disc.n]
+    np.testing.assert_allclose(J_d @ Hn, (d / np.linalg.norm(d)) @ (J_xyz @ Hn), rtol=0,
+                               atol=1e-12 * np.abs(J_xyz @ Hn).max())
+    assert along.measure(sim.state.x)[0] == pytest.approx(sim.state.x[node] @ d / np.linalg.norm(d), abs=1e-15)
+    with pytest.raises(HydrostatError, match="not in the mesh"):
+        Targets.of_nodes([10 ** 6]).matrix(sim.disc.n_nodes)
