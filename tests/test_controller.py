@@ -325,7 +325,7 @@ def test_direction_targets_are_projections_of_node_targets(moving):
     J_d = along.matrix(sim.disc.n_nodes)[:, sim.disc.free_dofs_full]
     _, H = _response(sim, sim.state.a)
     Hn = H[: sim.disc.n]
-    np.testing.assert_allclose(J_d @ Hn, (d / np.linalg.norm(d)) @ (J_xyz @ Hn), rtol=0,
+    np.testing.assert_allclose((J_d @ Hn)[0], (d / np.linalg.norm(d)) @ (J_xyz @ Hn), rtol=0,
                                atol=1e-12 * np.abs(J_xyz @ Hn).max())
     assert along.measure(sim.state.x)[0] == pytest.approx(sim.state.x[node] @ d / np.linalg.norm(d), abs=1e-15)
     with pytest.raises(HydrostatError, match="not in the mesh"):
