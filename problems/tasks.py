@@ -51,6 +51,8 @@ from hydrostat.errors import ModelError
 from hydrostat.model import Model
 
 from .artisynth import ENV_VAR, TIP_NODES, ArtisynthError, ArtisynthFormatError
+from .artisynth import _float as _number  # the same strict number token as the model files
+from .artisynth import _show
 
 ExciterSet = Literal["bilateral", "unilateral"]
 Frame = Literal["tongue", "beam"]
@@ -259,25 +261,11 @@ class Probe:
         return (t >= self.start - slack) & (t <= self.stop + slack)
 
 
-_FLOAT = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?", re.ASCII)
 _INT = re.compile(r"[+-]?[0-9]+", re.ASCII)
 #: interpolation orders of ArtiSynth's maspack.interpolation.Interpolation.Order
 _ORDERS = {o.lower(): o for o in ("Step", "Linear", "Parabolic", "Cubic", "CubicStep",
                                   "SphericalLinear", "SphericalCubic")}
 _MAX_VALUES = 10**6
-
-
-def _show(token: str, limit: int = 40) -> str:
-    return repr(token if len(token) <= limit else token[: limit - 1] + "…")
-
-
-def _number(file: Path, line: int, token: str, what: str) -> float:
-    if not _FLOAT.fullmatch(token):
-        raise ArtisynthFormatError(file, line, f"{what} must be a number, got {_show(token)}")
-    value = float(token)
-    if not np.isfinite(value):
-        raise ArtisynthFormatError(file, line, f"{what} {token} is not finite")
-    return value
 
 
 def _time_quantity(file: Path, line: int, token: str, what: str) -> float:
