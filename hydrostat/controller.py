@@ -42,9 +42,10 @@ class ControllerSettings:
     w_a: float = 0.3
     """Weight of the L2 regulariser (w_a/2)‖a‖². Relative to w_m it trades squared
     velocity error summed over the target rows, (m/s)², against activation². Chosen
-    on the ArtiSynth tongue (studies/weights.py): from 0.1 to 1 the recruitment
-    pattern is stable and matches the paper's; below 1e-3 a few muscles saturate
-    and the semi-implicit step can become unstable as activations jump."""
+    on the ArtiSynth tongue (studies/weights.py, results/weights/): from 0.3 up the
+    recruitment ranks as the paper reports (upward bending led by SL); smaller
+    weights track closer (protrusion 3.7 % RMS at 1e-3 against 9.5 % at 0.3) by
+    loading a few muscles (GGM, MH) far more."""
     feedback_time: float | None = 0.05
     """τ (s) of the position feedback v* += (p* − p)/τ; None turns it off."""
     solver: str = "qpoases"

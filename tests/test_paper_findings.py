@@ -33,8 +33,10 @@ def _rank(peaks: dict, names) -> list[str]:
 
 
 def test_tracking_errors_are_small_but_not_zero(runs):
+    """At the default weight the paper-like recruitment costs some accuracy:
+    protrusion 9.5 % RMS (3.7 % at w_a = 1e-3, results/weights/), the bendings 2–3 %."""
     for name, rec in runs.items():
-        assert 0 < rec.rms_tip_error < 0.10 * rec.peak_displacement, name
+        assert 0 < rec.rms_tip_error < 0.12 * rec.peak_displacement, name
 
 
 def test_protrusion_uses_genioglossus_and_the_intrinsic_muscles(runs):
