@@ -6,8 +6,11 @@ Buchaillard et al. 2009 tongue): straight rays run from the attachment arc to
 the free surface, which goes from the tip over the domed dorsum and down the
 posterior surface to the hyoid; the ray through the tip is the anterior-
 inferior surface, the ray to the hyoid the (flatter) floor. Across, the width
-narrows towards a tip that is rounded in plan view, the dorsum drops towards
-the lateral margins and the floor sags like a sling. Muscle fibres are grid
+tapers along a slender oral blade to a tip that is rounded in plan view, the
+dorsum drops towards the lateral margins and the floor sags like a sling.
+The mandible holds the tongue by its midline origin only (the mental spines),
+the hyoid by the posterior floor and root. The mesh is finer at the apex,
+where the 14 target nodes sit. Muscle fibres are grid
 lines (rays, lines parallel to the surface, lines across), so consecutive
 fibre nodes are always corners of one element and fibres bend only where the
 anatomy does (the inferior longitudinal round the jaw attachment); their
@@ -28,9 +31,12 @@ Parametric coordinates used throughout: s ∈ [0, 1] along the free surface by
 arc length from the tip (0) over the dorsum (its top near 0.37) to the hyoid
 (1), which picks a ray of the fan; r ∈ [0, 1] along the ray from the jaw
 attachment (0) to the surface (1); u = |t| ∈ [0, 1] from the mid-sagittal
-septum (0) to the lateral surface (1). Grid node (i, j, k) sits at s = i/nx,
+septum (0) to the lateral surface (1). Grid node (i, j, k) sits at
+s = σ(i/nx) (rays graded towards the tip, :func:`_ray_positions`),
 t = 2j/ny − 1, r = k/nz (``hydrostat.mesh.box`` numbering); j < ny/2 is the
-left side.
+left side. Near the tip the columns crowd towards the septum
+(:func:`_column_positions`); elsewhere column u lies at the fraction u of
+the local half-width. Muscle bands are given in s, r and u.
 """
 from __future__ import annotations
 
@@ -122,15 +128,28 @@ class TongueGrid:
         i, j, k = e % self.nx, (e // self.nx) % self.ny, e // (self.nx * self.ny)
         return self.element(i, self.ny - 1 - j, k)
 
+    @property
+    def s(self) -> np.ndarray:
+        """Surface position s of each ray i = 0…nx (graded: finer at the tip, see :func:`_ray_positions`)."""
+        return _ray_positions(self.nx)
+
     def levels(self, n: int, lo: float, hi: float) -> np.ndarray:
         """Grid levels m (0…n) with lo ≤ m/n ≤ hi; the nearest one if the band falls between levels.
 
-        Muscles are placed in parametric bands, not on fixed levels, so that a
-        refined grid keeps their anatomy and simply gets more fibres.
+        Used for the evenly spaced layers r = k/nz; rays go by their graded
+        position s (:meth:`rays`). Muscles are placed in parametric bands, not
+        on fixed levels, so that a refined grid keeps their anatomy and simply
+        gets more fibres.
         """
-        m = np.arange(n + 1)
-        inside = m[(m >= lo * n - 1e-9) & (m <= hi * n + 1e-9)]
-        return inside if len(inside) else np.array([int(round(0.5 * (lo + hi) * n))])
+        return _band(np.arange(n + 1) / n, lo, hi)
+
+    def rays(self, lo: float, hi: float) -> np.ndarray:
+        """Rays i whose surface position s lies in [lo, hi]; the nearest one if the band falls between rays."""
+        return _band(self.s, lo, hi)
+
+    def ray(self, s: float) -> int:
+        """The ray nearest the surface position s."""
+        return int(np.argmin(np.abs(self.s - s)))
 
     def columns(self, lo: float, hi: float) -> np.ndarray:
         """Left-side grid columns j whose u = 1 − 2j/ny lies in [lo, hi]; the nearest off-septum one if none."""
@@ -139,6 +158,12 @@ class TongueGrid:
         if len(j):
             return j
         return np.array([int(np.argmin(np.abs(u[:-1] - 0.5 * (lo + hi))))])
+
+
+def _band(values: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """Indices of ``values`` in [lo, hi]; the one nearest the band's middle if none is inside."""
+    inside = np.flatnonzero((values >= lo - 1e-9) & (values <= hi + 1e-9))
+    return inside if len(inside) else np.array([int(np.argmin(np.abs(values - 0.5 * (lo + hi))))])
 
 
 def _check_resolution(resolution) -> TongueGrid:
@@ -180,13 +205,52 @@ _TIP_ROUNDING = 0.35
 """Plan-view set-back of the tip's lateral margin, in units of the local half-width."""
 _FLOOR_SAG = 0.05
 """Coronal sag of the floor at the midline, in units of the height."""
+_BLADE = (0.50, 0.15, 0.90)
+"""Plan-view taper of the half-width (a, b, X_w): at the tip it is narrowed by a + b·Z (Z the
+normalised height), and it widens smoothly to the full width at X = X_w of the length."""
+_TIP_RAYS = 0.35
+"""Spacing of the first rays at the tip, in units of the mean ray spacing."""
+_TIP_COLUMNS = (0.60, 0.50)
+"""Column grading at the tip (c, s_c): next to the septum the columns are (1 − c) times
+the mean width at s = 0, the grading fading out by s = s_c (the front of the dorsum)."""
+
+
+def _ray_positions(nx: int) -> np.ndarray:
+    """Surface position s of the rays i = 0…nx: σ(p) = p − (1 − g) p (1 − p)², p = i/nx, g = ``_TIP_RAYS``.
+
+    Rays are closer at the tip (σ'(0) = g) and evenly spaced at the root
+    (σ'(1) = 1; at most 1 + (1 − g)/3 times the mean in between). The tip
+    is refined because the 14 target nodes stand for a tip marker a few
+    millimetres across (an EMA coil, a probe point), and because the tip
+    turns by 40–55° in bending (as the ArtiSynth probes do): with the
+    tasks' rigid tip targets, every millimetre of spread among the target
+    nodes costs tracking error ∝ that rotation. Muscle bands are given in
+    s (:meth:`TongueGrid.rays`), so the grading leaves them where the
+    anatomy puts them.
+    """
+    p = np.arange(nx + 1) / nx
+    return p - (1.0 - _TIP_RAYS) * p * (1.0 - p) ** 2
+
+
+def _column_positions(u: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Fraction of the half-width of grid column u = |t| on ray s: u (1 − c w(s) (1 − u)).
+
+    w = 1 at the tip and 0 from s = s_c on (``_TIP_COLUMNS``): the columns
+    crowd towards the septum at the apex, where the target nodes straddle
+    the midline, and are even elsewhere, so the lateral muscle bands keep
+    their places. Monotone in u (slope ≥ 1 − c > 0), 0 on the septum and 1
+    on the lateral surface.
+    """
+    c, s_c = _TIP_COLUMNS
+    w = 1.0 - _smoothstep(np.asarray(s, dtype=float) / s_c)
+    return u * (1.0 - c * w * (1.0 - u))
 
 
 def _surface_curve() -> Callable[[np.ndarray], np.ndarray]:
     """The free surface parametrised by arc length from the tip (0) to the hyoid (1).
 
-    Arc length spaces the rays evenly along the surface, whatever the
-    control points, so the outer elements have equal widths.
+    Arc length spaces the rays along the surface as :func:`_ray_positions`
+    says, whatever the control points.
     """
     w = np.linspace(0.0, 1.0, 2001)[:, None]
     parts = []
@@ -226,13 +290,24 @@ def _smoothstep(p: np.ndarray) -> np.ndarray:
 def _half_width(X: np.ndarray, Z: np.ndarray) -> np.ndarray:
     """Half-width as a fraction of the widest, at normalised sagittal position (X, Z) ∈ [0, 1]².
 
-    Narrow tip, widest at mid-height, a little narrower at the floor and the
-    dorsum. The tip narrowing is strongest high up (the free blade) and
-    starts with zero slope at the tip: a lateral surface that flared out
-    right at the tip would meet the rounded tip almost tangentially and
-    flatten the corner elements.
+    A slender oral blade on a broad root: the tongue is widest at the back,
+    between the molars and over the hyoid, and tapers over most of its
+    length to a tip about a third of that width (``_BLADE``: ~22 mm wide
+    3 mm behind the tip, ~36 mm at 23 mm, the full width only in the
+    posterior tenth). Widest at mid-height, a little narrower at the floor
+    and the dorsum. A blade nearly as wide as the body (50 mm at 23 mm
+    behind the tip, an earlier version) makes the anterior tongue a block
+    that resists bending sideways and up, which the free oral tongue does
+    easily. With the midline jaw attachment (:func:`_jaw`) the slender
+    blade makes the tip 2.5 times as compliant sideways as before (20 mN
+    spread over the anterior 12 mm: 0.98 against 0.39 mm; the ArtiSynth
+    tongue 1.69 mm) and twice as compliant upwards. The narrowing is
+    strongest high up (the free blade) and starts with zero slope at the
+    tip: a lateral surface that flared out right at the tip would meet the
+    rounded tip almost tangentially and flatten the corner elements.
     """
-    taper = 1.0 - (0.25 + 0.30 * Z) * (1.0 - _smoothstep(X / 0.55))
+    a, b, x_w = _BLADE
+    taper = 1.0 - (a + b * Z) * (1.0 - _smoothstep(X / x_w))
     section = np.sqrt(1.0 - ((Z - 0.45) / 1.25) ** 2)
     return taper * section
 
@@ -247,18 +322,21 @@ def _grid_points(grid: TongueGrid, size: tuple[float, float, float]) -> np.ndarr
     lateral surface keeps the same angle at every height), the dorsum
     drops towards the lateral margins, and the floor sags at the midline
     like the sling it is, so that the mylohyoid raises it by contracting.
+    Rays and columns are graded towards the apex (:func:`_ray_positions`,
+    :func:`_column_positions`).
     """
     length, width, _ = size
     i, j, k = grid.ijk(np.arange(grid.n_grid_nodes)).T
     t = (2 * j - grid.ny) / grid.ny
-    u = np.abs(t)
-    XZ = sagittal_profile(i / grid.nx, k / grid.nz) / np.array(_REFERENCE)
+    s = grid.s[i]
+    u = _column_positions(np.abs(t), s)
+    XZ = sagittal_profile(s, k / grid.nz) / np.array(_REFERENCE)
     X, Z = XZ[:, 0], XZ[:, 1]
     hw = _half_width(X, Z)
     setback = _TIP_ROUNDING * _half_width(0.0, Z) * (0.5 * width / length) * np.clip(1.0 - X / 0.4, 0.0, 1.0) ** 3
     x = X + setback * u**2
     z = Z - 0.10 * u**2 * np.clip((Z - 0.5) / 0.5, 0.0, 1.0) ** 2
-    z -= _FLOOR_SAG * (1.0 - u**2) * _smoothstep((i / grid.nx - 0.75) / 0.25)
+    z -= _FLOOR_SAG * (1.0 - u**2) * _smoothstep((s - 0.75) / 0.25)
     y = np.sign(t) * u * hw
     return np.column_stack([x, y, z])
 
@@ -344,7 +422,7 @@ def _genioglossus(grid: TongueGrid, part: str) -> list[np.ndarray]:
     single surface node takes a whole fascicle's pull.
     """
     lo, hi = _GG_PARTS[part]
-    return [_ray(grid, i, j, 0, k1) for j in grid.columns(*_MEDIAL) for i in grid.levels(grid.nx, lo, hi)
+    return [_ray(grid, i, j, 0, k1) for j in grid.columns(*_MEDIAL) for i in grid.rays(lo, hi)
             for k1 in (grid.nz, grid.nz - 1)]
 
 
@@ -354,7 +432,7 @@ def _styloglossus(grid: TongueGrid, styloid: int) -> list[np.ndarray]:
     Ordered anterior → styloid so that the out-of-mesh last segment takes its
     share of force from the elements around its first (in-mesh) node (SPEC §1).
     """
-    i0, i1 = _level(grid.nx, 0.05), _level(grid.nx, 0.65)
+    i0, i1 = grid.ray(0.05), grid.ray(0.65)
     return [np.append(_arc(grid, j, k, i0, i1), styloid)
             for j in grid.columns(0.75, 1.0) for k in grid.levels(grid.nz, 0.50, 0.90)]
 
@@ -366,7 +444,7 @@ def _hyoglossus(grid: TongueGrid) -> list[np.ndarray]:
     force then enters the tissue over several nodes instead of one per line.
     """
     return [_arc(grid, j, k, grid.nx, i1) for j in grid.columns(*_LATERAL)
-            for k in grid.levels(grid.nz, _HYOID_FLOOR[0], 0.90) for i1 in grid.levels(grid.nx, 0.40, 0.75)]
+            for k in grid.levels(grid.nz, _HYOID_FLOOR[0], 0.90) for i1 in grid.rays(0.40, 0.75)]
 
 
 def _geniohyoid(grid: TongueGrid) -> list[np.ndarray]:
@@ -377,7 +455,7 @@ def _geniohyoid(grid: TongueGrid) -> list[np.ndarray]:
     unstable descending limb of the force–length curve. Its insertions are
     staggered along the free floor to spread its pull.
     """
-    return [_ray(grid, i, j, 0, k1) for j in grid.columns(*_MEDIAL) for i in grid.levels(grid.nx, 0.9, 1.0)
+    return [_ray(grid, i, j, 0, k1) for j in grid.columns(*_MEDIAL) for i in grid.rays(0.9, 1.0)
             for k1 in _floor_rows(grid)]
 
 
@@ -395,7 +473,7 @@ def _mylohyoid(grid: TongueGrid) -> list[np.ndarray]:
     segments onto the unstable descending limb of the force–length curve.
     """
     out = []
-    for i in grid.levels(grid.nx, *_MYLOHYOID):
+    for i in grid.rays(*_MYLOHYOID):
         for k in _floor_rows(grid):
             line = _across(grid, i, k)
             out += [line, line[:-1]]
@@ -405,32 +483,45 @@ def _mylohyoid(grid: TongueGrid) -> list[np.ndarray]:
 def _vertical(grid: TongueGrid) -> list[np.ndarray]:
     """Near-vertical rays from the lower body up to the dorsum, lateral to the genioglossus, in the anterior half."""
     k0 = _level(grid.nz, 0.20)
-    return [_ray(grid, i, j, k0, grid.nz) for j in grid.columns(*_LATERAL) for i in grid.levels(grid.nx, 0.15, 0.50)]
+    return [_ray(grid, i, j, k0, grid.nz) for j in grid.columns(*_LATERAL) for i in grid.rays(0.15, 0.50)]
 
 
 def _transverse(grid: TongueGrid) -> list[np.ndarray]:
-    """From the median septum out to the lateral surface, through most of the body."""
-    return [_across(grid, i, k) for k in grid.levels(grid.nz, 0.30, 0.95) for i in grid.levels(grid.nx, 0.05, 0.80)]
+    """From the median septum out to the lateral surface, through most of the body.
+
+    In depth it fills the core, from just above the genioglossus origin (interwoven there with
+    the genioglossus laminae and the inferior longitudinal) up to beneath the superior
+    longitudinal: the narrowing of the whole section is what lengthens one side in lateral
+    bending and the whole tongue in protrusion.
+    """
+    return [_across(grid, i, k) for k in grid.levels(grid.nz, 0.15, 0.95) for i in grid.rays(0.05, 0.80)]
 
 
 def _superior_longitudinal(grid: TongueGrid) -> list[np.ndarray]:
     """Just below and along the dorsum, from the tip back to the root: it curls the tip up and back."""
-    i1 = _level(grid.nx, 0.65)
+    i1 = grid.ray(0.65)
     return [_arc(grid, j, k, 0, i1) for k in grid.levels(grid.nz, 0.80, 1.0) for j in grid.columns(0.10, 0.90)]
 
 
 def _inferior_longitudinal(grid: TongueGrid) -> list[np.ndarray]:
     """Lateral to the genioglossus, from the tip back along the underside and round the jaw attachment,
-    low in the body, to the floor: it pulls the tip down and back.
+    low in the body, to the floor and along it towards the hyoid: it pulls the tip down and back.
 
-    It ends on the free floor rather than on the hyoid: a fibre turning a
-    corner into a fixed end gets its last segments stretched. Its anterior
-    ends are staggered just below the tip edge, whose thin corner elements
-    would not bear a whole fascicle's pull on one node.
+    Its posterior ends lie on the free floor short of the hyoid attachment,
+    as the muscle's root fibres run towards the hyoid body: a fibre turning
+    a corner into a fixed end gets its last segments stretched. Both ends
+    are staggered (the anterior ones just below the tip edge, the posterior
+    ones along the floor), so that no single node takes a whole fascicle's
+    pull: the thin corner elements at the tip, and the floor next to the
+    attachment arc, which is free lateral to the genioglossus origin
+    (:func:`_jaw`), would not bear it.
     """
     k = _level(grid.nz, 0.17)
-    return [np.concatenate([_ray(grid, 0, j, k, k0)[::-1], _arc(grid, j, k, 1, grid.nx)])
-            for j in grid.columns(*_LATERAL) for k0 in (grid.nz - 1, grid.nz - 2)]
+    floor = list(_floor_rows(grid))
+    ends = [(grid.nz - 1, floor[-1]), (grid.nz - 2, floor[-2] if len(floor) > 1 else floor[-1])]
+    return [np.concatenate([_ray(grid, 0, j, k, k0)[::-1], _arc(grid, j, k, 1, grid.nx),
+                            _ray(grid, grid.nx, j, k + 1, k1)])
+            for j in grid.columns(*_LATERAL) for k0, k1 in ends]
 
 
 def _left_fascicles(grid: TongueGrid, styloid_left: int) -> dict[str, list[np.ndarray]]:
@@ -488,7 +579,7 @@ def _exciters(kind: str) -> list[Exciter]:
 # -- attachments and targets -----------------------------------------------------------
 def _block(grid: TongueGrid, s: tuple[float, float], r: tuple[float, float], u_max: float) -> np.ndarray:
     """Grid nodes with s, r in the given bands and |u| ≤ u_max, both sides."""
-    i = grid.levels(grid.nx, *s)
+    i = grid.rays(*s)
     k = grid.levels(grid.nz, *r)
     j = grid.columns(0.0, u_max)
     I, J, K = np.meshgrid(i, np.unique(np.concatenate([j, grid.ny - j])), k, indexing="ij")
@@ -496,8 +587,20 @@ def _block(grid: TongueGrid, s: tuple[float, float], r: tuple[float, float], u_m
 
 
 def _jaw(grid: TongueGrid) -> np.ndarray:
-    """The attachment arc on the mandible (r = 0): origin of the genioglossus and geniohyoid."""
-    return _block(grid, (0.0, 1.0), (0.0, 0.0), 1.0)
+    """The medial band of the attachment arc (r = 0): the mental spines, origin of the genioglossus and geniohyoid.
+
+    The genioglossi and geniohyoids arise from the superior and inferior
+    mental spines on the inner surface of the symphysis, either side of the
+    midline; the septum's lower edge joins them there. So only the septum
+    and the genioglossus columns (``_MEDIAL``) of the arc are fixed, a band
+    under 2 cm wide (18 mm at the default size).
+    Lateral to them the arc is tongue tissue over the sublingual space,
+    free in vivo: clamping the whole arc (the tongue's full width) made the
+    anterior tongue a cantilever built in across 58 mm, far stiffer against
+    bending sideways than a tongue hung on its midline origin, and the
+    lateral hydrostatic mechanism had to fight it.
+    """
+    return _block(grid, (0.0, 1.0), (0.0, 0.0), _MEDIAL[1])
 
 
 def _hyoid(grid: TongueGrid) -> np.ndarray:
@@ -572,16 +675,21 @@ def tongue(length: float = 0.070, width: float = 0.058, height: float = 0.052,
     Coordinates (as in the ArtiSynth tongue, SPEC §5): x posterior, y to the
     subject's right (``*_L`` groups at y < 0), z up; exactly mirror-symmetric
     about y = 0. Groups: GGP_L GGP_R GGM_L … SL_L SL_R (22). Fixed nodes: the
-    jaw attachment (the arc round the genial tubercle, anterior-inferior),
+    jaw attachment (the medial band of the arc round the genial tubercle,
+    anterior-inferior),
     the hyoid attachment (posterior floor and lowest posterior surface) and
     two styloid nodes outside the mesh (the last two nodes, left then
     right), which belong to no element. Node sets: ``tip`` (14 anterior
     surface targets), ``jaw``, ``hyoid``, ``styloid``.
 
     The muscles are strong for this soft tissue: from rest, a sudden
-    activation of 0.3 is fine for every muscle, but a jump to 0.5 of the
-    styloglossus, hyoglossus or floor muscles (geniohyoid, mylohyoid) is
-    too violent for one linearised step; ramp such activations over ~0.1 s.
+    activation of 0.25 held for 0.4 s is fine for every muscle, but a jump
+    to 0.3 of the anterior genioglossus or mylohyoid, to 0.4 of the
+    styloglossus, hyoglossus or inferior longitudinal, or to 0.7–1 of the
+    vertical, transverse, superior longitudinal or posterior genioglossus is
+    too violent for one linearised step and inverts elements (the slender
+    blade and the free lateral floor move far); ramp such activations over
+    ~0.1 s, as the tracking controller's are.
     """
     ex = _exciters(exciters)
     mesh, grid = tongue_mesh(length, width, height, resolution, tip_x, floor_z)

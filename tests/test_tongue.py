@@ -16,7 +16,7 @@ from hydrostat.errors import MeshError, ModelError
 from hydrostat.mesh import HexMesh
 from hydrostat.step import Simulator
 from problems import MODELS, get_model
-from problems.tongue import tongue
+from problems.tongue import tongue, tongue_mesh
 
 BILATERAL = ["GGP", "GGM", "GGA", "STY", "GH", "MH", "HG", "VERT", "TRANS", "IL", "SL"]
 GROUPS = [f"{b}_{s}" for b in BILATERAL for s in "LR"]
@@ -195,6 +195,39 @@ def test_attachments_are_fixed_and_the_tip_is_14_free_anterior_surface_nodes(mod
     x0, L = X[:, 0].min(), np.ptp(X[:, 0])
     assert (model.mesh.nodes[tip, 0] < x0 + 0.12 * L).all()
     assert (model.mesh.nodes[tip, 2] > X[:, 2].min() + 0.5 * np.ptp(X[:, 2])).all()
+
+
+def test_the_mandible_holds_the_tongue_by_its_midline_origin_only(model):
+    """The jaw attachment is the medial band of the genioglossus origin (the mental spines),
+    under 2 cm wide, not the whole width of the attachment arc: the lateral arc is free."""
+    X, jaw = model.mesh.nodes, model.node_sets["jaw"]
+    width = np.ptp(_grid_nodes(model)[:, 1])
+    assert 2 * np.abs(X[jaw, 1]).max() < min(0.02, 0.4 * width)
+    assert (np.abs(X[jaw, 1]) < 1e-12).any()  # the septum's lower edge is held
+    # the attachment arc (r = 0) continues laterally as free tissue
+    _, grid = tongue_mesh()
+    I, J = np.meshgrid(np.arange(grid.nx + 1), np.arange(grid.ny + 1), indexing="ij")
+    arc = grid.node(I.ravel(), J.ravel(), 0)
+    lateral = arc[np.abs(X[arc, 1]) > 0.5 * np.abs(X[arc, 1]).max()]
+    assert len(lateral) and not set(lateral.tolist()) & set(model.fixed_nodes.tolist())
+
+
+def test_the_blade_is_slender_and_the_tip_targets_a_compact_patch(model):
+    """A tongue widest at the root that tapers along the oral blade (about 40 % of the full
+    width 5 mm behind the tip, 70 % at 30 mm); the 14 target nodes lie within a few mm of
+    each other, like a tip marker, so the tip's rotation in bending costs little error."""
+    G = _grid_nodes(model)
+    x0, width = G[:, 0].min(), np.ptp(G[:, 1])
+
+    def width_at(d):
+        near = np.abs(G[:, 0] - (x0 + d)) < 0.002
+        return 2 * np.abs(G[near, 1]).max()
+
+    assert width_at(0.005) < 0.5 * width and width_at(0.030) < 0.8 * width
+    assert width_at(0.005) < width_at(0.010) < width_at(0.020) < width_at(0.030) < width
+    tip = model.mesh.nodes[model.node_sets["tip"]]
+    assert (np.ptp(tip, axis=0) < 0.009).all()
+    assert np.sqrt(((tip - tip.mean(axis=0)) ** 2).sum(axis=1).mean()) < 0.004
 
 
 def test_exciter_sets_are_named_and_ordered_as_in_the_paper(model):
