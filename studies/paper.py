@@ -65,7 +65,8 @@ def run_model(name: str, artisynth: str | None, runs: Path, results: Path, anima
         print(f"{task_name} on {model.name}: RMS tip error {rec.rms_tip_error * 1e3:.2f} mm of "
               f"{rec.peak_displacement * 1e3:.1f} mm peak", flush=True)
     text, fig = peak_activation_table(records)
-    write_atomic(results / f"fig2_{name}.md", (f"# Peak activations (%), {name} tongue\n\n" + text + "\n").encode())
+    title = {"artisynth": "the ArtiSynth tongue", "tongue": "the built-in tongue"}.get(name, name)
+    write_atomic(results / f"fig2_{name}.md", (f"# Peak activations (%), {title}\n\n" + text + "\n").encode())
     fig.savefig(results / f"fig2_{name}.png", dpi=150)
     return records
 
