@@ -9,6 +9,7 @@ over elements or quadrature points.
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from functools import partial
 
@@ -31,13 +32,33 @@ def _compiled(factory, key: tuple, jit: bool):
     return _COMPILED[key, jit]
 
 
+def kernel_threads() -> int:
+    """Threads for the element and segment kernels: $HYDROSTAT_THREADS, else all cores."""
+    env = os.environ.get("HYDROSTAT_THREADS", "").strip()
+    if env:
+        try:
+            return max(1, int(env))
+        except ValueError:
+            raise ValueError(f"HYDROSTAT_THREADS must be a positive integer, got {env!r}") from None
+    return os.cpu_count() or 1
+
+
 class _Kernel:
     """A mapped CasADi Function evaluated into preallocated numpy buffers."""
 
     def __init__(self, factory, key: tuple, n: int, jit: bool):
         self.n = n
-        # compile the one-element kernel (its cache entry serves every mesh size), map at run time
-        self.fn = _compiled(factory, key, jit).map(n, "serial") if n > 0 else None
+        # compile the one-element kernel (its cache entry serves every mesh size), map at run time;
+        # elements are independent, so the map runs on all cores (measured: assembly 24 → 17 ms
+        # for 768 hexes on two cores); HYDROSTAT_THREADS=1 keeps it serial (e.g. in parallel sweeps)
+        threads = kernel_threads()
+        fn = _compiled(factory, key, jit)
+        if n <= 0:
+            self.fn = None
+        elif threads > 1 and n >= 4 * threads:
+            self.fn = fn.map(n, "thread", threads)
+        else:
+            self.fn = fn.map(n, "serial")
         if self.fn is not None:
             self._buf, self._run = self.fn.buffer()
             self.out = [np.zeros((n, self.fn.size1_out(i))) for i in range(self.fn.n_out())]
