@@ -18,7 +18,9 @@ def cmd_show(args) -> int:
     Fig. 1-like picture (PNG) and a ParaView file of mesh and fibres (VTU)."""
     from .summary import summary_markdown
 
-    model = _model_for(args.model, args.exciters)
+    from problems import get_model_with_exciters
+
+    model = get_model_with_exciters(args.model, args.exciters)
     print(summary_markdown(model))
     print(f"\nexciters ({len(model.exciter_names)}): {', '.join(model.exciter_names)}")
     if args.png:
@@ -75,16 +77,6 @@ def cmd_simulate(args) -> int:
     return 0 if status == "finished" else 1
 
 
-def _model_for(spec: str, exciters: str | None):
-    """The model named ``spec`` with the exciter set a task asks for (the beam has one set only)."""
-    from problems import get_model
-
-    key = spec.partition(":")[0]
-    if key in ("tongue", "artisynth") and exciters is not None:
-        return get_model(spec, exciters=exciters)
-    return get_model(spec)
-
-
 def _print_run(record, out) -> None:
     peaks = record.peak_activation()
     top = sorted(peaks.items(), key=lambda kv: -kv[1])
@@ -111,7 +103,9 @@ def cmd_track(args) -> int:
 
     if args.task not in TASK_NAMES:
         raise HydrostatError(f"unknown task {args.task!r}; choose one of: {', '.join(TASK_NAMES)}")
-    model = _model_for(args.model, TASK_EXCITERS[args.task])
+    from problems import get_model_with_exciters
+
+    model = get_model_with_exciters(args.model, TASK_EXCITERS[args.task])
     task = get_task(args.task, model)
     sim = Simulator(model, StepSettings(h=args.h, linear_solver=args.linear_solver))
     from problems.tasks import controller_defaults
@@ -155,7 +149,9 @@ def cmd_replay(args) -> int:
     if spec is None:
         raise HydrostatError(f"{args.run} does not say which model it ran on; pass --model")
     exciters = "unilateral" if any(n.endswith(("_L", "_R")) for n in record.exciter_names) else "bilateral"
-    model = _model_for(spec, exciters)
+    from problems import get_model_with_exciters
+
+    model = get_model_with_exciters(spec, exciters)
     if list(model.exciter_names) != list(record.exciter_names):
         raise HydrostatError(f"model {model.name} has exciters {model.exciter_names}, the run {record.exciter_names}")
     step = record.settings.get("step", {})

@@ -114,7 +114,7 @@ class TrackingController:
     def step(self, step_index: int | None = None) -> ControlStep:
         """One controlled step (raises SimulationError with the last good state kept on failure)."""
         sim = self.sim
-        disc, h = sim.disc, sim.settings.h
+        disc = sim.disc
         s0 = sim.state
         a_prev = s0.a if len(s0.a) == sim.m else np.zeros(sim.m)
         out = {}

@@ -31,7 +31,7 @@ import numpy as np
 from .controller import ControllerSettings, ControlStep, TrackingController
 from .errors import HydrostatError
 from .io import write_atomic, write_json, write_npz
-from .step import Simulator, State, StepSettings
+from .step import Simulator, State
 
 
 class TrackingWarning(UserWarning):
@@ -82,9 +82,10 @@ class RunRecord:
         self.velocity = step.state.u.copy()
 
     # -- derived numbers ----------------------------------------------------------
-    def node_errors(self) -> np.ndarray:
-        """Per time, the RMS over target nodes of the position error, m (K + 1,)."""
-        d = np.asarray(self.actual) - np.asarray(self.targets)
+    def node_errors(self, last: bool = False) -> np.ndarray:
+        """Per time, the RMS over target nodes of the position error, m (K + 1,); ``last``: the last time only."""
+        actual, targets = (self.actual[-1:], self.targets[-1:]) if last else (self.actual, self.targets)
+        d = np.asarray(actual) - np.asarray(targets)
         return np.sqrt(np.mean(self._per_node(d ** 2), axis=1))
 
     def _per_node(self, rows: np.ndarray) -> np.ndarray:
@@ -240,7 +241,7 @@ def track(sim: Simulator, task, out: str | Path | None = None, settings: Control
             if writer is not None:
                 writer.append(step.state.t, step.state.x, step.a)
             if bar is not None:
-                err = record.node_errors()[-1]
+                err = record.node_errors(last=True)[0]
                 bar.set_postfix_str(f"err {err * 1e3:.2f} mm, {step.timings['total']:.0f} ms/step", refresh=False)
                 bar.update(1)
             if out is not None and (k + 1) % checkpoint_every == 0:

@@ -32,3 +32,19 @@ def get_model(name: str, **options):
     if key not in MODELS:
         raise ModelError(f"unknown model {name!r}; choose one of: {', '.join(sorted(MODELS))}, artisynth[:PATH]")
     return MODELS[key](**options)
+
+
+def model_spec(name: str, artisynth_dir: str | None = None) -> str:
+    """``name`` as get_model's spec: ``artisynth`` with a data folder becomes ``artisynth:PATH``."""
+    return f"artisynth:{artisynth_dir}" if name == "artisynth" and artisynth_dir else name
+
+
+def get_model_with_exciters(spec: str, exciters: str | None = None):
+    """The model ``spec`` with the exciter set a task asks for ('bilateral' or 'unilateral').
+
+    The tongues build either set; the beam has its one set, so ``exciters`` is not passed to it.
+    """
+    key = spec.partition(":")[0]
+    if key in ("tongue", "artisynth") and exciters is not None:
+        return get_model(spec, exciters=exciters)
+    return get_model(spec)

@@ -40,18 +40,12 @@ PAPER = {"forward_ms": 104.0, "controller_ms": {"11": 386.0, "22": 643.0}, "dof"
 CASES = {11: "protrusion", 22: "left-lateral-bending"}
 
 
-def _model(name: str, exciters: str, artisynth: str | None):
-    from problems import get_model
-
-    return get_model("artisynth" + (f":{artisynth}" if artisynth else ""), exciters=exciters) \
-        if name == "artisynth" else get_model(name, exciters=exciters)
-
-
 def run_case(name: str, m: int, artisynth: str | None) -> dict:
+    from problems import get_model_with_exciters, model_spec
     from problems.tasks import TASK_EXCITERS, get_task
 
     task_name = CASES[m]
-    model = _model(name, TASK_EXCITERS[task_name], artisynth)
+    model = get_model_with_exciters(model_spec(name, artisynth), TASK_EXCITERS[task_name])
     task = get_task(task_name, model, data_dir=artisynth if name == "artisynth" else None)
     sim = Simulator(model)
     with warnings.catch_warnings():

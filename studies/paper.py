@@ -31,20 +31,13 @@ TASKS = ("protrusion", "upward-bending", "left-lateral-bending")
 LIGHT = ("summary.json", "activations.csv", "tracking.csv")
 
 
-def _model(name: str, exciters: str, artisynth: str | None):
-    from problems import get_model
-
-    if name == "artisynth":
-        return get_model("artisynth" + (f":{artisynth}" if artisynth else ""), exciters=exciters)
-    return get_model(name, exciters=exciters)
-
-
 def run_model(name: str, artisynth: str | None, runs: Path, results: Path, animation: bool) -> list:
+    from problems import get_model_with_exciters, model_spec
     from problems.tasks import TASK_EXCITERS, get_task
 
     records = []
     for task_name in TASKS:
-        model = _model(name, TASK_EXCITERS[task_name], artisynth)
+        model = get_model_with_exciters(model_spec(name, artisynth), TASK_EXCITERS[task_name])
         task = get_task(task_name, model, data_dir=artisynth if name == "artisynth" else None)
         run_dir = runs / name / task_name
         with warnings.catch_warnings(record=True) as caught:

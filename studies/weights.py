@@ -32,13 +32,12 @@ TASKS = ("protrusion", "upward-bending", "left-lateral-bending")
 
 
 def sweep(model_name: str, weights, artisynth: str | None) -> list[dict]:
-    from problems import get_model
+    from problems import get_model_with_exciters, model_spec
     from problems.tasks import TASK_EXCITERS, get_task
 
     rows = []
     for task_name in TASKS:
-        spec = "artisynth" + (f":{artisynth}" if artisynth else "") if model_name == "artisynth" else model_name
-        model = get_model(spec, exciters=TASK_EXCITERS[task_name])
+        model = get_model_with_exciters(model_spec(model_name, artisynth), TASK_EXCITERS[task_name])
         task = get_task(task_name, model, data_dir=artisynth if model_name == "artisynth" else None)
         for w in weights:
             row = {"task": task_name, "w_a": float(w)}

@@ -1,11 +1,10 @@
 """The tracking controller: its linear response, its QP, its terms and its tracking."""
-import warnings
 
 import casadi as ca
 import numpy as np
 import pytest
 
-from hydrostat.controller import ControllerSettings, TrackingController
+from hydrostat.controller import ControllerSettings
 from hydrostat.errors import HydrostatError
 from hydrostat.qp import QP_SOLVERS, ActivationProblem, ActivationSolver
 from hydrostat.run import TrackingWarning, replay, track
@@ -124,7 +123,6 @@ def test_qp_solvers_agree_with_qpoases(qp_data, solver):
     ref = _solve(qp_data, terms)
     out = _solve(qp_data, terms, solver)
     assert ref.a.max() > 0.05  # the case is not trivial: some muscles active
-    assert (ref.a == 0).any() or (ref.a == 1).any() or True
     np.testing.assert_allclose(out.a, ref.a, rtol=0, atol=1e-6)
 
 
@@ -243,7 +241,7 @@ class _CentreTask:
         self.nodes = np.array([node])
 
     def position(self, t):
-        return self.task.position(t).mean(axis=0, keepdims=True) if np.ndim(t) == 0 else None
+        return np.asarray(self.task.position(t)).mean(axis=-2, keepdims=True)
 
 
 @pytest.mark.parametrize("name", ["upward-bending", "left-lateral-bending", "protrusion"])

@@ -1,5 +1,4 @@
 import numpy as np
-import pytest
 
 from hydrostat.assembly import Discretisation
 from hydrostat.forcelength import blemker_active, evaluate

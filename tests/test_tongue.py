@@ -78,7 +78,7 @@ def test_landmarks_sit_where_the_artisynth_tongues_do(model):
         assert np.linalg.norm(c[k] - ref) < 0.008, (k, c[k])
     assert c["tip"][0] < c["jaw"][0] < c["hyoid"][0]
     assert c["tip"][2] > c["jaw"][2] > c["hyoid"][2]
-    lo, hi = _grid_nodes(model).min(axis=0), _grid_nodes(model).max(axis=0)
+    hi = _grid_nodes(model).max(axis=0)
     sty = X[model.node_sets["styloid"]]
     assert (sty[:, 0] > hi[0]).all() and (sty[:, 2] > hi[2]).all() and (np.abs(sty[:, 1]) > hi[1]).all()
     assert sty[0, 1] < 0 < sty[1, 1]
