@@ -8,15 +8,15 @@ from pathlib import Path
 
 import numpy as np
 
-from .controller import ControllerSettings as ControllerDefaults
+from .control.controller import ControllerSettings as ControllerDefaults
 from .errors import HydrostatError, SimulationError
-from .io import write_json, write_npz
+from .output.io import write_json, write_npz
 
 
 def cmd_show(args) -> int:
     """A model's summary (nodes, elements, DOF, constraints, groups), optionally its
     Fig. 1-like picture (PNG) and a ParaView file of mesh and fibres (VTU)."""
-    from .summary import summary_markdown
+    from .output.summary import summary_markdown
 
     from problems import get_model_with_exciters
 
@@ -24,11 +24,11 @@ def cmd_show(args) -> int:
     print(summary_markdown(model))
     print(f"\nexciters ({len(model.exciter_names)}): {', '.join(model.exciter_names)}")
     if args.png:
-        from .plot import save_model_figure
+        from .output.plot import save_model_figure
 
         print(f"wrote {save_model_figure(model, args.png)}")
     if args.vtu:
-        from .vtk import write_vtu
+        from .output.vtk import write_vtu
 
         print(f"wrote {write_vtu(args.vtu, model)}")
     return 0
@@ -39,7 +39,7 @@ def cmd_simulate(args) -> int:
     from tqdm import tqdm
 
     from problems import get_model
-    from .step import Simulator, StepSettings
+    from .fe.step import Simulator, StepSettings
 
     model = get_model(args.model)
     sim = Simulator(model, StepSettings(h=args.h, linear_solver=args.linear_solver))
@@ -97,9 +97,9 @@ def cmd_track(args) -> int:
     """Track a task with the per-step controller; writes the run and its figures."""
     from problems.tasks import TASK_EXCITERS, TASK_NAMES, get_task
 
-    from .controller import ControllerSettings
-    from .run import track
-    from .step import Simulator, StepSettings
+    from .control.controller import ControllerSettings
+    from .output.run import track
+    from .fe.step import Simulator, StepSettings
 
     if args.task not in TASK_NAMES:
         raise HydrostatError(f"unknown task {args.task!r}; choose one of: {', '.join(TASK_NAMES)}")
@@ -132,7 +132,7 @@ def cmd_track(args) -> int:
 
 def _figures(model, record, out, animation: bool) -> int:
     try:
-        from .figures import save_run_figures
+        from .output.figures import save_run_figures
     except ImportError:  # pragma: no cover - figures are part of the package
         return 0
     save_run_figures(model, record, out, animation=animation)
@@ -141,8 +141,8 @@ def _figures(model, record, out, animation: bool) -> int:
 
 def cmd_replay(args) -> int:
     """Re-run a recorded run's activations open loop and report how far it strays."""
-    from .run import RunRecord, replay
-    from .step import Simulator, StepSettings
+    from .output.run import RunRecord, replay
+    from .fe.step import Simulator, StepSettings
 
     record = RunRecord.load(args.run)
     spec = args.model or record.settings.get("model_spec")

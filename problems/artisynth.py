@@ -33,9 +33,9 @@ from typing import Literal
 import numpy as np
 
 from hydrostat.errors import ModelError
-from hydrostat.mesh import HexMesh
-from hydrostat.model import Model
-from hydrostat.muscles import Exciter, MuscleGroup, MuscleSystem
+from hydrostat.fe.mesh import HexMesh
+from hydrostat.fe.model import Model
+from hydrostat.fe.muscles import Exciter, MuscleGroup, MuscleSystem
 
 #: environment variable naming the data directory when no path is given
 ENV_VAR = "HYDROSTAT_ARTISYNTH_DIR"
@@ -837,7 +837,7 @@ def _side_exciter(path: Path, b: int, groups: list[MuscleGroup], sizes: list[int
 def load_artisynth(path: str | Path | None = None,
                    exciters: Literal["bilateral", "unilateral"] = "bilateral",
                    tip_nodes: Sequence[int] | None = None) -> Model:
-    """The ArtiSynth tongue as a :class:`~hydrostat.model.Model` (SPEC §5).
+    """The ArtiSynth tongue as a :class:`~hydrostat.fe.model.Model` (SPEC §5).
 
     ``path`` is the data directory (default ``$HYDROSTAT_ARTISYNTH_DIR``).
     ``exciters``: ``"bilateral"`` (11: GGP … SL, each pair driven together)

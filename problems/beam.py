@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from hydrostat.mesh import box
-from hydrostat.model import Model
-from hydrostat.muscles import MuscleGroup, MuscleSystem
+from hydrostat.fe.mesh import box
+from hydrostat.fe.model import Model
+from hydrostat.fe.muscles import MuscleGroup, MuscleSystem
 
 
 def _lines(X, axis: int, select) -> list[np.ndarray]:

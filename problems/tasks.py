@@ -48,7 +48,7 @@ import numpy as np
 from scipy.interpolate import CubicHermiteSpline
 
 from hydrostat.errors import ModelError
-from hydrostat.model import Model
+from hydrostat.fe.model import Model
 
 from .artisynth import ENV_VAR, TIP_NODES, ArtisynthError, ArtisynthFormatError
 from .artisynth import _float as _number  # the same strict number token as the model files

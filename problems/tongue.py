@@ -33,7 +33,7 @@ arc length from the tip (0) over the dorsum (its top near 0.37) to the hyoid
 attachment (0) to the surface (1); u = |t| ∈ [0, 1] from the mid-sagittal
 septum (0) to the lateral surface (1). Grid node (i, j, k) sits at
 s = σ(i/nx) (rays graded towards the tip, :func:`_ray_positions`),
-t = 2j/ny − 1, r = k/nz (``hydrostat.mesh.box`` numbering); j < ny/2 is the
+t = 2j/ny − 1, r = k/nz (``hydrostat.fe.mesh.box`` numbering); j < ny/2 is the
 left side. Near the tip the columns crowd towards the septum
 (:func:`_column_positions`); elsewhere column u lies at the fraction u of
 the local half-width. Muscle bands are given in s, r and u.
@@ -47,9 +47,9 @@ from typing import Literal
 import numpy as np
 
 from hydrostat.errors import ModelError
-from hydrostat.mesh import HexMesh, box
-from hydrostat.model import Model
-from hydrostat.muscles import Exciter, MuscleGroup, MuscleSystem
+from hydrostat.fe.mesh import HexMesh, box
+from hydrostat.fe.model import Model
+from hydrostat.fe.muscles import Exciter, MuscleGroup, MuscleSystem
 
 #: the eleven muscles in exciter order (SPEC §4)
 MUSCLES = ("GGP", "GGM", "GGA", "STY", "GH", "MH", "HG", "VERT", "TRANS", "IL", "SL")
@@ -96,7 +96,7 @@ class TongueGrid:
         return self.ny // 2
 
     def node(self, i, j, k):
-        """Node index of grid point (i, j, k) (``hydrostat.mesh.box`` numbering)."""
+        """Node index of grid point (i, j, k) (``hydrostat.fe.mesh.box`` numbering)."""
         return np.asarray(i) + (self.nx + 1) * (np.asarray(j) + (self.ny + 1) * np.asarray(k))
 
     def ijk(self, node) -> np.ndarray:
@@ -669,7 +669,7 @@ def tongue(length: float = 0.070, width: float = 0.058, height: float = 0.052,
             one per group (GGP_L, GGP_R, …, SL_L, SL_R).
         tip_x, floor_z: where the tip (smallest x) and the floor (smallest z)
             lie; the defaults place the tongue where the ArtiSynth one is.
-        model_options: passed on to :class:`~hydrostat.model.Model` (material,
+        model_options: passed on to :class:`~hydrostat.fe.model.Model` (material,
             incompressibility, damping, mass, gravity, …).
 
     Coordinates (as in the ArtiSynth tongue, SPEC §5): x posterior, y to the

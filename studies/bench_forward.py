@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hydrostat.io import write_json
-from hydrostat.step import Simulator, StepSettings
+from hydrostat.output.io import write_json
+from hydrostat.fe.step import Simulator, StepSettings
 from problems.beam import beam
 
 PAPER = {"forward_ms": 104.0, "dof": 2493, "cpu": "2.2 GHz Core i7 (2012)"}

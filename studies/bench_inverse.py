@@ -31,9 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hydrostat.io import write_json
-from hydrostat.run import replay, track
-from hydrostat.step import Simulator
+from hydrostat.output.io import write_json
+from hydrostat.output.run import replay, track
+from hydrostat.fe.step import Simulator
 
 PAPER = {"forward_ms": 104.0, "controller_ms": {"11": 386.0, "22": 643.0}, "dof": 2493,
          "cpu": "2.2 GHz Core i7 (2012)"}

@@ -19,9 +19,9 @@ import sys
 from pathlib import Path
 
 from hydrostat.errors import ModelError
-from hydrostat.io import write_atomic
-from hydrostat.plot import save_model_figure
-from hydrostat.summary import summary_markdown
+from hydrostat.output.io import write_atomic
+from hydrostat.output.plot import save_model_figure
+from hydrostat.output.summary import summary_markdown
 from problems import get_model
 from problems.artisynth import ENV_VAR
 

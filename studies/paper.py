@@ -22,10 +22,10 @@ import shutil
 import warnings
 from pathlib import Path
 
-from hydrostat.figures import peak_activation_table, save_run_figures
-from hydrostat.io import write_atomic, write_json
-from hydrostat.run import track
-from hydrostat.step import Simulator
+from hydrostat.output.figures import peak_activation_table, save_run_figures
+from hydrostat.output.io import write_atomic, write_json
+from hydrostat.output.run import track
+from hydrostat.fe.step import Simulator
 
 TASKS = ("protrusion", "upward-bending", "left-lateral-bending")
 LIGHT = ("summary.json", "activations.csv", "tracking.csv")

@@ -21,12 +21,12 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from hydrostat.controller import ControllerSettings
+from hydrostat.control.controller import ControllerSettings
 from hydrostat.errors import SimulationError
-from hydrostat.figures import MUSCLE_ORDER
-from hydrostat.io import write_atomic, write_json
-from hydrostat.run import track
-from hydrostat.step import Simulator
+from hydrostat.output.figures import MUSCLE_ORDER
+from hydrostat.output.io import write_atomic, write_json
+from hydrostat.output.run import track
+from hydrostat.fe.step import Simulator
 
 TASKS = ("protrusion", "upward-bending", "left-lateral-bending")
 
@@ -71,7 +71,7 @@ def _base_peaks(peaks: dict) -> dict[str, float]:
 def figure(rows: list[dict], model_name: str) -> Figure:
     fig = Figure(figsize=(13, 7.5), layout="constrained")
     axes = fig.subplots(2, len(TASKS), sharex=True)
-    from hydrostat.plot import group_colour
+    from hydrostat.output.plot import group_colour
 
     for j, task in enumerate(TASKS):
         r = [x for x in rows if x["task"] == task]

@@ -4,7 +4,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hydrostat.mesh import box
+from hydrostat.fe.mesh import box
 
 
 @pytest.fixture

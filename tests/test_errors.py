@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 
 from hydrostat.errors import HydrostatError, MeshError, ModelError, SimulationError
-from hydrostat.mesh import HexMesh, box
-from hydrostat.model import Model
-from hydrostat.step import Simulator
+from hydrostat.fe.mesh import HexMesh, box
+from hydrostat.fe.model import Model
+from hydrostat.fe.step import Simulator
 from problems.beam import beam
 
 
@@ -57,9 +57,9 @@ def test_divergence_keeps_last_good_state():
 
 def test_fully_fixed_element_and_bad_muscle_indices_are_refused_when_the_model_is_built():
     from hydrostat.errors import ModelError
-    from hydrostat.mesh import box
-    from hydrostat.model import Model
-    from hydrostat.muscles import MuscleGroup, MuscleSystem
+    from hydrostat.fe.mesh import box
+    from hydrostat.fe.model import Model
+    from hydrostat.fe.muscles import MuscleGroup, MuscleSystem
 
     mesh = box((0.01, 0.01, 0.01), (2, 1, 1))
     with pytest.raises(ModelError, match="element 0 has all 8 nodes fixed"):

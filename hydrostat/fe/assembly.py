@@ -1,0 +1,311 @@
+"""Numeric assembly: compiled kernels over all elements and segments, scattered
+into fixed sparse patterns.
+
+Everything that does not change between steps — quadrature, degree-of-freedom
+maps, the sparsity pattern of the step matrix and the scatter indices into it
+— is computed once here. A step then costs two kernel calls (all hexes, all
+segments, in compiled C) and a few ``np.bincount`` scatters: no Python loop
+over elements or quadrature points.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from functools import partial
+
+import numpy as np
+import scipy.sparse as sp
+
+from . import kernels
+from .forcelength import blemker_active_slope
+from .jit import compile_function
+from .model import Model
+
+
+_COMPILED: dict[tuple, object] = {}
+
+
+def _compiled(factory, key: tuple, jit: bool):
+    """Build and compile a kernel once per process for each physics key."""
+    if (key, jit) not in _COMPILED:
+        _COMPILED[key, jit] = compile_function(factory(), enabled=jit)
+    return _COMPILED[key, jit]
+
+
+def kernel_threads() -> int:
+    """Threads for the element and segment kernels: $HYDROSTAT_THREADS, else all cores."""
+    env = os.environ.get("HYDROSTAT_THREADS", "").strip()
+    if env:
+        try:
+            return max(1, int(env))
+        except ValueError:
+            raise ValueError(f"HYDROSTAT_THREADS must be a positive integer, got {env!r}") from None
+    return os.cpu_count() or 1
+
+
+class _Kernel:
+    """A mapped CasADi Function evaluated into preallocated numpy buffers."""
+
+    def __init__(self, factory, key: tuple, n: int, jit: bool):
+        self.n = n
+        # compile the one-element kernel (its cache entry serves every mesh size), map at run time;
+        # elements are independent, so the map runs on all cores (measured: assembly 24 → 17 ms
+        # for 768 hexes on two cores); HYDROSTAT_THREADS=1 keeps it serial (e.g. in parallel sweeps)
+        threads = kernel_threads()
+        fn = _compiled(factory, key, jit)
+        if n <= 0:
+            self.fn = None
+        elif threads > 1 and n >= 4 * threads:
+            self.fn = fn.map(n, "thread", threads)
+        else:
+            self.fn = fn.map(n, "serial")
+        if self.fn is not None:
+            self._buf, self._run = self.fn.buffer()
+            self.out = [np.zeros((n, self.fn.size1_out(i))) for i in range(self.fn.n_out())]
+            for i, o in enumerate(self.out):
+                self._buf.set_res(i, memoryview(o))
+            self._args = [None] * self.fn.n_in()
+
+    def set_arg(self, i: int, a: np.ndarray):
+        a = np.ascontiguousarray(a, dtype=float)
+        self._args[i] = a  # keep alive: the buffer holds a raw pointer
+        self._buf.set_arg(i, memoryview(a))
+
+    def __call__(self, *args):
+        for i, a in enumerate(args):
+            if a is not None:
+                self.set_arg(i, a)
+        self._run()
+        return self.out
+
+
+@dataclass
+class TissueState:
+    """Tissue quantities at one configuration (free-dof ordering where reduced)."""
+
+    f: np.ndarray
+    """Internal elastic force on every node dof (3N,)."""
+    K: np.ndarray
+    """Element stiffness blocks (E, 576)."""
+    V: np.ndarray
+    """Element volumes (E,)."""
+    dV: np.ndarray
+    """Element volume gradients (E, 24)."""
+    energy: float
+    """Total strain energy, J."""
+
+
+@dataclass
+class FibreState:
+    fa: np.ndarray  # (S, 6) unit active forces
+    Ka: np.ndarray  # (S, 36) unit active stiffness
+    fp: np.ndarray
+    Kp: np.ndarray
+    length: np.ndarray
+    direction: np.ndarray | None = None
+    """Unit vectors n = (x_j − x_i)/l (S, 3)."""
+
+
+class Discretisation:
+    """Precomputed numeric structure of a :class:`~hydrostat.fe.model.Model`."""
+
+    def __init__(self, model: Model, jit: bool = True):
+        self.model = model
+        mesh = model.mesh.check()
+        self.mesh = mesh
+        N, E = mesh.n_nodes, mesh.n_elements
+        self.n_nodes, self.n_elements = N, E
+        dNdX, wdet = mesh.quadrature()
+        # per element: for each q the (8, 3) block ∂N/∂X in column-major order
+        self.dNdX = np.ascontiguousarray(np.transpose(dNdX, (0, 1, 3, 2)).reshape(E, -1))
+        self.wdet = np.ascontiguousarray(wdet)
+        self.V0 = mesh.element_volumes()
+
+        # degrees of freedom: node-major (x, y, z per node), fixed nodes removed
+        free = np.ones(N, dtype=bool)
+        free[model.fixed_nodes] = False
+        self.free_nodes = np.flatnonzero(free)
+        node_dof = np.full(N, -1, dtype=np.int64)
+        node_dof[self.free_nodes] = np.arange(len(self.free_nodes))
+        dof = np.full((N, 3), -1, dtype=np.int64)
+        dof[self.free_nodes] = 3 * node_dof[self.free_nodes, None] + np.arange(3)
+        self.dof = dof  # (N, 3) free dof index or −1
+        self.n = 3 * len(self.free_nodes)
+        self.free_dofs_full = (3 * self.free_nodes[:, None] + np.arange(3)).ravel()  # into 3N
+
+        self.el_dofs_full = (3 * mesh.elements[:, :, None] + np.arange(3)).reshape(E, 24)
+        self.el_dofs = dof[mesh.elements].reshape(E, 24)
+
+        self.segments = model.muscles.segments(mesh)
+        S = len(self.segments)
+        self.n_segments = S
+        seg_nodes = self.segments.nodes
+        self.seg_dofs_full = (3 * seg_nodes[:, :, None] + np.arange(3)).reshape(S, 6)
+        self.seg_dofs = dof[seg_nodes].reshape(S, 6)
+        self.excitation = model.muscles.excitation_matrix(self.segments)  # (S, m)
+        self.m = self.excitation.shape[1]
+
+        mat, inc, pas = model.material, model.incompressibility, model.passive_fibres
+        self.element_kernel = _Kernel(partial(kernels.element_kernel_function, mat, inc),
+                                      ("hex", mat.key(), inc.key(mat)), E, jit)
+        self.element_kernel.set_arg(1, self.dNdX)
+        self.element_kernel.set_arg(2, self.wdet)
+        self.element_kernel.set_arg(3, self.V0[:, None])
+        self.segment_kernel = _Kernel(partial(kernels.segment_kernel_function, pas), ("segment", pas.key()), S, jit)
+        if S:
+            self.segment_kernel.set_arg(2, self.segments.rest_length[:, None])
+
+        self._build_patterns()
+        self._build_mass()
+
+    # -- mass -------------------------------------------------------------------
+    def _build_mass(self):
+        from . import element as hex8
+
+        xi, w = hex8.gauss_points()
+        N = hex8.shape_functions(xi)  # (q, 8)
+        rho = self.model.density
+        Me = rho * np.einsum("eq,qa,qb->eab", self.wdet, N, N)  # (E, 8, 8) scalar blocks
+        if self.model.mass == "lumped":
+            nodal = np.zeros(self.n_nodes)
+            np.add.at(nodal, self.mesh.elements.ravel(), Me.sum(axis=2).ravel())
+            self.nodal_mass = nodal
+            self.mass_diag = np.repeat(nodal, 3)[self.free_dofs_full]
+            self.mass_blocks = None
+        else:
+            self.nodal_mass = None
+            self.mass_diag = np.zeros(self.n)
+            self.mass_blocks = np.einsum("eab,ij->eaibj", Me, np.eye(3)).reshape(len(Me), 576)
+        self.M = self.stiffness_matrix(
+            self.mass_blocks if self.mass_blocks is not None else np.zeros((self.n_elements, 576)),
+            diag=self.mass_diag,
+        ).tocsr()
+
+    # -- patterns ---------------------------------------------------------------
+    def _build_patterns(self):
+        """Fixed CSC pattern of K (n×n) and of the KKT matrix [[K, Gᵀ], [G, 0]]."""
+        n, E = self.n, self.n_elements
+        hard = self.model.incompressibility.hard
+        nc = E if hard else 0
+        self.n_constraints = nc
+        er = np.repeat(self.el_dofs, 24, axis=1).ravel()
+        ec = np.tile(self.el_dofs, (1, 24)).ravel()
+        sr = np.repeat(self.seg_dofs, 6, axis=1).ravel()
+        sc = np.tile(self.seg_dofs, (1, 6)).ravel()
+        dr = np.arange(n)
+        gr = np.repeat(n + np.arange(E), 24) if hard else np.zeros(0, dtype=np.int64)
+        gc = self.el_dofs.ravel() if hard else np.zeros(0, dtype=np.int64)
+        rows = [er, sr, dr, gr, gc]
+        cols = [ec, sc, dr, gc, gr]
+        self._valid = [(r >= 0) & (c >= 0) for r, c in zip(rows, cols)]
+        R = np.concatenate([r[v] for r, v in zip(rows, self._valid)])
+        C = np.concatenate([c[v] for c, v in zip(cols, self._valid)])
+        size = n + nc
+        key = C * size + R  # column-major: CSC order
+        uniq, inv = np.unique(key, return_inverse=True)
+        self.kkt_size = size
+        self.kkt_nnz = len(uniq)
+        self.kkt_indices = (uniq % size).astype(np.int32)
+        colptr = np.zeros(size + 1, dtype=np.int64)
+        np.add.at(colptr, (uniq // size) + 1, 1)
+        self.kkt_indptr = np.cumsum(colptr).astype(np.int32)
+        counts = np.cumsum([0] + [int(v.sum()) for v in self._valid])
+        self._scatter = [inv[counts[i] : counts[i + 1]] for i in range(len(rows))]
+        # the stiffness-only pattern (upper-left block) shares positions with the KKT's
+        self.kkt_in_K = (uniq % size < n) & (uniq // size < n)
+
+    def kkt_matrix(self, diag, el_blocks, seg_blocks, dV) -> sp.csc_matrix:
+        """[[M̂, Gᵀ], [G, 0]] from diagonal, element and segment stiffness blocks.
+
+        The constraint rows are entered with a + sign in both places, giving a
+        symmetric matrix; the multiplier of this form is −λ of SPEC §1.
+        """
+        data = np.zeros(self.kkt_nnz)
+        parts = [el_blocks, seg_blocks, diag, dV, dV]
+        for p, v, s in zip(parts, self._valid, self._scatter):
+            if len(s):
+                data += np.bincount(s, weights=np.asarray(p).ravel()[v], minlength=self.kkt_nnz)
+        return sp.csc_matrix((data, self.kkt_indices, self.kkt_indptr), shape=(self.kkt_size, self.kkt_size))
+
+    def stiffness_matrix(self, el_blocks, seg_blocks=None, diag=None) -> sp.csc_matrix:
+        """K (n×n) in the same pattern (used for tests and static solves)."""
+        S = self.n_segments
+        seg = np.zeros((S, 36)) if seg_blocks is None else seg_blocks
+        d = np.zeros(self.n) if diag is None else diag
+        dV = np.zeros((self.n_elements, 24))
+        return self.kkt_matrix(d, el_blocks, seg, dV)[: self.n, : self.n]
+
+    # -- evaluation ---------------------------------------------------------------
+    def tissue(self, x: np.ndarray) -> TissueState:
+        """Elastic forces and stiffness of the tissue at nodal positions x (N, 3)."""
+        xe = x[self.mesh.elements].reshape(self.n_elements, 24)
+        f_e, K_e, V, dV, W = self.element_kernel(xe)
+        f = np.bincount(self.el_dofs_full.ravel(), weights=f_e.ravel(), minlength=3 * self.n_nodes)
+        # copies: the kernel's output buffers are overwritten by the next call
+        return TissueState(f, K_e.copy(), V[:, 0].copy(), dV.copy(), float(W.sum()))
+
+    def fibres(self, x: np.ndarray) -> FibreState:
+        if self.n_segments == 0:
+            z = np.zeros((0, 6))
+            return FibreState(z, np.zeros((0, 36)), z, np.zeros((0, 36)), np.zeros(0))
+        s = self.segments.nodes
+        fa, Ka, fp, Kp, l = self.segment_kernel(x[s[:, 0]], x[s[:, 1]])
+        length = l[:, 0].copy()
+        direction = (x[s[:, 1]] - x[s[:, 0]]) / length[:, None]
+        return FibreState(fa.copy(), Ka.copy(), fp.copy(), Kp.copy(), length, direction)
+
+    def scatter_full(self, seg_vals: np.ndarray) -> np.ndarray:
+        """Sum per-segment 6-vectors into a 3N vector."""
+        return np.bincount(self.seg_dofs_full.ravel(), weights=seg_vals.ravel(), minlength=3 * self.n_nodes)
+
+    def activation_force_matrix(self, fib: FibreState) -> np.ndarray:
+        """A (3N, m): column j = nodal forces of exciter j at full activation (a_j = 1)."""
+        S = self.n_segments
+        if S == 0 or self.m == 0:
+            return np.zeros((3 * self.n_nodes, self.m))
+        vals = fib.fa * self.segments.max_force[:, None]  # (S, 6)
+        B = sp.csr_matrix(
+            (vals.ravel(), (self.seg_dofs_full.ravel(), np.repeat(np.arange(S), 6))), shape=(3 * self.n_nodes, S)
+        )
+        return np.asarray((B @ self.excitation).todense())
+
+    def segment_activation(self, a: np.ndarray) -> np.ndarray:
+        return self.excitation @ np.asarray(a, dtype=float)
+
+    def fibre_force(self, fib: FibreState, a: np.ndarray) -> np.ndarray:
+        """Σ_s F_max,s (a_s f_L n + f_P n) scattered to 3N."""
+        if self.n_segments == 0:
+            return np.zeros(3 * self.n_nodes)
+        fm = self.segments.max_force
+        aseg = self.segment_activation(a)
+        return self.scatter_full((fm * aseg)[:, None] * fib.fa + fm[:, None] * fib.fp)
+
+    def fibre_stiffness_blocks(self, fib: FibreState, a: np.ndarray, nonnegative: bool = False) -> np.ndarray:
+        """Segment stiffness blocks (S, 36) at activations a.
+
+        ``nonnegative`` drops the negative axial part −F_max a f_L'(r)/l_opt · n nᵀ
+        that a segment on a falling limb of the force–length curve (r > 1, or
+        r ≤ 0.4 … ) contributes: it makes M̂ indefinite and the semi-implicit
+        step unstable, while the geometric part (F/l)(I − n nᵀ) stays.
+        """
+        if self.n_segments == 0:
+            return np.zeros((0, 36))
+        fm = self.segments.max_force
+        aseg = self.segment_activation(a)
+        K = (fm * aseg)[:, None] * fib.Ka + fm[:, None] * fib.Kp
+        if nonnegative:
+            lopt = self.segments.rest_length
+            slope = blemker_active_slope(fib.length / lopt) / lopt
+            drop = fm * aseg * np.maximum(-slope, 0.0)
+            nn = np.einsum("si,sj->sij", fib.direction, fib.direction)
+            block = np.block([[nn, -nn], [-nn, nn]])  # (S, 6, 6), symmetric, so layout-independent
+            K = K + drop[:, None] * block.reshape(-1, 36)
+        return K
+
+    def reduce(self, v_full: np.ndarray) -> np.ndarray:
+        return v_full[self.free_dofs_full]
+
+    def expand(self, v: np.ndarray, x_fixed: np.ndarray | None = None) -> np.ndarray:
+        out = np.zeros(3 * self.n_nodes) if x_fixed is None else x_fixed.ravel().copy()
+        out[self.free_dofs_full] = v
+        return out

@@ -1,0 +1,350 @@
+r"""Sparse direct solvers for the step's KKT system, selectable by name.
+
+The step matrix is the symmetric saddle point
+
+    K = [ H  Gᵀ ]      H = M̂ (n × n, symmetric, positive definite in practice),
+        [ G  0  ]      G = constraint gradients (c × n).
+
+General-purpose LU and symmetric-indefinite codes pivot on its zero block
+and were slow (SuperLU, CasADi's MUMPS LU) or inaccurate (MUMPS and PARDISO
+in their symmetric-indefinite modes) when measured on the 740-hex tongue.
+The default therefore solves it as a *regularised* saddle point:
+
+    K_D = [ H  Gᵀ ]    D = δ · diag(Σ_k G_ek² / H_kk)   (δ = 1e-8, relative)
+          [ G  −D ]
+
+is quasi-definite, and eliminating the second block exactly gives the
+symmetric positive-definite n × n system
+
+    P x₁ = b₁ + Gᵀ D⁻¹ b₂,   P = H + Gᵀ D⁻¹ G,   x₂ = D⁻¹ (G x₁ − b₂),
+
+which a sparse Cholesky factorises fast and stably, keeping its ordering
+and symbolic analysis from step to step (the pattern of P is fixed). The
+O(δ) difference between K_D and K is removed by iterative refinement with
+the true K until the backward error is at rounding level, so the answer is
+that of K to the digit. ``studies/bench_linsolve.py`` compares the
+backends in one run.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from ..errors import HydrostatError
+
+
+class LinearSolver:
+    """Public API: ``factorize(A)`` then ``solve(B)`` for any number of columns.
+
+    Backends implement ``_factorize`` and ``_solve``; B may be (N,) or (N, k).
+    """
+
+    name = "base"
+
+    def factorize(self, A: sp.spmatrix) -> None:
+        A = sp.csc_matrix(A)
+        if not np.isfinite(A.data).all():
+            raise FloatingPointError("the step matrix has non-finite entries")
+        self._factorize(A)
+
+    def solve(self, B: np.ndarray, refine: bool = True) -> np.ndarray:
+        """X = A⁻¹ B. ``refine=False`` allows a solver that refines iteratively
+        to stop after its first pass (relative error ~1e-6 for SaddlePoint):
+        enough for a correction inside an outer iteration that converges anyway."""
+        B = np.asarray(B, dtype=float)
+        X = self._solve(B if B.ndim == 2 else B[:, None], refine)
+        return X if B.ndim == 2 else X[:, 0]
+
+    def _factorize(self, A):  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def _solve(self, B, refine):  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+# -- general square matrices (reference solvers for the full KKT system) ---------
+class SuperLU(LinearSolver):
+    """scipy's SuperLU with partial pivoting on the full matrix."""
+
+    name = "superlu-kkt"
+
+    def __init__(self, ordering: str = "COLAMD"):
+        self.ordering = ordering
+
+    def _factorize(self, A):
+        self.lu = spla.splu(A, permc_spec=self.ordering)
+
+    def _solve(self, B, refine):
+        return self.lu.solve(B)
+
+
+class CasadiLinsol(LinearSolver):
+    """A CasADi ``Linsol`` plugin (``mumps``, ``ldl``, ``qr``, ``csparse``) on the full matrix.
+
+    The symbolic factorisation (``sfact``) is done once per pattern. Note that
+    CasADi's numeric ``Linsol.solve`` refactorises on every call, so pass all
+    right-hand sides in one call.
+    """
+
+    def __init__(self, plugin: str):
+        self.name = plugin
+        self.plugin = plugin
+        self.ls = None
+
+    def _factorize(self, A):
+        import casadi as ca
+
+        A.sort_indices()
+        if self.ls is None:
+            self.sparsity = ca.Sparsity(A.shape[0], A.shape[1], A.indptr.tolist(), A.indices.tolist())
+            self.ls = ca.Linsol("kkt", self.plugin, self.sparsity)
+            self.ls.sfact(ca.DM(self.sparsity, A.data))
+        self.A = ca.DM(self.sparsity, A.data)
+
+    def _solve(self, B, refine):
+        import casadi as ca
+
+        return np.asarray(self.ls.solve(self.A, ca.DM(B)))
+
+
+# -- symmetric positive-definite factorisations (the inner solve of SaddlePoint) -----
+class SPDSolver:
+    """Factorise a symmetric positive-definite matrix given by its upper triangle (CSR)."""
+
+    name = "spd"
+
+    def factorize(self, upper: sp.csr_matrix) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def solve(self, B: np.ndarray) -> np.ndarray:  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+class PardisoCholesky(SPDSolver):
+    """Intel MKL PARDISO (through ``pypardiso``): supernodal, multithreaded.
+
+    The ordering and symbolic analysis (phase 11) run once per pattern; each
+    step pays only the numeric factorisation (phase 22). If the matrix turns
+    out not to be positive definite (a strongly compressed fibre or tissue
+    state), it switches to PARDISO's symmetric-indefinite mode (Bunch–Kaufman
+    with pivot perturbation), whose small error the outer refinement removes.
+    """
+
+    name = "pardiso"
+
+    def __init__(self):
+        import pypardiso  # noqa: F401  (raises ImportError when absent)
+
+        self._new(2)
+
+    def _new(self, mtype: int):
+        import pypardiso
+
+        self.ps = pypardiso.PyPardisoSolver(mtype=mtype)
+        self.ps.msglvl = 0
+        self.pattern = None
+
+    def _phase(self, phase: int, A, B) -> np.ndarray:
+        self.ps.set_phase(phase)
+        return self.ps._call_pardiso(A, np.asfortranarray(B))
+
+    def factorize(self, upper):
+        from pypardiso.pardiso_wrapper import PyPardisoError
+
+        zero = np.zeros((upper.shape[0], 1))
+        try:
+            if self.pattern is None or not _same_pattern(self.pattern, upper):
+                self._phase(11, upper, zero)
+                self.pattern = (upper.indptr.copy(), upper.indices.copy())
+            self._phase(22, upper, zero)
+        except PyPardisoError:
+            if self.ps.mtype == -2:
+                raise np.linalg.LinAlgError("PARDISO could not factorise the step matrix") from None
+            self._new(-2)
+            self.factorize(upper)
+            return
+        self.upper = upper
+
+    def solve(self, B):
+        return self._phase(33, self.upper, B)
+
+
+class SuperLUCholesky(SPDSolver):
+    """scipy's SuperLU in symmetric mode (minimum-degree ordering on A + Aᵀ,
+    diagonal pivots preferred): the dependency-free fallback."""
+
+    name = "superlu"
+
+    def factorize(self, upper):
+        full = (upper + sp.triu(upper, 1, format="csr").T).tocsc()
+        self.lu = spla.splu(full, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.01,
+                            options=dict(SymmetricMode=True))
+
+    def solve(self, B):
+        return self.lu.solve(B)
+
+
+def _same_pattern(pattern, A) -> bool:
+    indptr, indices = pattern
+    return indptr.shape == A.indptr.shape and indices.shape == A.indices.shape and \
+        np.array_equal(indptr, A.indptr) and np.array_equal(indices, A.indices)
+
+
+class SaddlePoint(LinearSolver):
+    """The step's KKT system by regularised elimination and refinement (module docstring).
+
+    ``n`` is the size of the H block; with ``n`` equal to the matrix size
+    (no constraints) it is a plain Cholesky solve.
+    """
+
+    def __init__(self, n: int, inner: SPDSolver, delta: float = 1e-8, max_refinements: int = 6,
+                 backward_error: float = 1e-14):
+        self.n, self.inner, self.delta = n, inner, delta
+        self.max_refinements, self.backward_error = max_refinements, backward_error
+        self.name = inner.name
+        self._plan = None
+        self.refinements = 0
+        """Refinement iterations the last solve needed (for diagnostics)."""
+
+    def _factorize(self, A):
+        if self._plan is None or not _same_pattern(self._plan["pattern"], A):
+            self._plan = _penalty_plan(A, self.n)
+        plan, n = self._plan, self.n
+        data = A.data
+        H_diag = data[plan["diag"]]
+        if (H_diag <= 0).any():
+            k = int(np.flatnonzero(H_diag <= 0)[0])
+            raise np.linalg.LinAlgError(f"the step matrix has a non-positive diagonal entry at unknown {k}")
+        g = data[plan["g_pos"]]  # entries of G row by row (CSR order)
+        D = self.delta * np.bincount(plan["g_row"], g * g / H_diag[plan["g_col"]], minlength=A.shape[0] - n)
+        if (D <= 0).any():
+            r = int(np.flatnonzero(D <= 0)[0])
+            raise np.linalg.LinAlgError(f"constraint row {r} of the step matrix is zero")
+        w = 1.0 / D
+        values = np.bincount(plan["h_dst"], data[plan["h_src"]], minlength=plan["nnz"])
+        values += np.bincount(plan["pair_dst"], g[plan["pair_a"]] * g[plan["pair_b"]] * w[plan["pair_row"]],
+                              minlength=plan["nnz"])
+        upper = sp.csr_matrix((values, plan["indices"], plan["indptr"]), shape=(n, n))
+        self.inner.factorize(upper)
+        self.A, self.G, self.w = A, A[n:, :n].tocsr(), w
+        self.norm_A = float(abs(A).sum(axis=1).max())
+
+    def _solve_regularised(self, R):
+        n, G, w = self.n, self.G, self.w
+        r1, r2 = R[:n], R[n:]
+        x1 = self.inner.solve(r1 + G.T @ (w[:, None] * r2))
+        return np.vstack([x1, w[:, None] * (G @ x1 - r2)])
+
+    def _solve(self, B, refine):
+        X = self._solve_regularised(B)
+        if not refine:
+            self.refinements = 0
+            return X
+        b_norm = np.abs(B).max(axis=0)
+        for k in range(self.max_refinements + 1):
+            R = B - self.A @ X
+            scale = b_norm + self.norm_A * np.abs(X).max(axis=0)
+            err = np.abs(R).max(axis=0) / np.where(scale > 0, scale, 1.0)
+            if (err <= self.backward_error).all() or k == self.max_refinements:
+                break
+            X = X + self._solve_regularised(R)
+        self.refinements = k
+        if (err > 1e-9).any():
+            raise np.linalg.LinAlgError(
+                f"the step system did not converge under refinement (backward error {err.max():.1e}): "
+                "the constraints are (nearly) dependent or H is not positive definite")
+        return X
+
+
+def _penalty_plan(A: sp.csc_matrix, n: int) -> dict:
+    """Index maps that assemble the upper triangle of P = H + Gᵀ W G from A.data.
+
+    Computed once per pattern, so each step assembles P with two bincounts.
+    """
+    A = A.tocsc()
+    A.sort_indices()
+    N = A.shape[0]
+    col = np.repeat(np.arange(N), np.diff(A.indptr))
+    row = A.indices
+    pos = np.arange(A.nnz)
+    h = (row < n) & (col < n) & (row <= col)
+    # G = A[n:, :n] in CSR order: sort its entries by (row, col)
+    gm = (row >= n) & (col < n)
+    g_pos, g_row, g_col = pos[gm], row[gm] - n, col[gm]
+    order = np.lexsort((g_col, g_row))
+    g_pos, g_row, g_col = g_pos[order], g_row[order], g_col[order]
+    starts = np.searchsorted(g_row, np.arange(N - n + 1))
+    # all pairs (a, b) of entries in the same G row with col_a <= col_b
+    pa, pb = [], []
+    counts = np.diff(starts)
+    for k in np.unique(counts):
+        rows_k = np.flatnonzero(counts == k)
+        if k == 0:
+            continue
+        ia, ib = np.triu_indices(k)
+        base = starts[rows_k][:, None]
+        pa.append((base + ia).ravel())
+        pb.append((base + ib).ravel())
+    pa = np.concatenate(pa) if pa else np.zeros(0, np.int64)
+    pb = np.concatenate(pb) if pb else np.zeros(0, np.int64)
+    # the pattern of P: union of H's upper triangle and the pairs
+    pr = np.concatenate([row[h], g_col[pa]])
+    pc = np.concatenate([col[h], g_col[pb]])
+    key = pr.astype(np.int64) * n + pc
+    uniq, dst = np.unique(key, return_inverse=True)
+    P = sp.csr_matrix((np.ones(len(uniq)), (uniq // n, uniq % n)), shape=(n, n))
+    P.sort_indices()
+    # csr_matrix from coo sorts by (row, col), the same order as the sorted keys
+    n_h = int(h.sum())
+    diag_pos = np.full(n, -1)
+    hd = h & (row == col)
+    diag_pos[row[hd]] = pos[hd]
+    if (diag_pos < 0).any():
+        raise HydrostatError(f"the step matrix has no diagonal entry for unknown {int(np.flatnonzero(diag_pos < 0)[0])}")
+    return dict(pattern=(A.indptr.copy(), A.indices.copy()), indptr=P.indptr, indices=P.indices, nnz=len(uniq),
+                h_src=pos[h], h_dst=dst[:n_h], pair_dst=dst[n_h:], pair_a=pa, pair_b=pb, pair_row=g_row[pa],
+                g_pos=g_pos, g_row=g_row, g_col=g_col, diag=diag_pos)
+
+
+def _has_pardiso() -> bool:
+    try:
+        import pypardiso  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def available() -> list[str]:
+    """Solver names usable here, fastest first."""
+    names = (["pardiso"] if _has_pardiso() else []) + ["superlu", "superlu-kkt", "mumps"]
+    return names
+
+
+def make_solver(name: str = "auto", n: int | None = None) -> LinearSolver:
+    """A fresh solver by name for a KKT matrix whose H block has size ``n``.
+
+    'auto' (PARDISO if installed, else SuperLU), 'pardiso' and 'superlu' use
+    :class:`SaddlePoint` and need ``n``; 'superlu-kkt' and 'mumps' factorise
+    the full matrix (reference solvers).
+    """
+    if name == "auto":
+        name = "pardiso" if _has_pardiso() else "superlu"
+    if name in ("pardiso", "superlu"):
+        if n is None:
+            raise HydrostatError(f"solver {name!r} needs the size n of the KKT matrix's H block")
+        if name == "pardiso":
+            try:
+                inner = PardisoCholesky()
+            except ImportError as e:
+                raise HydrostatError(
+                    "solver 'pardiso' needs the package pypardiso (pip install pypardiso); "
+                    "use linear_solver='superlu' instead") from e
+        else:
+            inner = SuperLUCholesky()
+        return SaddlePoint(n, inner)
+    if name == "superlu-kkt":
+        return SuperLU()
+    if name in ("mumps", "ldl", "csparse", "qr"):
+        return CasadiLinsol(name)
+    raise HydrostatError(f"unknown linear solver {name!r}; choose one of: auto, {', '.join(available())}")

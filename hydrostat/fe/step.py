@@ -1,0 +1,323 @@
+r"""The linearised backward-Euler step with constraints (SPEC §1).
+
+One step from (q, u) solves
+
+    [ M̂  −Gᵀ ] [u⁺]   [ M u + h f_e(q) + h A(q) a + h f_ext ]
+    [ G   0  ] [λ ] = [ (V₀ − V(q)) / h                      ]
+
+with M̂ = (1 + hα) M + (hβ + h²) K_t + h² K_f(a_K), then q⁺ = q + h u⁺.
+K_t is the tissue tangent stiffness, K_f the fibre stiffness (linear in the
+activation a_K it is evaluated at), G the element-volume gradients and λ the
+constraint impulses (pressure p_e = λ_e / h).
+
+Why this right-hand side: it is exactly one Newton iteration, started from
+(u⁺, λ) = (0, 0), on the fully implicit residual of :mod:`hydrostat.fe.symbolic`,
+
+    R_u = M(u⁺ − u) − h[f_e(q + h u⁺) + A(q + h u⁺) a − D(q) u⁺ + f_ext] − G(q + h u⁺)ᵀ λ
+    R_λ = (V(q + h u⁺) − V₀) / h,
+
+so the numeric step and the symbolic transcription are one discretisation.
+(It equals Baraff–Witkin's form M̂ Δu = h(f + h K u) with u⁺ = u + Δu; the
+constraint row carries full position-drift correction.)
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from .assembly import Discretisation
+from .element import gauss_points
+from ..errors import HydrostatError, SimulationError
+from .linsolve import make_solver
+
+
+@dataclass(frozen=True)
+class StepSettings:
+    """Settings of the forward step."""
+
+    h: float = 0.01
+    """Time step, s (the paper: 10 ms)."""
+    linear_solver: str = "auto"
+    """Sparse direct solver: 'auto', 'superlu', 'mumps', 'ldl', 'pardiso'."""
+    max_speed: float = 100.0
+    """A nodal speed above this (m/s) is taken as divergence and stops the run."""
+    volume_tolerance: float = 1e-9
+    """Hard constraints: after the linearised step, chord iterations with the same
+    factorisation drive every element volume to within this relative error of
+    rest (the implicit constraint V(q + h u⁺) = V₀). The linearised step alone
+    leaves an O((h u⁺/L)²) error; 0 iterations reproduce the paper's step."""
+    constraint_iterations: int = 8
+    """Maximum chord iterations for ``volume_tolerance`` (0 disables them)."""
+    fibre_stiffness: str = "nonnegative"
+    """'exact': M̂ holds the full fibre tangent (the step is one Newton iteration on
+    the implicit residual). 'nonnegative': the negative axial stiffness of segments
+    on a falling limb of f_L is left out of M̂ (a quasi-Newton step with the same
+    right-hand side): stable when strongly activated fibres are stretched."""
+
+
+@dataclass
+class State:
+    """Positions x (N, 3) and velocities u (N, 3, zero on fixed nodes) at time t."""
+
+    t: float
+    x: np.ndarray
+    u: np.ndarray
+    a: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """Activations applied in the step that led here."""
+    constraint_impulse: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """λ of that step, one per hard constraint."""
+
+    def copy(self) -> "State":
+        return State(self.t, self.x.copy(), self.u.copy(), self.a.copy(), self.constraint_impulse.copy())
+
+
+@dataclass
+class StepTimings:
+    assembly: float = 0.0
+    factor: float = 0.0
+    solve: float = 0.0
+
+
+class LinearisedStep:
+    """The factorised step system at one state, reusable for many right-hand sides.
+
+    ``rhs0`` is the right-hand side at a = 0 and ``rhs_activation`` (n+c, m)
+    the extra right-hand side per unit activation, so that the step's solution
+    is affine in a: u⁺ = u₀ + H_u a (SPEC §2).
+    """
+
+    def __init__(self, disc: Discretisation, state: State, stiffness_activation: np.ndarray, h: float,
+                 solver, f_ext: np.ndarray | None = None, fibre_stiffness: str = "exact"):
+        t0 = time.perf_counter()
+        self.disc, self.state, self.h = disc, state, h
+        model = disc.model
+        alpha, beta = model.damping.alpha, model.damping.beta
+        x = state.x
+        self.tissue = tissue = disc.tissue(x)
+        self.fib = fib = disc.fibres(x)
+        aK = np.asarray(stiffness_activation, dtype=float)
+        cM, cK = 1.0 + h * alpha, h * beta + h * h
+        el_blocks = cK * tissue.K
+        if disc.mass_blocks is not None:
+            el_blocks = el_blocks + cM * disc.mass_blocks
+        seg_blocks = (h * h) * disc.fibre_stiffness_blocks(fib, aK, nonnegative=fibre_stiffness == "nonnegative")
+        hard = disc.n_constraints > 0
+        dV = tissue.dV if hard else np.zeros((disc.n_elements, 24))
+        self.matrix = disc.kkt_matrix(cM * disc.mass_diag, el_blocks, seg_blocks, dV)
+        # right-hand side at a = 0
+        f = tissue.f + disc.scatter_full(disc.segments.max_force[:, None] * fib.fp) if disc.n_segments else tissue.f
+        if f_ext is not None:
+            f = f + f_ext
+        u = disc.reduce(state.u.ravel())
+        Mu = disc.M @ u
+        g = np.asarray(model.gravity, dtype=float)
+        if g.any():
+            f = f + self._gravity_force(g)
+        rhs = np.zeros(disc.kkt_size)
+        rhs[: disc.n] = Mu + h * disc.reduce(f)
+        if hard:
+            rhs[disc.n :] = (disc.V0 - tissue.V) / h
+        self.rhs0 = rhs
+        self._A = None
+        self.timings = StepTimings(assembly=time.perf_counter() - t0)
+        t1 = time.perf_counter()
+        self.solver = solver
+        solver.factorize(self.matrix)
+        self.timings.factor = time.perf_counter() - t1
+
+    def _gravity_force(self, g):
+        disc = self.disc
+        return disc.expand(disc.M @ np.tile(g, len(disc.free_nodes)))
+
+    @property
+    def activation_forces(self) -> np.ndarray:
+        """A(q) (3N, m): nodal forces of each exciter at full activation."""
+        if self._A is None:
+            self._A = self.disc.activation_force_matrix(self.fib)
+        return self._A
+
+    @property
+    def rhs_activation(self) -> np.ndarray:
+        disc = self.disc
+        out = np.zeros((disc.kkt_size, disc.m))
+        out[: disc.n] = self.h * self.activation_forces[disc.free_dofs_full]
+        return out
+
+    def solve(self, rhs: np.ndarray, refine: bool = True) -> np.ndarray:
+        """The step's solution (u⁺, −λ) for one or several right-hand sides (columns)."""
+        t = time.perf_counter()
+        sol = self.solver.solve(rhs, refine)
+        self.timings.solve += time.perf_counter() - t
+        return sol
+
+    def activation_response(self) -> tuple[np.ndarray, np.ndarray]:
+        """(x₀, H) with the step's solution x(a) = x₀ + H a exactly (SPEC §2).
+
+        x = (u⁺, −λ) stacks velocities on the free dofs and constraint
+        multipliers; x₀ (n + c,) solves the step at a = 0 and column j of H
+        (n + c, m) the right-hand side (h A(q) e_j, 0). One multi-right-hand-side
+        solve with this step's factorisation: m + 1 back-solves.
+        """
+        X = self.solve(np.column_stack([self.rhs0, self.rhs_activation]))
+        return X[:, 0], X[:, 1:]
+
+    def rhs(self, a: np.ndarray) -> np.ndarray:
+        """Right-hand side for activations a, from the fibre forces directly."""
+        disc = self.disc
+        r = self.rhs0.copy()
+        if disc.m:
+            fa = disc.scatter_full((disc.segments.max_force * disc.segment_activation(a))[:, None] * self.fib.fa)
+            r[: disc.n] += self.h * disc.reduce(fa)
+        return r
+
+    def advance(self, sol: np.ndarray, a: np.ndarray) -> State:
+        """The state after the step with solution ``sol`` = (u⁺, −λ)."""
+        disc, h = self.disc, self.h
+        u_full = disc.expand(sol[: disc.n]).reshape(-1, 3)
+        x_new = self.state.x + h * u_full
+        return State(self.state.t + h, x_new, u_full, np.asarray(a, dtype=float).copy(), -sol[disc.n :].copy())
+
+
+class Simulator:
+    """Forward dynamics of a model: ``step(a)`` advances the state by h.
+
+    A step that produces non-finite numbers or a diverging speed raises
+    :class:`SimulationError`; the simulator's state stays at the last good
+    step (``error.last_good_state``), so nothing finished is lost.
+    """
+
+    def __init__(self, model, settings: StepSettings = StepSettings(), jit: bool = True,
+                 discretisation: Discretisation | None = None):
+        if settings.fibre_stiffness not in ("exact", "nonnegative"):
+            raise HydrostatError(f"fibre_stiffness must be 'exact' or 'nonnegative', got {settings.fibre_stiffness!r}")
+        self.settings = settings
+        self.disc = discretisation or Discretisation(model, jit=jit)
+        self.model = model
+        self.solver = make_solver(settings.linear_solver, n=self.disc.n)
+        N = self.disc.n_nodes
+        self.state = State(0.0, model.mesh.nodes.copy(), np.zeros((N, 3)), np.zeros(self.disc.m),
+                           np.zeros(self.disc.n_constraints))
+        self.steps_taken = 0
+        self.last_step: LinearisedStep | None = None
+        self._gauss = gauss_points()[0]
+
+    @property
+    def m(self) -> int:
+        return self.disc.m
+
+    def linearise(self, stiffness_activation=None, f_ext=None) -> LinearisedStep:
+        """Factorise the step system at the current state."""
+        aK = self.state.a if stiffness_activation is None else stiffness_activation
+        if len(aK) != self.m:
+            aK = np.zeros(self.m)
+        return LinearisedStep(self.disc, self.state, aK, self.settings.h, self.solver, f_ext,
+                              self.settings.fibre_stiffness)
+
+    def step(self, a=None, f_ext: np.ndarray | None = None, stiffness_activation=None) -> State:
+        """Advance by one step with activations ``a`` (m,), default all zero.
+
+        ``f_ext`` (3N,) are external nodal forces held over the step;
+        ``stiffness_activation`` sets the activation at which the fibre
+        stiffness enters M̂ (default: ``a``, the consistent linearisation; the
+        tracking controller uses the previous step's activation, and replaying
+        its run passes that to reproduce it).
+        """
+        a = self.check_activation(a)
+        aK = a if stiffness_activation is None else stiffness_activation
+
+        def solve():
+            ls = self.linearise(aK, f_ext)
+            return ls, ls.solve(ls.rhs(a)), a
+
+        return self.guarded(solve)
+
+    def check_activation(self, a) -> np.ndarray:
+        """``a`` as a float vector of length m, or a clear error naming the exciters."""
+        a = np.zeros(self.m) if a is None else np.asarray(a, dtype=float).ravel()
+        if a.shape != (self.m,):
+            raise HydrostatError(
+                f"activation vector has {a.size} entries, the model has {self.m} exciters: {self.model.exciter_names}"
+            )
+        if not np.isfinite(a).all():
+            raise HydrostatError(f"activation vector has non-finite entries: {a}")
+        return a
+
+    def guarded(self, solve) -> State:
+        """Run ``solve() -> (LinearisedStep, solution, a)``, finish the step and commit it.
+
+        Any numerical failure (non-finite numbers, a singular system, an
+        inverted element, a diverging speed) raises :class:`SimulationError`
+        with the simulator left at the last good state. Callers that solve the
+        step system themselves (the tracking controller) use this too.
+        """
+        good = self.state.copy()
+        try:
+            with np.errstate(divide="raise", over="raise", invalid="raise"):
+                ls, sol, a = solve()
+                sol = self._project_volumes(ls, sol)
+            new = ls.advance(sol, a)
+            self._check(new)
+        except (FloatingPointError, ArithmeticError, RuntimeError, np.linalg.LinAlgError, ValueError) as e:
+            self.state = good
+            raise SimulationError(
+                f"step {self.steps_taken} (t = {good.t:.4f} s) failed: {e}; the simulator keeps the state at "
+                f"t = {good.t:.4f} s", self.steps_taken, good) from e
+        self.state = new
+        self.last_step = ls
+        self.steps_taken += 1
+        return new
+
+    def _project_volumes(self, ls: LinearisedStep, sol: np.ndarray) -> np.ndarray:
+        """Chord iterations on R_λ = (V(q + h u⁺) − V₀)/h = 0 with the step's factorisation.
+
+        Each solves [M̂ Gᵀ; G 0] [δu; δμ] = [0; −R_λ]: the M̂-weighted smallest
+        velocity correction that removes the remaining volume error.
+        """
+        disc, h = self.disc, self.settings.h
+        if disc.n_constraints == 0 or self.settings.constraint_iterations == 0:
+            return sol
+        V0, mesh, x0 = disc.V0, self.model.mesh, self.state.x
+        rhs = np.zeros(disc.kkt_size)
+        for _ in range(self.settings.constraint_iterations):
+            V = mesh.element_volumes(x0 + h * disc.expand(sol[: disc.n]).reshape(-1, 3))
+            err = V0 - V
+            if np.abs(err / V0).max() <= self.settings.volume_tolerance:
+                break
+            rhs[disc.n :] = err / h
+            sol = sol + ls.solve(rhs, refine=False)
+        return sol
+
+    def _check(self, s: State):
+        if not (np.isfinite(s.x).all() and np.isfinite(s.u).all()):
+            node = int(np.flatnonzero(~np.isfinite(s.u).all(axis=1) | ~np.isfinite(s.x).all(axis=1))[0])
+            raise FloatingPointError(f"non-finite position or velocity at node {self.model.mesh.node_name(node)}")
+        mesh = self.model.mesh
+        det = mesh.jacobian_determinants(self._gauss, s.x).min(axis=1)
+        if (det <= 0).any():
+            e = int(np.argmin(det))
+            raise FloatingPointError(
+                f"element {mesh.element_name(e)} inverted (det J = {det[e]:.3g} at a quadrature point, "
+                f"nodes {mesh.elements[e].tolist()}): the step was too violent for the mesh; "
+                "ramp the activations up or take a smaller step h")
+        speed = np.linalg.norm(s.u, axis=1)
+        if speed.max() > self.settings.max_speed:
+            node = int(speed.argmax())
+            raise FloatingPointError(
+                f"node {self.model.mesh.node_name(node)} reached {speed.max():.3g} m/s "
+                f"(limit max_speed = {self.settings.max_speed} m/s): the simulation diverges"
+            )
+
+    # -- energies ---------------------------------------------------------------
+    def kinetic_energy(self, state: State | None = None) -> float:
+        s = self.state if state is None else state
+        u = self.disc.reduce(s.u.ravel())
+        return 0.5 * float(u @ (self.disc.M @ u))
+
+    def strain_energy(self, state: State | None = None) -> float:
+        s = self.state if state is None else state
+        return self.disc.tissue(s.x).energy
+
+    def with_settings(self, **kw) -> "Simulator":
+        return Simulator(self.model, replace(self.settings, **kw), discretisation=self.disc)

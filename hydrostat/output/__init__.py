@@ -1,0 +1,1 @@
+"""What a run leaves behind: run records, figures, model pictures, ParaView files, summaries."""

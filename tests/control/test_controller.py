@@ -1,0 +1,330 @@
+"""The tracking controller: its linear response, its QP, its terms and its tracking."""
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from hydrostat.control.controller import ControllerSettings
+from hydrostat.errors import HydrostatError
+from hydrostat.control.qp import QP_SOLVERS, ActivationProblem, ActivationSolver
+from hydrostat.output.run import TrackingWarning, replay, track
+from hydrostat.fe.step import Simulator, StepSettings
+from hydrostat.fe.symbolic import step_residual
+from hydrostat.control.targets import Targets
+from hydrostat.control.terms import L1, L2, Bounds, Effort, MotionTarget, Paralysis, Term
+from problems.beam import beam
+from problems.tasks import get_task
+
+
+@pytest.fixture(scope="module")
+def moving():
+    """A beam in motion with some muscles active (a realistic linearisation point)."""
+    model = beam(divisions=(6, 2, 2), longitudinal_force=0.3, transverse_force=0.3, vertical_force=0.3)
+    sim = Simulator(model, StepSettings(fibre_stiffness="exact"))  # the exact Newton linearisation
+    a = np.array([0.4, 0.1, 0.0, 0.2, 0.3, 0.0, 0.1])
+    for _ in range(4):
+        sim.step(a)
+    return sim
+
+
+def _response(sim, a_prev):
+    ls = sim.linearise(stiffness_activation=a_prev)
+    return ls.activation_response()
+
+
+def test_h_u_equals_finite_differences_of_the_step(moving):
+    """Without the volume chord iterations the step is affine in a, so central
+    differences (any δ) equal H_u up to rounding / δ."""
+    sim = moving.with_settings(constraint_iterations=0)
+    sim.state = moving.state.copy()
+    a_prev = sim.state.a
+    x0, H = _response(sim, a_prev)
+    n, start = sim.disc.n, sim.state.copy()
+    a = np.full(sim.m, 0.3)
+    d = 1e-3
+    for j in range(sim.m):
+        u = []
+        for s in (+1, -1):
+            sim.state = start.copy()
+            e = a.copy()
+            e[j] += s * d
+            u.append(sim.disc.reduce(sim.step(e, stiffness_activation=a_prev).u.ravel()))
+        fd = (u[0] - u[1]) / (2 * d)
+        assert np.abs(fd - H[:n, j]).max() <= 1e-8 * np.abs(H[:n]).max(), j
+    sim.state = start
+
+
+def test_volume_iterations_change_the_response_only_at_second_order(moving):
+    """With the chord iterations on (the default), the full step's derivative
+    differs from H_u by the curvature of the volume constraint, O(h|u⁺|/L)."""
+    sim = moving
+    start, a_prev = sim.state.copy(), sim.state.a
+    _, H = _response(sim, a_prev)
+    n, d, j = sim.disc.n, 1e-4, 0
+    u = []
+    for s in (+1, -1):
+        sim.state = start.copy()
+        e = np.full(sim.m, 0.3)
+        e[j] += s * d
+        u.append(sim.disc.reduce(sim.step(e, stiffness_activation=a_prev).u.ravel()))
+    sim.state = start
+    fd = (u[0] - u[1]) / (2 * d)
+    rel = np.abs(fd - H[:n, j]).max() / np.abs(H[:n, j]).max()
+    assert rel < 2e-2
+
+
+def test_h_u_equals_ad_jacobian_of_the_symbolic_step(moving):
+    """H_u = −(∂R/∂(u⁺, λ))⁻¹ ∂R/∂a at (u⁺, λ) = 0, a = a_prev, by CasADi AD of the
+    symbolic residual: the controller's response is the implicit-function derivative."""
+    sim = moving
+    d = sim.disc
+    a_prev = sim.state.a
+    R = step_residual(d, sim.settings.h)
+    q, u = d.reduce(sim.state.x.ravel()), d.reduce(sim.state.u.ravel())
+    un, lm, a = ca.MX.sym("un", d.n), ca.MX.sym("lm", d.n_constraints), ca.MX.sym("a", d.m)
+    r = ca.vertcat(*R(q, u, un, lm, a, np.zeros(d.n)))
+    F = ca.Function("F", [un, lm, a], [ca.jacobian(r, ca.vertcat(un, lm)), ca.jacobian(r, a)])
+    J, Ja = F(np.zeros(d.n), np.zeros(d.n_constraints), a_prev)
+    H_ad = np.linalg.solve(np.asarray(J.full()), -np.asarray(Ja.full()))
+    _, H = _response(sim, a_prev)
+    n = d.n
+    assert np.abs(H_ad[:n] - H[:n]).max() <= 1e-9 * np.abs(H[:n]).max()
+
+
+def _problem_data(sim, targets, v_star):
+    ls = sim.linearise(stiffness_activation=sim.state.a)
+    x0, H = ls.activation_response()
+    J = targets.matrix(sim.disc.n_nodes)[:, sim.disc.free_dofs_full]
+    return J @ H[: sim.disc.n], v_star - J @ x0[: sim.disc.n]
+
+
+@pytest.fixture(scope="module")
+def qp_data(moving):
+    sim = moving
+    tip = sim.model.node_sets["tip"]
+    targets = Targets.of_nodes(tip)
+    rng = np.random.default_rng(7)
+    H_m, v_bar = _problem_data(sim, targets, 0.05 * rng.standard_normal(len(targets)))
+    return sim, targets, H_m, v_bar
+
+
+def _solve(qp_data, terms, solver="qpoases"):
+    sim, targets, H_m, v_bar = qp_data
+    pb = ActivationProblem(terms, sim.model.exciter_names, np.ones(sim.m), targets, 0.01)
+    return ActivationSolver(pb, solver, fallbacks=()).solve(H_m, v_bar, np.zeros(sim.m))
+
+
+@pytest.mark.parametrize("solver", [s for s in QP_SOLVERS if s != "qpoases"] + ["ipopt"])
+def test_qp_solvers_agree_with_qpoases(qp_data, solver):
+    """Active-set (qpOASES, DAQP), ADMM (OSQP), proximal (proxQP), simplex-type
+    (HiGHS) and interior point (Ipopt) reach the same minimiser to within their
+    tolerances: 1e-6 in activation (tolerances set to 1e-10 in hydrostat.control.qp)."""
+    terms = [MotionTarget(1.0), L2(1e-4)]
+    ref = _solve(qp_data, terms)
+    out = _solve(qp_data, terms, solver)
+    assert ref.a.max() > 0.05  # the case is not trivial: some muscles active
+    np.testing.assert_allclose(out.a, ref.a, rtol=0, atol=1e-6)
+
+
+def test_qp_matches_the_kkt_conditions(qp_data):
+    """Projected-gradient optimality of the box QP, independent of any solver:
+    ∇f = 0 on free activations, ≥ 0 at the lower bound, ≤ 0 at the upper."""
+    sim, targets, H_m, v_bar = qp_data
+    w_a = 1e-4
+    a = _solve(qp_data, [MotionTarget(1.0), L2(w_a)]).a
+    grad = -H_m.T @ (v_bar - H_m @ a) + w_a * a
+    scale = np.abs(H_m.T @ v_bar).max()
+    free = (a > 1e-9) & (a < 1 - 1e-9)
+    assert np.abs(grad[free]).max(initial=0) < 1e-8 * scale
+    assert (grad[a <= 1e-9] > -1e-8 * scale).all()
+    assert (grad[a >= 1 - 1e-9] < 1e-8 * scale).all()
+
+
+def test_paralysis_pins_a_muscle_at_zero(qp_data):
+    sim = qp_data[0]
+    free = _solve(qp_data, [MotionTarget(1.0), L2(1e-4)]).a
+    j = int(np.argmax(free))
+    name = sim.model.exciter_names[j]
+    pinned = _solve(qp_data, [MotionTarget(1.0), L2(1e-4), Paralysis(name)]).a
+    assert free[j] > 0.05 and pinned[j] == 0.0
+    capped = _solve(qp_data, [MotionTarget(1.0), L2(1e-4), Bounds(upper={name: 0.5 * free[j]})]).a
+    assert capped[j] <= 0.5 * free[j] + 1e-12
+
+
+def test_larger_l2_weight_lowers_the_activation_norm(qp_data):
+    norms = [np.linalg.norm(_solve(qp_data, [MotionTarget(1.0), L2(w)]).a) for w in (1e-6, 1e-4, 1e-2, 1.0)]
+    assert all(b < a for a, b in zip(norms, norms[1:]))
+
+
+def test_l1_and_effort_terms_act_as_defined(qp_data):
+    sim = qp_data[0]
+    base = _solve(qp_data, [MotionTarget(1.0), L2(1e-4)]).a
+    j = int(np.argmax(base))
+    name = sim.model.exciter_names[j]
+    penalised = _solve(qp_data, [MotionTarget(1.0), L2(1e-4), L1({name: 1e-2})]).a
+    assert penalised[j] < base[j]
+    force = np.ones(sim.m)
+    force[j] = 100.0  # a muscle that is expensive in force units
+    sim_, targets, H_m, v_bar = qp_data
+    pb = ActivationProblem([MotionTarget(1.0), Effort(1e-6)], sim.model.exciter_names, force, targets, 0.01)
+    costly = ActivationSolver(pb).solve(H_m, v_bar, np.zeros(sim.m)).a
+    pb0 = ActivationProblem([MotionTarget(1.0), Effort(1e-6)], sim.model.exciter_names, np.ones(sim.m), targets, 0.01)
+    cheap = ActivationSolver(pb0).solve(H_m, v_bar, np.zeros(sim.m)).a
+    assert costly[j] < cheap[j]
+
+
+def test_a_user_term_in_a_few_lines_changes_the_solution(qp_data):
+    """The README's example: a term written outside the library."""
+
+    class Reward(Term):
+        """Reward one exciter linearly (negative cost)."""
+
+        def __init__(self, name, weight):
+            self.name, self.weight = name, weight
+
+        def _objective(self, ctx):
+            return -self.weight * ctx.a[ctx.index(self.name)]
+
+    sim = qp_data[0]
+    base = _solve(qp_data, [MotionTarget(1.0), L2(1e-4)]).a
+    j = int(np.argmin(base))
+    name = sim.model.exciter_names[j]
+    rewarded = _solve(qp_data, [MotionTarget(1.0), L2(1e-4), Reward(name, 1e-3)]).a
+    assert rewarded[j] > base[j] + 1e-3
+
+
+def test_unknown_exciter_name_lists_the_valid_ones(qp_data):
+    with pytest.raises(HydrostatError, match="UL_L, UL_R"):
+        _solve(qp_data, [MotionTarget(1.0), Paralysis("GGP")])
+
+
+def test_unknown_solver_lists_the_valid_ones(qp_data):
+    sim, targets, *_ = qp_data
+    pb = ActivationProblem([MotionTarget()], sim.model.exciter_names, np.ones(sim.m), targets, 0.01)
+    with pytest.raises(HydrostatError, match="qpoases.*ipopt"):
+        ActivationSolver(pb, "cplex")
+
+
+def test_failing_solver_falls_back_and_logs(qp_data, monkeypatch):
+    sim, targets, H_m, v_bar = qp_data
+    pb = ActivationProblem([MotionTarget(1.0), L2(1e-4)], sim.model.exciter_names, np.ones(sim.m), targets, 0.01)
+    s = ActivationSolver(pb, "osqp", fallbacks=("qpoases",))
+    broken = ca.qpsol("broken", "osqp", pb.nlp, {"osqp": {"verbose": False, "max_iter": 1}, "error_on_fail": False})
+    s._solvers["osqp"] = broken
+    out = s.solve(H_m, v_bar, np.zeros(sim.m), step=3)
+    assert out.solver == "qpoases" and out.failures
+    assert any("osqp failed" in m for m in s.log) and any("fell back to qpoases" in m for m in s.log)
+
+
+# -- tracking -----------------------------------------------------------------------
+def _beam_for_tracking():
+    return beam(longitudinal_force=2.0, transverse_force=2.0, vertical_force=2.0)
+
+
+#: the beam's muscles are 10× weaker and it has 3 target rows, not 42: its
+#: regulariser weight is correspondingly smaller (problems.tasks.controller_defaults)
+BEAM = ControllerSettings(w_a=1e-5)
+
+
+def _tip_centre(model):
+    """The centre node of the beam's tip face."""
+    X = model.mesh.nodes
+    tip = model.node_sets["tip"]
+    return tip[np.argmin(np.linalg.norm(X[tip, 1:], axis=1))]
+
+
+class _CentreTask:
+    """A task's motion applied to one node (a target that the beam can reach exactly)."""
+
+    def __init__(self, task, node):
+        self.task, self.name, self.duration = task, task.name, task.duration
+        self.nodes = np.array([node])
+
+    def position(self, t):
+        return np.asarray(self.task.position(t)).mean(axis=-2, keepdims=True)
+
+
+@pytest.mark.parametrize("name", ["upward-bending", "left-lateral-bending", "protrusion"])
+def test_beam_tip_follows_the_target(name):
+    """The tip centre follows each task's path with RMS error < 10 % of the
+    peak displacement, and the controlled run is reproduced open loop."""
+    model = _beam_for_tracking()
+    task = _CentreTask(get_task(name, model), _tip_centre(model))
+    sim = Simulator(model)
+    rec = track(sim, task, settings=BEAM, progress=False, frames=False)
+    assert rec.rms_tip_error < 0.10 * rec.peak_displacement
+    A = np.asarray(rec.activations)
+    assert (A >= 0).all() and (A <= 1).all()
+    states = replay(Simulator(model), rec)
+    worst = max(np.abs(s.x - x).max() for s, x in zip(states, rec.positions))
+    assert worst < 1e-6
+
+
+def test_rigid_tip_face_targets_leave_a_shape_error():
+    """All 25 tip-face nodes asked to translate rigidly: the beam must deform
+    its cross-section (incompressible), so the error is small but not zero —
+    the paper's observation for the tongue tip."""
+    model = _beam_for_tracking()
+    task = get_task("protrusion", model)
+    rec = track(Simulator(model), task, settings=BEAM, progress=False, frames=False, warn_ratio=1.0)
+    assert 0.02 * rec.peak_displacement < rec.rms_tip_error < 0.25 * rec.peak_displacement
+
+
+def test_unreachable_target_gives_bounded_activations_and_a_warning():
+    model = _beam_for_tracking()
+    node = _tip_centre(model)
+    far = model.mesh.nodes[node] + np.array([0.0, 0.0, 0.10])  # 10 cm above the tip
+
+    class Far:
+        name, duration, nodes = "far", 0.2, np.array([node])
+
+        def position(self, t):
+            s = min(t / 0.2, 1.0)
+            return (1 - s) * model.mesh.nodes[[node]] + s * far[None]
+
+    with pytest.warns(TrackingWarning, match="RMS tip error"):
+        rec = track(Simulator(model), Far(), settings=BEAM, progress=False, frames=False)
+    A = np.asarray(rec.activations)
+    assert (A >= 0).all() and (A <= 1).all() and np.isfinite(A).all()
+    assert A.max() == pytest.approx(1.0)  # it tries as hard as the bounds allow
+
+
+def test_interrupted_run_continues_to_the_same_result(tmp_path):
+    model = _beam_for_tracking()
+    task = _CentreTask(get_task("upward-bending", model), _tip_centre(model))
+    full = track(Simulator(model), task, settings=BEAM, steps=30, progress=False, frames=False)
+    out = tmp_path / "run"
+    track(Simulator(model), task, settings=BEAM, out=out, steps=12, progress=False, checkpoint_every=5)
+    resumed = track(Simulator(model), task, settings=BEAM, out=out, steps=30, progress=False, resume=True)
+    assert resumed.n_steps == 30
+    np.testing.assert_allclose(np.asarray(resumed.positions), np.asarray(full.positions), rtol=0, atol=1e-9)
+    header = (out / "activations.csv").read_text().splitlines()[0]
+    assert header == "time," + ",".join(model.exciter_names)
+    assert len((out / "activations.csv").read_text().splitlines()) == 31
+    import json
+
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["peak_activation"]) == set(model.exciter_names)
+    assert all(0 <= v <= 1 for v in summary["peak_activation"].values())
+    assert summary["rms_tip_error_m"] > 0
+    from hydrostat.output.vtk import read_pvd
+
+    assert len(read_pvd(out / "frames.pvd")) == 31
+
+
+def test_direction_targets_are_projections_of_node_targets(moving):
+    """J_m is general: a row along direction d equals d · (the x, y, z rows) — an identity."""
+    sim = moving
+    node = int(sim.model.node_sets["tip"][0])
+    d = np.array([0.3, -0.5, 0.8])
+    xyz = Targets.of_nodes([node])
+    along = Targets.along([node], d)
+    J_xyz = xyz.matrix(sim.disc.n_nodes)[:, sim.disc.free_dofs_full]
+    J_d = along.matrix(sim.disc.n_nodes)[:, sim.disc.free_dofs_full]
+    _, H = _response(sim, sim.state.a)
+    Hn = H[: sim.disc.n]
+    np.testing.assert_allclose((J_d @ Hn)[0], (d / np.linalg.norm(d)) @ (J_xyz @ Hn), rtol=0,
+                               atol=1e-12 * np.abs(J_xyz @ Hn).max())
+    assert along.measure(sim.state.x)[0] == pytest.approx(sim.state.x[node] @ d / np.linalg.norm(d), abs=1e-15)
+    with pytest.raises(HydrostatError, match="not in the mesh"):
+        Targets.of_nodes([10 ** 6]).matrix(sim.disc.n_nodes)

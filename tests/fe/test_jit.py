@@ -1,0 +1,29 @@
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from hydrostat.fe import jit
+
+
+def test_compiled_kernel_is_cached_outside_the_working_tree(tmp_path, monkeypatch):
+    monkeypatch.setenv("HYDROSTAT_CACHE_DIR", str(tmp_path / "cache"))
+    x = ca.SX.sym("x", 3)
+    f = ca.Function("jit_probe", [x], [ca.sin(x) * ca.sumsqr(x)])
+    g = jit.compile_function(f)
+    files = list((tmp_path / "cache").glob("jit_probe-*.so"))
+    assert len(files) == 1
+    assert not list(Path.cwd().glob("jit_probe*"))
+    v = np.array([0.3, -1.2, 2.0])
+    np.testing.assert_allclose(np.asarray(g(v)).ravel(), np.asarray(f(v)).ravel(), rtol=1e-14)
+    stamp = files[0].stat().st_mtime_ns
+    jit.compile_function(f)  # second build: loaded from the cache, not recompiled
+    assert files[0].stat().st_mtime_ns == stamp
+    assert len(list((tmp_path / "cache").glob("*.so"))) == 1
+
+
+def test_uncompiled_fallback_when_disabled(monkeypatch):
+    monkeypatch.setenv("HYDROSTAT_NO_JIT", "1")
+    x = ca.SX.sym("x")
+    f = ca.Function("nojit_probe", [x], [2 * x])
+    assert jit.compile_function(f) is f
