@@ -1,0 +1,112 @@
+"""Checks at the boundaries: every number a user gives is checked where it enters.
+
+Each check returns the value (converted) or raises :class:`ParameterError`
+naming the parameter, the value, the allowed range and what the parameter
+means, so a mistyped weight never becomes a plausible-looking run. Settings
+dataclasses call these from ``__post_init__``, term constructors from
+``__init__`` and the CLI before anything is built.
+"""
+from __future__ import annotations
+
+import math
+import numbers
+from typing import Iterable
+
+import numpy as np
+
+from .errors import HydrostatError
+
+
+class ParameterError(HydrostatError, ValueError):
+    """A parameter value is outside what it can mean."""
+
+    def __init__(self, name: str, value, allowed: str, meaning: str = ""):
+        self.name, self.value, self.allowed = name, value, allowed
+        what = f" ({meaning})" if meaning else ""
+        super().__init__(f"{name} = {value!r} is not allowed: {name}{what} must be {allowed}")
+
+
+def real(name: str, value, meaning: str = "", *, minimum: float | None = None, maximum: float | None = None,
+         strict_minimum: bool = False, allowed: str | None = None) -> float:
+    """A finite real number within [minimum, maximum] (``strict_minimum``: > minimum)."""
+    def fail():
+        rng = allowed or _describe(minimum, maximum, strict_minimum)
+        raise ParameterError(name, value, rng, meaning)
+
+    if isinstance(value, bool) or not isinstance(value, (numbers.Real, np.floating, np.integer)):
+        if isinstance(value, str):
+            try:
+                value_f = float(value)
+            except ValueError:
+                fail()
+        else:
+            fail()
+    else:
+        value_f = float(value)
+    if not math.isfinite(value_f):
+        fail()
+    if minimum is not None and (value_f < minimum or (strict_minimum and value_f == minimum)):
+        fail()
+    if maximum is not None and value_f > maximum:
+        fail()
+    return value_f
+
+
+def nonnegative(name: str, value, meaning: str = "", maximum: float | None = None) -> float:
+    return real(name, value, meaning, minimum=0.0, maximum=maximum)
+
+
+def positive(name: str, value, meaning: str = "", maximum: float | None = None) -> float:
+    return real(name, value, meaning, minimum=0.0, strict_minimum=True, maximum=maximum)
+
+
+def integer(name: str, value, meaning: str = "", *, minimum: int | None = None, maximum: int | None = None) -> int:
+    """An integer (a float with an integral value is accepted) within [minimum, maximum]."""
+    ok = isinstance(value, (numbers.Integral, np.integer)) and not isinstance(value, bool)
+    if not ok and isinstance(value, (float, np.floating)) and math.isfinite(value) and float(value).is_integer():
+        ok = True
+    if not ok or (minimum is not None and value < minimum) or (maximum is not None and value > maximum):
+        rng = "an integer" + (f" ≥ {minimum}" if minimum is not None else "") + \
+              (f" and ≤ {maximum}" if maximum is not None else "")
+        raise ParameterError(name, value, rng, meaning)
+    return int(value)
+
+
+def choice(name: str, value, options: Iterable[str], meaning: str = "") -> str:
+    options = tuple(options)
+    if value not in options:
+        raise ParameterError(name, value, "one of " + ", ".join(repr(o) for o in options), meaning)
+    return value
+
+
+def reals(name: str, values, meaning: str = "", *, minimum: float | None = None, maximum: float | None = None,
+          shape: tuple[int, ...] | None = None) -> np.ndarray:
+    """A finite float array (of ``shape`` if given) with every entry within [minimum, maximum]."""
+    try:
+        arr = np.asarray(values, dtype=float)
+    except (TypeError, ValueError):
+        raise ParameterError(name, values, "an array of real numbers", meaning) from None
+    if shape is not None and arr.shape != shape:
+        raise ParameterError(name, f"array of shape {arr.shape}", f"of shape {shape}", meaning)
+    bad = ~np.isfinite(arr)
+    if minimum is not None:
+        bad |= arr < minimum
+    if maximum is not None:
+        bad |= arr > maximum
+    if bad.any():
+        i = np.unravel_index(int(np.flatnonzero(bad.ravel())[0]), arr.shape) if arr.ndim else ()
+        where = f"{name}[{', '.join(map(str, i))}]" if arr.ndim else name
+        raise ParameterError(where, arr[i].item() if arr.ndim else arr.item(),
+                             "finite" + (" and " + _describe(minimum, maximum, False) if (minimum is not None or maximum is not None) else ""),
+                             meaning)
+    return arr
+
+
+def _describe(minimum, maximum, strict_minimum) -> str:
+    if minimum is not None and maximum is not None:
+        return f"a finite number in {'(' if strict_minimum else '['}{minimum:g}, {maximum:g}]"
+    if minimum is not None:
+        return f"a finite number {'>' if strict_minimum else '≥'} {minimum:g}"
+    if maximum is not None:
+        return f"a finite number ≤ {maximum:g}"
+    return "a finite number"
