@@ -85,9 +85,21 @@ class TrackingController:
         J = targets.matrix(disc.n_nodes)
         self.J = J[:, disc.free_dofs_full].tocsr()  # target map on the free dofs
         self.terms = list(terms) if terms is not None else [MotionTarget(settings.w_m), L2(settings.w_a)]
-        self.problem = ActivationProblem(self.terms, sim.model.exciter_names, self.exciter_max_force(),
-                                         targets, sim.settings.h)
-        self.solver = ActivationSolver(self.problem, settings.solver, settings.fallbacks)
+        self.problem, self.solver = self._build_local(self.terms)
+
+    def _build_local(self, terms):
+        problem = ActivationProblem(terms, self.sim.model.exciter_names, self.exciter_max_force(), self.targets,
+                                    self.sim.settings.h)
+        return problem, ActivationSolver(problem, self.settings.solver, self.settings.fallbacks)
+
+    @property
+    def solver_log(self) -> list[str]:
+        """Solver failures and fallbacks so far."""
+        return list(self.solver.log)
+
+    def describe(self) -> dict:
+        """What a run record stores about the method (besides settings and terms)."""
+        return {"method": "local"}
 
     @classmethod
     def for_task(cls, sim: Simulator, task, **kw) -> "TrackingController":
@@ -114,7 +126,6 @@ class TrackingController:
     def step(self, step_index: int | None = None) -> ControlStep:
         """One controlled step (raises SimulationError with the last good state kept on failure)."""
         sim = self.sim
-        disc = sim.disc
         s0 = sim.state
         a_prev = s0.a if len(s0.a) == sim.m else np.zeros(sim.m)
         out = {}
@@ -123,24 +134,32 @@ class TrackingController:
         def solve():
             ls = sim.linearise(stiffness_activation=a_prev)
             t1 = time.perf_counter()
-            x0, H = ls.activation_response()
-            U0, HU = x0[: disc.n], H[: disc.n]
-            H_m = self.J @ HU
-            v_star = self.target_velocity(s0.t, s0.x)
-            v_bar = v_star - self.J @ U0
-            t2 = time.perf_counter()
-            qp = self.solver.solve(H_m, v_bar, a_prev, step_index)
-            t3 = time.perf_counter()
-            out.update(qp=qp, predicted=self.J @ U0 + H_m @ qp.a, t=(t1, t2, t3), ls=ls)
-            return ls, x0 + H @ qp.a, qp.a
+            qp, x, predicted, t_response = self._choose(ls, a_prev, step_index)
+            out.update(qp=qp, predicted=predicted, t=(t1, t_response, time.perf_counter()), ls=ls)
+            return ls, x, qp.a
 
         state = sim.guarded(solve)
         t_end = time.perf_counter()
-        ls, (t1, t2, t3) = out["ls"], out["t"]
+        ls, (t1, t_response, t3) = out["ls"], out["t"]
         timings = {
             "assembly": ls.timings.assembly * 1e3, "factor": ls.timings.factor * 1e3,
-            "h": (t2 - t1) * 1e3, "qp": (t3 - t2) * 1e3, "finish": (t_end - t3) * 1e3,
+            "h": t_response * 1e3, "qp": (t3 - t1 - t_response) * 1e3, "finish": (t_end - t3) * 1e3,
             "total": (t_end - t_start) * 1e3,
         }
         return ControlStep(state, state.a.copy(), self.reference(state.t), self.targets.measure(state.x),
                            out["qp"], out["predicted"], timings)
+
+    def _choose(self, ls, a_prev: np.ndarray, step_index: int | None):
+        """The step's activations from the factorised step ``ls``: (QPResult, step solution (u⁺, −λ),
+        predicted J_m u⁺, seconds spent on the response)."""
+        sim = self.sim
+        s0, n = sim.state, sim.disc.n
+        t1 = time.perf_counter()
+        x0, H = ls.activation_response()
+        H_m = self.J @ H[:n]
+        v0 = self.J @ x0[:n]
+        v_bar = self.target_velocity(s0.t, s0.x) - v0
+        t_response = time.perf_counter() - t1
+        qp = self.solver.solve(H_m, v_bar, a_prev, step_index, v0=v0, p0=self.targets.measure(s0.x),
+                               p_star=self.reference(s0.t + sim.settings.h), t=s0.t)
+        return qp, x0 + H @ qp.a, v0 + H_m @ qp.a, t_response

@@ -2,7 +2,8 @@ r"""The per-step activation problem, built once from terms, solved by name.
 
     min_a  Σ_terms objective(a; p)   s.t.  lower ≤ a ≤ upper,  constraints(a; p)
 
-with parameters p = (vec H_m, v̄, a_prev) that change every step. The problem
+with parameters p = (vec H_m, J_m u₀, v̄, a_prev, p_k, p*(t_{k+1}), t_k) that change
+every step (the stage of :class:`~hydrostat.control.terms.StageContext`). The problem
 is built symbolically once and handed to a CasADi solver once; each step
 only passes new parameter values (and the previous solution as a warm
 start). Solvers are chosen by name; when one fails, the next in the
@@ -21,7 +22,7 @@ import casadi as ca
 import numpy as np
 
 from ..errors import HydrostatError
-from .terms import Term, TermContext
+from .terms import StageContext, Term
 
 #: QP plugins that ship with casadi and solve this dense box-constrained QP,
 #: fastest first as measured (22 activations, 42 targets: daqp 0.14 ms,
@@ -57,6 +58,8 @@ class QPResult:
     failures: list[str] = field(default_factory=list)
     """Messages of solvers that failed before ``solver`` succeeded."""
     objective: float = float("nan")
+    plan: np.ndarray | None = None
+    """A horizon's whole plan (N, m), whose first row is ``a``; None for the local QP."""
 
 
 @contextlib.contextmanager
@@ -79,44 +82,70 @@ def _silenced_stdout():
 
 
 class ActivationProblem:
-    """The terms of one activation problem, with the dimensions they act on (no solver in it)."""
+    """The terms of the local (one-stage) activation problem, with the dimensions they act on.
+
+    The stage is the step t_k → t_{k+1}: v = J_m u₀ + H_m a, p = p_k + h v
+    (:class:`~hydrostat.control.terms.StageContext`). No solver in it.
+    """
 
     def __init__(self, terms: list[Term], exciter_names, max_force, targets, h: float):
         if not terms:
             raise HydrostatError("an activation problem needs at least one term, e.g. MotionTarget()")
+        for t in terms:
+            if not isinstance(t, Term):
+                raise HydrostatError(f"{t!r} is not a Term (hydrostat.control.terms): terms must subclass Term")
         self.terms = list(terms)
         m, k = len(exciter_names), len(targets)
-        self.m, self.k = m, k
+        self.m, self.k, self.h = m, k, h
         a = ca.SX.sym("a", m)
         H_m = ca.SX.sym("H_m", k, m)
+        v0 = ca.SX.sym("v0", k)
         v_bar = ca.SX.sym("v_bar", k)
         a_prev = ca.SX.sym("a_prev", m)
-        self.ctx = TermContext(a, H_m, v_bar, a_prev, tuple(exciter_names), np.asarray(max_force, dtype=float),
-                               tuple(targets.labels), np.asarray(targets.nodes), np.asarray(targets.directions), h)
+        p0 = ca.SX.sym("p0", k)
+        p_star = ca.SX.sym("p_star", k)
+        time = ca.SX.sym("t")
+        velocity = v0 + ca.mtimes(H_m, a)
+        self.ctx = StageContext(
+            a=a, a_prev=a_prev, velocity=velocity, position=p0 + h * velocity, velocity_target=v0 + v_bar,
+            position_target=p_star, exciter_names=tuple(exciter_names), max_force=np.asarray(max_force, dtype=float),
+            target_labels=tuple(targets.labels), target_nodes=np.asarray(targets.nodes),
+            target_axes=np.asarray(targets.directions), h=h, stage=0, time=time, n_stages=1, terminal=True,
+            problem="local", _H_m=H_m, _v_bar=v_bar)
         f = ca.SX(0)
         lower, upper = np.zeros(m), np.ones(m)
         g, lbg, ubg = [], [], []
+        self.nonquadratic: list[str] = []
+        """Terms whose objective is not quadratic or whose constraints are not affine in a."""
         for t in self.terms:
             c = t.contribute(self.ctx)
-            f = f + c.objective
+            obj = c.objective + t.contribute_trajectory([self.ctx])
+            f = f + obj
             if c.lower is not None:
                 lower = np.maximum(lower, c.lower)
             if c.upper is not None:
                 upper = np.minimum(upper, c.upper)
+            affine = True
             for con in c.constraints:
                 n = con.expr.numel()
                 g.append(ca.vec(con.expr))
                 lbg.append(np.broadcast_to(con.lower, (n,)))
                 ubg.append(np.broadcast_to(con.upper, (n,)))
-        if (lower > upper).any():
-            i = int(np.flatnonzero(lower > upper)[0])
-            raise HydrostatError(f"bounds of exciter {exciter_names[i]} are empty: {lower[i]} > {upper[i]}")
+                affine &= not ca.depends_on(ca.jacobian(ca.vec(con.expr), a), a)
+            if not affine or ca.depends_on(ca.hessian(obj, a)[0], a):
+                self.nonquadratic.append(repr(t))
+        empty = lower > upper
+        if empty.any():
+            i = int(np.flatnonzero(empty)[0])
+            raise HydrostatError(f"bounds of exciter {exciter_names[i]} are empty: {lower[i]} > {upper[i]} "
+                                 "(the terms' Bounds contradict each other)")
         self.lower, self.upper = lower, upper
         # the objective is scaled per step so that its Hessian's largest diagonal
         # entry is 1: solver tolerances are absolute, the data's units are not
         scale = ca.SX.sym("scale")
-        p = ca.vertcat(ca.vec(H_m), v_bar, a_prev)
-        self.hessian_diagonal = ca.Function("hessian_diagonal", [p], [ca.diag(ca.hessian(f, a)[0])])
+        p = ca.vertcat(ca.vec(H_m), v0, v_bar, a_prev, p0, p_star, time)
+        self.n_parameters = p.numel()
+        self.hessian_diagonal = ca.Function("hessian_diagonal", [a, p], [ca.diag(ca.hessian(f, a)[0])])
         self.nlp = {"x": a, "p": ca.vertcat(p, scale), "f": scale * f}
         if g:
             self.nlp["g"] = ca.vertcat(*g)
@@ -124,71 +153,128 @@ class ActivationProblem:
         self.ubg = np.concatenate(ubg) if g else np.zeros(0)
         self.objective = ca.Function("objective", [a, p], [f])
 
-    def parameters(self, H_m: np.ndarray, v_bar: np.ndarray, a_prev: np.ndarray) -> np.ndarray:
+    def parameters(self, H_m: np.ndarray, v_bar: np.ndarray, a_prev: np.ndarray, v0=None, p0=None, p_star=None,
+                   t: float = 0.0) -> np.ndarray:
+        """The parameter vector of one step. ``v0`` = J_m u₀ (velocity at a = 0), ``p0`` = p_k and
+        ``p_star`` = p*(t_{k+1}) are needed by velocity-level terms that look at v itself and by position
+        terms; the tracking controller passes them all."""
         H_m = np.asarray(H_m, dtype=float)
         if H_m.shape != (self.k, self.m):
             raise HydrostatError(f"H_m has shape {H_m.shape}, the problem expects ({self.k}, {self.m})")
-        return np.concatenate([H_m.ravel(order="F"), np.ravel(v_bar), np.ravel(a_prev)])
+        z = np.zeros(self.k)
+        parts = [np.ravel(v0) if v0 is not None else z, np.ravel(v_bar), np.ravel(a_prev),
+                 np.ravel(p0) if p0 is not None else z, np.ravel(p_star) if p_star is not None else z]
+        for name, x, n in zip(("v0", "v_bar", "a_prev", "p0", "p_star"), parts, (self.k, self.k, self.m, self.k, self.k)):
+            if x.shape != (n,):
+                raise HydrostatError(f"{name} has {x.size} entries, the problem expects {n}")
+        p = np.concatenate([H_m.ravel(order="F"), *parts, [float(t)]])
+        if not np.isfinite(p).all():
+            raise HydrostatError("non-finite data in the activation problem (response, targets or previous "
+                                 "activations): the simulation or the reference produced NaN/inf")
+        return p
 
-    def scale(self, p: np.ndarray) -> float:
+    def scale(self, p: np.ndarray, a: np.ndarray | None = None) -> float:
         """1 / the largest Hessian diagonal entry of the objective at parameters p."""
-        d = np.abs(np.asarray(self.hessian_diagonal(p)).ravel())
+        a = np.zeros(self.m) if a is None else a
+        d = np.abs(np.asarray(self.hessian_diagonal(a, p)).ravel())
         top = d.max(initial=0.0)
         return 1.0 / top if top > 0 else 1.0
 
 
-class ActivationSolver:
-    """Solves an :class:`ActivationProblem` step after step with one solver and its fallbacks."""
+class SolverChain:
+    """A solver and its fallbacks, tried in order for each problem; every failure is logged.
 
-    def __init__(self, problem: ActivationProblem, solver: str = "qpoases", fallbacks=("ipopt",)):
+    Subclasses say how a solver is built (``_build``), called (``_arguments``)
+    and warm-started (``_warm_start``); ``_solve_chain`` is the shared loop.
+    """
+
+    def __init__(self, solver: str, fallbacks, nonquadratic: list[str]):
         order = [solver] + [s for s in fallbacks if s != solver]
         for s in order:
             if s not in SOLVERS:
                 raise HydrostatError(f"unknown solver {s!r}; choose one of: {', '.join(SOLVERS)}")
-        self.problem, self.order = problem, order
+        if nonquadratic:
+            qp = [s for s in order if s in QP_SOLVERS]
+            if qp:
+                raise HydrostatError(
+                    f"the QP solver {qp[0]} needs objectives quadratic and constraints affine in the activations, "
+                    f"but {', '.join(nonquadratic)} is not: use solver='ipopt' (--solver ipopt) with no QP "
+                    "fallbacks")
+        self.order = order
         self._solvers: dict[str, ca.Function] = {}
         self._warm: dict[str, dict] = {}
         self.log: list[str] = []
 
     def _function(self, name: str) -> ca.Function:
         if name not in self._solvers:
-            opts = dict(_OPTIONS[name], error_on_fail=False)
             with _silenced_stdout():
-                if name == "ipopt":
-                    self._solvers[name] = ca.nlpsol(f"activations_{name}", "ipopt", self.problem.nlp, opts)
-                else:
-                    self._solvers[name] = ca.qpsol(f"activations_{name}", name, self.problem.nlp, opts)
+                self._solvers[name] = self._build(name, dict(_OPTIONS[name], error_on_fail=False))
         return self._solvers[name]
 
-    def solve(self, H_m, v_bar, a_prev, step: int | None = None) -> QPResult:
-        pb = self.problem
-        p = pb.parameters(H_m, v_bar, a_prev)
-        t0 = time.perf_counter()
-        scale = pb.scale(p)
+    def _solve_chain(self, step, *data):
+        """(solver name, solution dict, status, failures) of the first solver that succeeds."""
         failures = []
         for name in self.order:
             try:
                 fn = self._function(name)
-                args = dict(p=np.r_[p, scale], lbx=pb.lower, ubx=pb.upper, lbg=pb.lbg, ubg=pb.ubg, **self._warm.get(name, {}))
                 first = name not in self._warm
+                args = {**self._arguments(name, *data), **self._warm.get(name, {})}
                 with warnings.catch_warnings(), (_silenced_stdout() if first else contextlib.nullcontext()):
                     warnings.simplefilter("ignore")
                     sol = fn(**args)
                 stats = fn.stats()
                 status = str(stats.get("return_status", stats.get("success")))
-                a = np.asarray(sol["x"], dtype=float).ravel()
-                if not stats.get("success", False) or not np.isfinite(a).all():
+                if not stats.get("success", False) or not np.isfinite(np.asarray(sol["x"], dtype=float)).all():
                     raise RuntimeError(f"status {status}")
             except RuntimeError as e:
                 msg = f"step {step}: solver {name} failed ({e})" if step is not None else f"solver {name} failed ({e})"
                 failures.append(msg)
                 self.log.append(msg)
                 continue
-            self._warm[name] = {"x0": sol["x"], "lam_x0": sol["lam_x"]}
-            if pb.lbg.size:
-                self._warm[name]["lam_g0"] = sol["lam_g"]
-            a = np.clip(a, pb.lower, pb.upper)
+            self._warm[name] = self._warm_start(sol)
             if failures:
                 self.log.append(f"step {step}: fell back to {name}")
-            return QPResult(a, name, status, time.perf_counter() - t0, failures, float(pb.objective(a, p)))
+            return name, sol, status, failures
         raise HydrostatError("every activation solver failed: " + "; ".join(failures))
+
+    def _build(self, name: str, opts: dict) -> ca.Function:
+        raise NotImplementedError
+
+    def _arguments(self, name: str, *data) -> dict:
+        raise NotImplementedError
+
+    def _warm_start(self, sol) -> dict:
+        raise NotImplementedError
+
+
+class ActivationSolver(SolverChain):
+    """Solves an :class:`ActivationProblem` step after step with one solver and its fallbacks."""
+
+    def __init__(self, problem: ActivationProblem, solver: str = "qpoases", fallbacks=("ipopt",)):
+        super().__init__(solver, fallbacks, problem.nonquadratic)
+        self.problem = problem
+
+    def _build(self, name, opts):
+        if name == "ipopt":
+            return ca.nlpsol(f"activations_{name}", "ipopt", self.problem.nlp, opts)
+        return ca.qpsol(f"activations_{name}", name, self.problem.nlp, opts)
+
+    def _arguments(self, name, p, scale):
+        pb = self.problem
+        return dict(p=np.r_[p, scale], lbx=pb.lower, ubx=pb.upper, lbg=pb.lbg, ubg=pb.ubg)
+
+    def _warm_start(self, sol):
+        warm = {"x0": sol["x"], "lam_x0": sol["lam_x"]}
+        if self.problem.lbg.size:
+            warm["lam_g0"] = sol["lam_g"]
+        return warm
+
+    def solve(self, H_m, v_bar, a_prev, step: int | None = None, **stage) -> QPResult:
+        """Solve one step's problem; ``stage`` passes ``v0``, ``p0``, ``p_star``, ``t`` (see
+        :meth:`ActivationProblem.parameters`)."""
+        pb = self.problem
+        p = pb.parameters(H_m, v_bar, a_prev, **stage)
+        t0 = time.perf_counter()
+        name, sol, status, failures = self._solve_chain(step, p, pb.scale(p))
+        a = np.clip(np.asarray(sol["x"], dtype=float).ravel(), pb.lower, pb.upper)
+        return QPResult(a, name, status, time.perf_counter() - t0, failures, float(pb.objective(a, p)))

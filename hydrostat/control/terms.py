@@ -1,10 +1,25 @@
-r"""Objective terms: the extension point of the activation problems.
+r"""Objective terms: the extension point of every activation problem.
 
-A term turns CasADi expressions of the activations a (and of per-step data)
-into a contribution to the objective and, optionally, constraints and
-bounds. The controller adds up the terms of a problem; the same term
-objects serve the local QP and later horizon problems, because they only
-see a :class:`TermContext`.
+A term turns CasADi expressions of one *stage* — a step of the movement, with
+its activations and the target quantities they produce — into a cost, a
+constraint or bounds. The same term objects serve three problems unchanged,
+because they only ever see a :class:`StageContext`:
+
+- the local QP of the tracking controller (one stage: this step);
+- a receding horizon of N stages (the next N steps, linearised responses);
+- the whole movement (every step, the nonlinear FE dynamics).
+
+Objective of a problem with stages j = 0 … N−1 (OpenSim Moco's goals are the
+model: an integrand, an endpoint part, a weight and a mode)::
+
+    J = Σ_terms [ Σ_j ℓ(stage j) + ℓ_T(stage N−1) + ℓ_traj(all stages) ]
+
+with the hooks ``_objective`` (ℓ, per stage), ``_terminal`` (ℓ_T) and
+``_trajectory`` (ℓ_traj), plus ``_constraints`` and ``_bounds`` per stage.
+A term with ``stages = "terminal"`` acts at the last stage only. Residual
+terms (:class:`ResidualTerm`, e.g. :class:`MotionTarget`) give a vector r and
+act as a cost (w/2) Σ W_r r² or, with ``mode="constraint"``, as the
+constraint lower ≤ r ≤ upper.
 
 Writing a term (the README shows one)::
 
@@ -12,10 +27,10 @@ Writing a term (the README shows one)::
         def _objective(self, ctx):
             return -0.01 * ctx.a[ctx.index("GGP")]
 
-Per-step data in the context are CasADi *parameters* (symbols whose values
-change every step), so a problem is built and its solver initialised once
-and then only re-evaluated. For the QP solvers, objectives must be at most
-quadratic in a and constraints affine in a; Ipopt accepts any smooth term.
+Stage data are CasADi symbols, so a problem is built and its solver set up
+once and only re-evaluated. For the QP solvers, objectives must be at most
+quadratic and constraints affine in the stage quantities; a term that is not
+is refused by name. Ipopt accepts any smooth term.
 """
 from __future__ import annotations
 
@@ -25,6 +40,7 @@ from typing import Mapping, Sequence
 import casadi as ca
 import numpy as np
 
+from .. import validate
 from ..errors import HydrostatError
 
 
@@ -38,17 +54,29 @@ class Constraint:
 
 
 @dataclass
-class TermContext:
-    """What a term may use. Symbols are CasADi SX of the shapes given."""
+class StageContext:
+    r"""What a term may use at one stage. CasADi SX symbols and expressions of the shapes given.
+
+    Stage j acts over [t_j, t_{j+1}] with activations a_j. ``velocity`` is the
+    predicted velocity of the target rows over the stage, v_j = J_m u_{j+1},
+    and ``position`` the target rows' position at its end, p_{j+1} =
+    J_m q_{j+1}; both are expressions of the decision variables (affine in the
+    activations in the local and horizon problems).
+    """
 
     a: ca.SX
-    """Activations (m,), the decision variables."""
-    H_m: ca.SX
-    """Target response (k, m): v⁺ = v₀ + H_m a (parameter)."""
-    v_bar: ca.SX
-    """Velocity still to be produced, v* − J_m u₀ (k,) (parameter)."""
+    """Activations of this stage (m,), decision variables."""
     a_prev: ca.SX
-    """Activations of the previous step (m,) (parameter)."""
+    """Activations of the previous stage (m,): a parameter at the first stage, a_{j−1} after."""
+    velocity: ca.SX
+    """Predicted target-row velocities over the stage, m/s (k,)."""
+    position: ca.SX
+    """Predicted target-row positions at the end of the stage, m (k,)."""
+    velocity_target: ca.SX
+    """Target velocity v*_j (k,) (parameter): the target path's central difference over the
+    stage, plus the controller's position feedback at the first stage."""
+    position_target: ca.SX
+    """Target position p*(t_{j+1}) (k,) (parameter)."""
     exciter_names: tuple[str, ...]
     """Names of the m exciters, in the order of a."""
     max_force: np.ndarray
@@ -61,10 +89,55 @@ class TermContext:
     """Unit direction of each target row (k, 3)."""
     h: float = 0.01
     """Time step, s."""
+    stage: ca.SX | int = 0
+    """Stage index j (a parameter where one problem serves several stages)."""
+    time: ca.SX | float = 0.0
+    """t_j, the start of the stage, s (parameter)."""
+    n_stages: int = 1
+    """N, the number of stages of the problem (1 for the local QP)."""
+    terminal: bool = True
+    """Whether this is the last stage (the local QP's single stage is)."""
+    problem: str = "local"
+    """'local', 'horizon' or 'trajectory'."""
+    _H_m: ca.SX | None = field(default=None, repr=False)
+    _v_bar: ca.SX | None = field(default=None, repr=False)
 
     @property
     def m(self) -> int:
         return self.a.numel()
+
+    @property
+    def k(self) -> int:
+        return self.velocity.numel()
+
+    @property
+    def velocity_error(self) -> ca.SX:
+        """v*_j − v_j (k,): the velocity still to be produced (the paper's v̄ − H_m a)."""
+        return self.velocity_target - self.velocity
+
+    @property
+    def position_error(self) -> ca.SX:
+        """p*(t_{j+1}) − p_{j+1} (k,)."""
+        return self.position_target - self.position
+
+    @property
+    def H_m(self) -> ca.SX:
+        """Target response (k, m) of the local QP: v = J_m u₀ + H_m a (parameter)."""
+        return self._local("H_m")
+
+    @property
+    def v_bar(self) -> ca.SX:
+        """v* − J_m u₀ (k,) of the local QP (parameter)."""
+        return self._local("v_bar")
+
+    def _local(self, name: str):
+        value = getattr(self, "_" + name)
+        if value is None:
+            raise HydrostatError(
+                f"ctx.{name} exists only in the local one-step problem; in a {self.problem} problem a stage's "
+                "velocity depends on earlier stages too. Write the term with ctx.velocity, ctx.velocity_error, "
+                "ctx.position or ctx.position_error, which every problem provides")
+        return value
 
     def index(self, name: str) -> int:
         """Position of exciter ``name`` in a; an unknown name lists the valid ones."""
@@ -90,6 +163,10 @@ class TermContext:
         return arr.copy()
 
 
+#: the name terms have used since 0.1
+TermContext = StageContext
+
+
 @dataclass
 class Contribution:
     objective: ca.SX
@@ -98,27 +175,59 @@ class Contribution:
     upper: np.ndarray | None = None
 
 
-class Term:
-    """Base class. Public ``contribute`` calls the protected hooks a subclass overrides:
-    ``_objective`` (a scalar expression), ``_constraints`` (a list of
-    :class:`Constraint`) and ``_bounds`` ((lower, upper) arrays, or None)."""
+MODES = ("cost", "constraint")
+STAGES = ("all", "terminal")
 
-    def contribute(self, ctx: TermContext) -> Contribution:
-        obj = self._objective(ctx)
-        obj = ca.SX(0) if obj is None else ca.SX(obj)
-        if obj.numel() != 1:
-            raise HydrostatError(f"{type(self).__name__}._objective must return a scalar, got shape {obj.shape}")
+
+class Term:
+    """Base class. Public ``contribute`` calls the protected hooks a subclass overrides.
+
+    Per stage: ``_objective`` (a scalar), ``_constraints`` (a list of
+    :class:`Constraint`) and ``_bounds`` ((lower, upper) arrays, or None); at
+    the last stage also ``_terminal`` (a scalar); over all stages at once
+    ``_trajectory`` (a scalar from the list of stage contexts). Class
+    attributes ``stages`` ('all' or 'terminal') and ``mode`` ('cost' or
+    'constraint', where a subclass supports it) say where and how it acts.
+    """
+
+    stages: str = "all"
+    mode: str = "cost"
+
+    def contribute(self, ctx: StageContext) -> Contribution:
+        """This term's part of stage ``ctx``: objective, constraints and bounds."""
+        validate.choice(f"{type(self).__name__}.stages", self.stages, STAGES, "the stages a term acts at")
+        if self.stages == "terminal" and not ctx.terminal:
+            return Contribution(ca.SX(0))
+        obj = self._scalar("_objective", self._objective(ctx))
+        if ctx.terminal:
+            obj = obj + self._scalar("_terminal", self._terminal(ctx))
         bounds = self._bounds(ctx)
         lower, upper = (None, None) if bounds is None else bounds
         return Contribution(obj, list(self._constraints(ctx) or []), lower, upper)
 
-    def _objective(self, ctx: TermContext):
+    def contribute_trajectory(self, stages: Sequence[StageContext]) -> ca.SX:
+        """This term's whole-trajectory part (0 unless ``_trajectory`` says otherwise)."""
+        return self._scalar("_trajectory", self._trajectory(list(stages)))
+
+    def _scalar(self, hook: str, value) -> ca.SX:
+        value = ca.SX(0) if value is None else ca.SX(value)
+        if value.numel() != 1:
+            raise HydrostatError(f"{type(self).__name__}.{hook} must return a scalar, got shape {value.shape}")
+        return value
+
+    def _objective(self, ctx: StageContext):
         return None
 
-    def _constraints(self, ctx: TermContext) -> list[Constraint]:
+    def _terminal(self, ctx: StageContext):
+        return None
+
+    def _trajectory(self, stages: list[StageContext]):
+        return None
+
+    def _constraints(self, ctx: StageContext) -> list[Constraint]:
         return []
 
-    def _bounds(self, ctx: TermContext):
+    def _bounds(self, ctx: StageContext):
         return None
 
     def __repr__(self) -> str:
@@ -126,43 +235,104 @@ class Term:
         return f"{type(self).__name__}({fields})"
 
 
-class MotionTarget(Term):
-    r"""(w/2) Σ_r W_r (v̄_r − (H_m a)_r)²: the paper's tracking term.
+class ResidualTerm(Term):
+    r"""A term from a residual vector r(stage): cost (w/2) Σ_r W_r r_r², or constraint lower ≤ r ≤ upper.
 
-    ``node_weights`` maps target node index → weight and ``axis_weights``
-    gives (w_x, w_y, w_z); the row weight is W_r = w_node · Σ_i w_i d_{r,i}²
-    (for axis-aligned rows simply the node's weight times the axis's).
+    Subclasses write ``_residual(ctx) -> (r, W)`` (W the row weights, or None
+    for ones). ``mode="constraint"`` turns the same residual into the
+    constraint ``lower ≤ r ≤ upper`` (default r = 0) at the stages the term
+    acts at, e.g. exact tracking at the last stage of a horizon.
+    """
+
+    def _setup(self, weight: float, mode: str, stages: str, lower: float, upper: float):
+        name = type(self).__name__
+        self.weight = validate.nonnegative(f"{name}.weight", weight, "weight of the term in the objective")
+        self.mode = validate.choice(f"{name}.mode", mode, MODES, "cost or constraint")
+        self.stages = validate.choice(f"{name}.stages", stages, STAGES, "the stages a term acts at")
+        self.lower = validate.real(f"{name}.lower", lower, "lower bound of the residual in constraint mode",
+                                   minimum=-np.inf) if np.isfinite(lower) else -np.inf
+        self.upper = validate.real(f"{name}.upper", upper, "upper bound of the residual in constraint mode") \
+            if np.isfinite(upper) else np.inf
+        if self.lower > self.upper:
+            raise validate.ParameterError(f"{name}.lower", lower, f"≤ upper = {upper}", "residual bounds")
+
+    def _residual(self, ctx: StageContext):
+        raise NotImplementedError
+
+    def _objective(self, ctx):
+        if self.mode != "cost":
+            return None
+        r, w = self._residual(ctx)
+        w = np.ones(r.numel()) if w is None else w
+        return 0.5 * self.weight * ca.dot(w * r, r)
+
+    def _constraints(self, ctx):
+        if self.mode != "constraint":
+            return []
+        r, _ = self._residual(ctx)
+        n = r.numel()
+        return [Constraint(r, np.full(n, self.lower), np.full(n, self.upper))]
+
+
+class MotionTarget(ResidualTerm):
+    r"""(w/2) Σ_r W_r (v*_r − v_r)²: the paper's tracking term (velocity of the target rows).
+
+    With ``quantity="position"`` it tracks positions instead, (w/2) Σ_r W_r
+    (p*_r(t_{j+1}) − p_{j+1,r})², the natural choice over a horizon; position
+    error is h × velocity error, so w_position = w_velocity / h² weighs one
+    stage alike. ``node_weights`` maps target node index → weight and
+    ``axis_weights`` gives (w_x, w_y, w_z); the row weight is
+    W_r = w_node · Σ_i w_i d_{r,i}² (for axis-aligned rows the node's weight
+    times the axis's). In the local QP, v* − v = v̄ − H_m a.
     """
 
     def __init__(self, weight: float = 1.0, node_weights: Mapping[int, float] | None = None,
-                 axis_weights: Sequence[float] = (1.0, 1.0, 1.0)):
-        self.weight, self.node_weights, self.axis_weights = float(weight), dict(node_weights or {}), axis_weights
+                 axis_weights: Sequence[float] = (1.0, 1.0, 1.0), quantity: str = "velocity",
+                 mode: str = "cost", stages: str = "all", lower: float = 0.0, upper: float = 0.0):
+        self._setup(weight, mode, stages, lower, upper)
+        self.quantity = validate.choice("MotionTarget.quantity", quantity, ("velocity", "position"),
+                                        "the target quantity tracked")
+        self.node_weights = {int(n): validate.nonnegative(f"MotionTarget.node_weights[{n}]", w, "weight of a node")
+                             for n, w in dict(node_weights or {}).items()}
+        self.axis_weights = tuple(validate.reals("MotionTarget.axis_weights", axis_weights, "weights of x, y, z",
+                                                 minimum=0.0, shape=(3,)))
 
-    def row_weights(self, ctx: TermContext) -> np.ndarray:
+    def row_weights(self, ctx: StageContext) -> np.ndarray:
         w_node = np.array([self.node_weights.get(int(n), 1.0) for n in ctx.target_nodes])
         w_axis = np.asarray(ctx.target_axes) ** 2 @ np.asarray(self.axis_weights, dtype=float)
         return w_node * w_axis
 
-    def _objective(self, ctx):
-        r = ctx.v_bar - ctx.H_m @ ctx.a
-        return 0.5 * self.weight * ca.dot(self.row_weights(ctx) * r, r)
+    def _residual(self, ctx):
+        r = ctx.velocity_error if self.quantity == "velocity" else ctx.position_error
+        return r, self.row_weights(ctx)
 
 
 class L2(Term):
     """(w/2) aᵀa: the paper's regulariser, spreading load over muscles."""
 
     def __init__(self, weight: float):
-        self.weight = float(weight)
+        self.weight = validate.nonnegative("L2.weight", weight, "weight of the regulariser (w/2)‖a‖²")
 
     def _objective(self, ctx):
         return 0.5 * self.weight * ca.dot(ctx.a, ctx.a)
+
+
+def _weights(term: str, weights, default: float):
+    """Check per-exciter weights (scalar, sequence or mapping) for finiteness and sign."""
+    validate.nonnegative(f"{term}.default", default, "weight of exciters not named")
+    if isinstance(weights, Mapping):
+        return {n: validate.nonnegative(f"{term}.weights[{n!r}]", w, "weight of one exciter")
+                for n, w in weights.items()}
+    if np.ndim(weights) == 0:
+        return validate.nonnegative(f"{term}.weights", weights, "weight of every exciter")
+    return validate.reals(f"{term}.weights", weights, "one weight per exciter", minimum=0.0)
 
 
 class WeightedL2(Term):
     """(1/2) Σ_i w_i a_i²; ``weights`` a scalar, one per exciter, or {name: w} (others ``default``)."""
 
     def __init__(self, weights, default: float = 0.0):
-        self.weights, self.default = weights, default
+        self.weights, self.default = _weights("WeightedL2", weights, default), float(default)
 
     def _objective(self, ctx):
         w = ctx.vector(self.weights, self.default)
@@ -174,17 +344,17 @@ class L1(Term):
     favours few active muscles (sparse solutions). ``weights`` as in WeightedL2."""
 
     def __init__(self, weights=1.0, default: float = 0.0):
-        self.weights, self.default = weights, default
+        self.weights, self.default = _weights("L1", weights, default), float(default)
 
     def _objective(self, ctx):
         return ca.dot(ctx.vector(self.weights, self.default), ctx.a)
 
 
 class ActivationRate(Term):
-    """(w/2) ‖a − a_prev‖²: smooth activations in time (h-independent if w ∝ 1/h²)."""
+    """(w/2) ‖a_j − a_{j−1}‖²: smooth activations in time (h-independent if w ∝ 1/h²)."""
 
     def __init__(self, weight: float):
-        self.weight = float(weight)
+        self.weight = validate.nonnegative("ActivationRate.weight", weight, "weight of (w/2)‖a − a_prev‖²")
 
     def _objective(self, ctx):
         d = ctx.a - ctx.a_prev
@@ -195,7 +365,7 @@ class Effort(Term):
     """(w/2) Σ_i (F_max,i a_i)²: effort in force units (N²), so strong muscles cost more per unit activation."""
 
     def __init__(self, weight: float):
-        self.weight = float(weight)
+        self.weight = validate.nonnegative("Effort.weight", weight, "weight of (w/2)Σ(F_max a)² in 1/N²")
 
     def _objective(self, ctx):
         f = ctx.max_force * ctx.a
@@ -209,7 +379,10 @@ class Bounds(Term):
     """
 
     def __init__(self, lower: Mapping[str, float] | None = None, upper: Mapping[str, float] | None = None):
-        self.lower, self.upper = dict(lower or {}), dict(upper or {})
+        self.lower = {n: validate.real(f"Bounds.lower[{n!r}]", v, "lowest activation", minimum=0.0, maximum=1.0)
+                      for n, v in dict(lower or {}).items()}
+        self.upper = {n: validate.real(f"Bounds.upper[{n!r}]", v, "highest activation", minimum=0.0, maximum=1.0)
+                      for n, v in dict(upper or {}).items()}
 
     def _bounds(self, ctx):
         return ctx.vector(self.lower, 0.0), ctx.vector(self.upper, 1.0)

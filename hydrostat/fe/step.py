@@ -102,7 +102,8 @@ class LinearisedStep:
         el_blocks = cK * tissue.K
         if disc.mass_blocks is not None:
             el_blocks = el_blocks + cM * disc.mass_blocks
-        seg_blocks = (h * h) * disc.fibre_stiffness_blocks(fib, aK, nonnegative=fibre_stiffness == "nonnegative")
+        self.fibre_blocks = disc.fibre_stiffness_blocks(fib, aK, nonnegative=fibre_stiffness == "nonnegative")
+        seg_blocks = (h * h) * self.fibre_blocks
         hard = disc.n_constraints > 0
         dV = tissue.dV if hard else np.zeros((disc.n_elements, 24))
         self.matrix = disc.kkt_matrix(cM * disc.mass_diag, el_blocks, seg_blocks, dV)
@@ -126,6 +127,10 @@ class LinearisedStep:
         self.solver = solver
         solver.factorize(self.matrix)
         self.timings.factor = time.perf_counter() - t1
+
+    def stiffness(self):
+        """K = K_t + K_f(a_K) (n × n) on the free dofs: the tangent stiffness inside M̂ (without h factors)."""
+        return self.disc.stiffness_matrix(self.tissue.K, self.fibre_blocks)
 
     def _gravity_force(self, g):
         disc = self.disc

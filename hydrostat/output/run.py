@@ -200,7 +200,7 @@ class RunRecord:
 def track(sim: Simulator, task, out: str | Path | None = None, settings: ControllerSettings = ControllerSettings(),
           terms=None, steps: int | None = None, progress: bool = True, frames: bool = True,
           checkpoint_every: int = 10, resume: bool = False, warn_ratio: float = 0.25,
-          meta: dict | None = None) -> RunRecord:
+          meta: dict | None = None, controller=None) -> RunRecord:
     """Run the tracking controller over a task (``task.nodes``, ``task.position``, ``task.duration``).
 
     With ``out`` the run is written there (see the module docstring) every
@@ -210,8 +210,12 @@ def track(sim: Simulator, task, out: str | Path | None = None, settings: Control
     tip error exceeds ``warn_ratio`` × the peak target displacement ends
     with a :class:`TrackingWarning` stating the error. ``meta`` is stored
     with the settings (e.g. how to rebuild the model for a replay).
+    ``controller`` replaces the default local controller (built from
+    ``settings`` and ``terms``) by any controller with the same ``step``,
+    e.g. a :class:`~hydrostat.control.horizon.HorizonController`.
     """
-    ctl = TrackingController.for_task(sim, task, terms=terms, settings=settings)
+    ctl = controller if controller is not None else TrackingController.for_task(sim, task, terms=terms,
+                                                                                 settings=settings)
     h = sim.settings.h
     n_steps = int(np.ceil(task.duration / h - 1e-9)) if steps is None else int(steps)
     record = None
@@ -220,7 +224,8 @@ def track(sim: Simulator, task, out: str | Path | None = None, settings: Control
         _restore(sim, record, task)
     if record is None:
         record = RunRecord(sim.model.name, task.name, list(sim.model.exciter_names), list(ctl.targets.labels),
-                           ctl.targets.nodes, h, {"controller": asdict(settings), "step": asdict(sim.settings),
+                           ctl.targets.nodes, h, {"controller": asdict(ctl.settings), "method": ctl.describe(),
+                                                  "step": asdict(sim.settings),
                                                   "terms": [repr(t) for t in ctl.terms], **(meta or {})})
         record.times.append(sim.state.t)
         record.positions.append(sim.state.x.copy())
@@ -245,12 +250,12 @@ def track(sim: Simulator, task, out: str | Path | None = None, settings: Control
                 bar.set_postfix_str(f"err {err * 1e3:.2f} mm, {step.timings['total']:.0f} ms/step", refresh=False)
                 bar.update(1)
             if out is not None and (k + 1) % checkpoint_every == 0:
-                record.log = list(ctl.solver.log)
+                record.log = ctl.solver_log
                 record.save(out)
     finally:
         if bar is not None:
             bar.close()
-        record.log = list(dict.fromkeys(record.log + ctl.solver.log))
+        record.log = list(dict.fromkeys(record.log + ctl.solver_log))
         if out is not None:
             record.save(out)
     peak = record.peak_displacement
