@@ -91,7 +91,9 @@ def horizon_response(ls: LinearisedStep, J, p_now: np.ndarray, n_stages: int) ->
             if rhs.shape[0] > n:
                 rhs[n:] = -(G @ D) / h
             rhs[:, 0] += shift
-            X = ls.solve(rhs)
+            # unrefined: the regularised solve's ~1e-8 relative error is far below the frozen
+            # linearisation's; stage 0 (the local controller's response) stays refined
+            X = ls.solve(rhs, refine=False)
             U = X[:n]
             D = D + h * U
             record(j)

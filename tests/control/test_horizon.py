@@ -1,0 +1,250 @@
+"""The receding horizon: its prediction, its condensed QP, and its agreement with the local controller."""
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from hydrostat.control.controller import ControllerSettings, TrackingController
+from hydrostat.control.horizon import CondensedQP, HorizonController, HorizonSettings
+from hydrostat.control.prediction import horizon_response
+from hydrostat.control.qp import SOLVERS
+from hydrostat.control.stages import StageTerms
+from hydrostat.control.targets import Targets
+from hydrostat.control.terms import L2, ActivationRate, Bounds, Constraint, Effort, MotionTarget, Term
+from hydrostat.errors import HydrostatError
+from hydrostat.fe.step import Simulator, StepSettings
+from hydrostat.output.run import track
+from hydrostat.validate import ParameterError
+from problems import get_model_with_exciters
+from problems.beam import beam
+from problems.tasks import controller_defaults, get_task
+
+BEAM = ControllerSettings(w_a=1e-5)
+
+
+def _beam():
+    return beam(longitudinal_force=2.0, transverse_force=2.0, vertical_force=2.0)
+
+
+@pytest.fixture(scope="module")
+def beam_case():
+    model = _beam()
+    return model, get_task("upward-bending", model), BEAM
+
+
+@pytest.fixture(scope="module")
+def tongue_case():
+    model = get_model_with_exciters("tongue", "bilateral")
+    return model, get_task("protrusion", model), ControllerSettings(**controller_defaults(model))
+
+
+def _local_run(case, solver, steps):
+    model, task, settings = case
+    settings = ControllerSettings(**{**settings.__dict__, "solver": solver, "fallbacks": ()})
+    ctl = TrackingController.for_task(Simulator(model), task, settings=settings)
+    return settings, [ctl.step(k).a for k in range(steps)]
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+@pytest.mark.parametrize("case", ["beam_case", "tongue_case"])
+def test_one_stage_horizon_reproduces_the_local_controller(case, solver, request):
+    """N = 1 with the local controller's own terms is the same QP, built by another path (stage
+    functions, numeric condensing, casadi.conic): activations agree step by step to 1e-8 for every
+    solver (the solvers' own tolerances are 1e-10 on a problem scaled to unit Hessian)."""
+    case = request.getfixturevalue(case)
+    model, task, _ = case
+    steps = 6
+    settings, local = _local_run(case, solver, steps)
+    terms = [MotionTarget(settings.w_m), L2(settings.w_a)]
+    hz = HorizonController.for_task(Simulator(model), task, terms=terms, settings=settings,
+                                    horizon=HorizonSettings(n_stages=1))
+    for k in range(steps):
+        step = hz.step(k)
+        assert step.qp.solver == solver
+        np.testing.assert_allclose(step.a, local[k], rtol=0, atol=1e-8, err_msg=f"step {k}")
+    assert max(a.max() for a in local) > 1e-3  # muscles are active: the comparison is not trivial
+
+
+def test_prediction_is_the_derivative_of_the_nonlinear_simulation_at_rest():
+    """At rest the frozen linearisation is the exact first-order model of N nonlinear steps: a unit
+    activation of muscle j in stage i moves the targets at stage l ≥ i by Hp[l − i] (Toeplitz), checked
+    against Richardson-extrapolated one-sided differences of the full simulation (error O(δ²))."""
+    model = beam(divisions=(6, 2, 2), longitudinal_force=0.3, transverse_force=0.3, vertical_force=0.3)
+    sim = Simulator(model, StepSettings(fibre_stiffness="exact"))
+    targets = Targets.of_nodes(model.node_sets["tip"][:3])
+    J = targets.matrix(sim.disc.n_nodes)[:, sim.disc.free_dofs_full]
+    N = 4
+    ls = sim.linearise(stiffness_activation=np.zeros(sim.m))
+    p0 = targets.measure(sim.state.x)
+    R = horizon_response(ls, J, p0, N)
+    rest = sim.state.copy()
+
+    def simulate(i, j, delta):
+        sim.state = rest.copy()
+        out = []
+        for s in range(N):
+            a = np.zeros(sim.m)
+            if s == i:
+                a[j] = delta
+            out.append(targets.measure(sim.step(a, stiffness_activation=np.zeros(sim.m)).x))
+        return np.array(out)
+
+    free = simulate(0, 0, 0.0)
+    np.testing.assert_allclose(R.p_free, free, rtol=0, atol=1e-12)  # at rest nothing moves
+    scale = np.abs(R.Hp).max()
+    for i, j in [(0, 0), (1, 4), (2, 5)]:
+        d = 1e-3
+        D1 = (simulate(i, j, d) - free) / d
+        D2 = (simulate(i, j, d / 2) - free) / (d / 2)
+        fd = 2 * D2 - D1
+        for l in range(i, N):
+            np.testing.assert_allclose(fd[l], R.Hp[l - i][:, j], rtol=0, atol=1e-5 * scale, err_msg=f"{i},{j},{l}")
+        assert np.abs(fd[:i]).max(initial=0) < 1e-12  # causality: nothing moves before the activation
+
+
+class _SumCap(Term):
+    """Σ_i a_i ≤ cap at every stage: an affine user constraint."""
+
+    def __init__(self, cap):
+        self.cap = cap
+
+    def _constraints(self, ctx):
+        return [Constraint(ca.sum1(ctx.a), np.array([-np.inf]), np.array([self.cap]))]
+
+
+class _TotalActivation(Term):
+    """(w/2) (Σ_j Σ_i a_ij)²: a whole-trajectory term (couples all stages)."""
+
+    def __init__(self, weight):
+        self.weight = weight
+
+    def _trajectory(self, stages):
+        s = sum(ca.sum1(c.a) for c in stages)
+        return 0.5 * self.weight * s * s
+
+
+def test_condensed_qp_is_the_terms_evaluated_on_the_prediction(beam_case):
+    """Identity: ½AᵀQA + cᵀA + const equals the terms' objective evaluated directly on z_j = T_j A + t_j,
+    at random activations, including an activation-rate, an effort, a terminal and a whole-trajectory term."""
+    model, task, settings = beam_case
+    sim = Simulator(model)
+    ctl = HorizonController.for_task(sim, task, settings=settings, horizon=HorizonSettings(n_stages=5))
+    for k in range(3):
+        ctl.step(k)
+    terms = [MotionTarget(3.0, quantity="position"), MotionTarget(0.5), ActivationRate(0.1), Effort(1e-3),
+             MotionTarget(7.0, quantity="position", stages="terminal"), _TotalActivation(0.2), L2(0.01)]
+    stages = StageTerms(terms, model.exciter_names, ctl.exciter_max_force(), ctl.targets, sim.settings.h, 5, "horizon")
+    cqp = CondensedQP(stages)
+    ls = sim.linearise(stiffness_activation=sim.state.a)
+    R = horizon_response(ls, ctl.J, ctl.targets.measure(sim.state.x), 5)
+    T, t = cqp.stage_maps(R, sim.state.a)
+    V, P = ctl.stage_targets(sim.state.t, sim.state.x, 5)
+    pi = stages.stage_data(V, P, sim.state.t)
+    Q, c, const, *_ = cqp.assemble(T, t, pi)
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        A = rng.uniform(0, 1, cqp.nx)
+        Z = [T[j] @ A + t[j] for j in range(5)]
+        direct = sum(float(stages.stage(j).objective(Z[j], pi[j])[0]) for j in range(5))
+        direct += float(stages.trajectory(np.concatenate(Z), pi.ravel())[0])
+        # and by hand for the paper's terms, independent of the stage functions
+        m = sim.m
+        a = A.reshape(5, m)
+        assert np.allclose(Z[4][:m], a[4]) and np.allclose(Z[0][m:2 * m], sim.state.a)
+        condensed = 0.5 * A @ Q @ A + c @ A + const
+        assert condensed == pytest.approx(direct, rel=1e-10)
+
+
+def test_constraint_terms_hold_at_every_stage(beam_case):
+    model, task, settings = beam_case
+    ctl = HorizonController.for_task(Simulator(model), task, settings=settings,
+                                     terms=[MotionTarget(1.0 / 0.01 ** 2, quantity="position"), L2(1e-5),
+                                            _SumCap(0.05)], horizon=HorizonSettings(n_stages=4))
+    for k in range(8):
+        step = ctl.step(k)
+        assert (step.qp.plan.sum(axis=1) <= 0.05 + 1e-8).all()
+    assert step.qp.plan.sum(axis=1).max() == pytest.approx(0.05, abs=1e-6)  # the cap binds
+
+
+def test_stride_applies_the_stored_plan_between_replans(beam_case):
+    model, task, settings = beam_case
+    ctl = HorizonController.for_task(Simulator(model), task, settings=settings,
+                                     horizon=HorizonSettings(n_stages=5, stride=3))
+    steps = [ctl.step(k) for k in range(7)]
+    assert [s.qp.solver == "plan" for s in steps] == [False, True, True, False, True, True, False]
+    np.testing.assert_array_equal(steps[1].a, steps[0].qp.plan[1])
+    np.testing.assert_array_equal(steps[2].a, steps[0].qp.plan[2])
+
+
+def test_near_the_end_the_horizon_holds_or_shrinks(beam_case):
+    """'hold' keeps N stages whose targets past the movement's end are its final position; 'shrink'
+    plans only the steps left."""
+    model, task, settings = beam_case
+    n_steps = 10
+    hold = HorizonController.for_task(Simulator(model), task, settings=settings,
+                                      horizon=HorizonSettings(n_stages=4), n_steps=n_steps)
+    shrink = HorizonController.for_task(Simulator(model), task, settings=settings,
+                                        horizon=HorizonSettings(n_stages=4, end="shrink"), n_steps=n_steps)
+    assert [hold.stages_at(k) for k in range(6, 10)] == [4, 4, 4, 4]
+    assert [shrink.stages_at(k) for k in range(6, 10)] == [4, 3, 2, 1]
+    t_end = task.duration
+    _, P = hold.stage_targets(t_end - 0.01, hold.sim.state.x, 4)
+    final = np.asarray(task.position(t_end)).ravel()
+    np.testing.assert_allclose(P, np.tile(final, (4, 1)), rtol=0, atol=1e-15)
+    rec = track(shrink.sim, task, controller=shrink, steps=n_steps, progress=False, frames=False, warn_ratio=10)
+    assert rec.n_steps == n_steps and rec.settings["method"]["end"] == "shrink"
+
+
+def test_horizon_tracks_as_well_as_the_local_controller(beam_case):
+    """Stage-wise position targets over 5 steps track the beam's task at least as closely (the plan
+    anticipates the target's acceleration) at comparable effort."""
+    model, task, settings = beam_case
+    local = track(Simulator(model), task, settings=settings, progress=False, frames=False)
+    hz = HorizonController.for_task(Simulator(model), task, settings=settings, horizon=HorizonSettings(n_stages=5))
+    rec = track(hz.sim, task, controller=hz, progress=False, frames=False)
+    assert rec.rms_tip_error <= 1.05 * local.rms_tip_error
+    assert rec.settings["method"] == {"method": "horizon", "n_stages": 5, "stride": 1, "end": "hold",
+                                      "position_weight": None}
+
+
+@pytest.mark.parametrize("kw, name", [({"n_stages": 0}, "n_stages"), ({"n_stages": 2.5}, "n_stages"),
+                                      ({"n_stages": 3, "stride": 4}, "stride"), ({"end": "wrap"}, "end"),
+                                      ({"position_weight": float("nan")}, "position_weight")])
+def test_bad_horizon_settings_name_the_value(kw, name):
+    with pytest.raises(ParameterError, match=name):
+        HorizonSettings(**kw)
+
+
+class _Cubic(Term):
+    def _objective(self, ctx):
+        return ca.sum1(ctx.a ** 3)
+
+
+def test_non_quadratic_term_is_refused_by_qp_solvers_and_named(beam_case):
+    model, task, settings = beam_case
+    with pytest.raises(HydrostatError, match=r"_Cubic.*not.*ipopt"):
+        HorizonController.for_task(Simulator(model), task, settings=settings, terms=[MotionTarget(), _Cubic()],
+                                   horizon=HorizonSettings(n_stages=3))
+
+
+def test_contradictory_bounds_are_refused_by_name(beam_case):
+    model, task, settings = beam_case
+    name = model.exciter_names[0]
+    with pytest.raises(HydrostatError, match=f"{name}.*empty"):
+        HorizonController.for_task(Simulator(model), task, settings=settings,
+                                   terms=[MotionTarget(), Bounds(lower={name: 0.6}), Bounds(upper={name: 0.2})],
+                                   horizon=HorizonSettings(n_stages=3))
+
+
+def test_local_only_context_fields_say_what_to_use_instead(beam_case):
+    model, task, settings = beam_case
+
+    class OldStyle(Term):
+        def _objective(self, ctx):
+            r = ctx.v_bar - ctx.H_m @ ctx.a
+            return ca.dot(r, r)
+
+    TrackingController.for_task(Simulator(model), task, settings=settings, terms=[OldStyle()])  # fine locally
+    with pytest.raises(HydrostatError, match="velocity_error"):
+        HorizonController.for_task(Simulator(model), task, settings=settings, terms=[OldStyle()],
+                                   horizon=HorizonSettings(n_stages=2))
