@@ -115,12 +115,14 @@ def cmd_track(args) -> int:
     if values.get("feedback_time") is not None and values["feedback_time"] <= 0:
         values["feedback_time"] = None
     settings = ControllerSettings(solver=args.solver, **values)
-    out = Path(args.out) if args.out else Path("out") / f"{args.task}_{model.name}"
+    controller = _horizon_controller(args, sim, task, settings)
+    suffix = f"_N{args.horizon}" if args.horizon is not None else ""
+    out = Path(args.out) if args.out else Path("out") / f"{args.task}_{model.name}{suffix}"
     status = 0
     try:
         record = track(sim, task, out=out, settings=settings, steps=args.steps, progress=not args.quiet,
                        frames=not args.no_frames, resume=args.resume,
-                       meta={"model_spec": args.model.partition(":")[0]})
+                       meta={"model_spec": args.model.partition(":")[0]}, controller=controller)
     except SimulationError as e:
         print(f"hydrostat: {e}; every finished step is in {out}", file=sys.stderr)
         return 1
@@ -128,6 +130,24 @@ def cmd_track(args) -> int:
         status = _figures(model, record, out, animation=not args.no_animation)
     _print_run(record, out)
     return status
+
+
+def _horizon_controller(args, sim, task, settings):
+    """The receding-horizon controller that --horizon asks for, or None for the local one."""
+    if args.horizon is None:
+        if args.horizon_stride is not None or args.horizon_end is not None:
+            raise HydrostatError("--horizon-stride and --horizon-end need --horizon N")
+        return None
+    from .control.horizon import HorizonController, HorizonSettings
+
+    options = {"n_stages": args.horizon}
+    if args.horizon_stride is not None:
+        options["stride"] = args.horizon_stride
+    if args.horizon_end is not None:
+        options["end"] = args.horizon_end
+    horizon = HorizonSettings(**options)
+    n_steps = int(np.ceil(task.duration / sim.settings.h - 1e-9)) if args.steps is None else args.steps
+    return HorizonController.for_task(sim, task, settings=settings, horizon=horizon, n_steps=n_steps)
 
 
 def _figures(model, record, out, animation: bool) -> int:
@@ -199,6 +219,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--steps", type=int, default=None, help="number of steps (default: the task's duration)")
     s.add_argument("--linear-solver", default="auto")
     s.add_argument("--out", default=None, help="run directory (default out/TASK_MODEL)")
+    s.add_argument("--horizon", type=int, default=None, metavar="N",
+                   help="receding horizon of N steps (stage-wise position targets; default: the local controller)")
+    s.add_argument("--horizon-stride", type=int, default=None, metavar="S",
+                   help="re-plan every S steps, applying the stored plan in between (default 1; needs --horizon)")
+    s.add_argument("--horizon-end", choices=("hold", "shrink"), default=None,
+                   help="near the movement's end, plan towards the final target (hold, default) or shrink N")
     s.add_argument("--resume", action="store_true", help="continue the run in --out from its last step")
     s.add_argument("--no-frames", action="store_true", help="do not write the ParaView time series")
     s.add_argument("--no-figures", action="store_true", help="do not draw the run's figures")

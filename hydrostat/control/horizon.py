@@ -32,6 +32,7 @@ from dataclasses import asdict, dataclass
 
 import casadi as ca
 import numpy as np
+import scipy.sparse as sp
 
 from .. import validate
 from ..fe.step import Simulator
@@ -105,41 +106,62 @@ class CondensedQP:
         return T, t
 
     def assemble(self, T: np.ndarray, t: np.ndarray, pi: np.ndarray):
-        """Q, c, constant, C, lba, uba of the condensed QP for stage maps T, t and stage data π (N, npi)."""
+        """Q, c, constant, C, lba, uba of the condensed QP for stage maps T, t and stage data π (N, npi).
+
+        With all stages stacked, Q = Tᵀ blockdiag(∇²ℓ_j) T: the stage Hessians stay sparse (CasADi's
+        sparsity) and the product is one dense GEMM rather than N small ones.
+        """
         stages, N = self.stages, self.stages.n_stages
         nz = stages.layout.nz
-        # every stage evaluated as the terminal kind and, where there are interior stages, as interior:
-        # one mapped call each instead of N calls
+        # each kind of stage evaluated for all stages by one mapped call; the rows used are picked below
         out = {kind: f(t.T, pi.T) for kind, f in self._obj.items()}
-        Q = np.zeros((self.nx, self.nx))
-        c = np.zeros(self.nx)
-        const = 0.0
+        kinds = ["interior"] * (N - 1) + ["terminal"]
+        rows, cols, vals, g, const = [], [], [], np.zeros((N, nz)), 0.0
+        for kind, (f, grad, H) in out.items():
+            use = np.array([k == kind for k in kinds])
+            r, c, v = _triplets(H)
+            block = c // nz
+            keep = use[block]
+            rows.append(r[keep] + block[keep] * nz)
+            cols.append(c[keep])
+            vals.append(v[keep])
+            g[use] = np.asarray(grad).T[use]
+            const += float(np.asarray(f).ravel()[use].sum())
+        Tall = T.reshape(N * nz, self.nx)
+        Hall = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                             shape=(N * nz, N * nz))
+        Q = Tall.T @ (Hall @ Tall)
+        c = Tall.T @ g.ravel()
+        if stages.trajectory is not None:
+            f, grad, H = stages.trajectory(t.ravel(), pi.T.ravel(order="F"))
+            Q += Tall.T @ (_sparse(H) @ Tall)
+            c += Tall.T @ np.asarray(grad).ravel()
+            const += float(f)
         C_rows, lba, uba = [], [], []
         for j in range(N):
-            kind = "terminal" if j == N - 1 else "interior"
-            f, g, H = out[kind]
-            Hj = np.asarray(H[:, j * nz:(j + 1) * nz])
-            gj = np.asarray(g[:, j]).ravel()
-            Q += T[j].T @ (Hj @ T[j])
-            c += T[j].T @ gj
-            const += float(f[j])
             sf = stages.stage(j)
             if sf.n_constraints:
                 cv, Cz = sf.constraints(t[j], pi[j])
-                Cz = np.asarray(ca.densify(Cz))
-                C_rows.append(Cz @ T[j])
+                C_rows.append(_sparse(Cz) @ T[j])
                 cv = np.asarray(cv).ravel()
                 lba.append(sf.lbg - cv)
                 uba.append(sf.ubg - cv)
-        if stages.trajectory is not None:
-            f, g, H = stages.trajectory(t.T.ravel(order="F"), pi.T.ravel(order="F"))
-            Tall = T.reshape(N * nz, self.nx)
-            Q += Tall.T @ (np.asarray(H) @ Tall)
-            c += Tall.T @ np.asarray(g).ravel()
-            const += float(f)
         C = np.vstack(C_rows) if C_rows else np.zeros((0, self.nx))
         return 0.5 * (Q + Q.T), c, const, C, \
             (np.concatenate(lba) if lba else np.zeros(0)), (np.concatenate(uba) if uba else np.zeros(0))
+
+
+def _triplets(M: ca.DM):
+    """(rows, cols, values) of a CasADi matrix's structural nonzeros."""
+    s = M.sparsity()
+    colind = np.asarray(s.colind())
+    cols = np.repeat(np.arange(s.size2()), np.diff(colind))
+    return np.asarray(s.row(), dtype=np.int64), cols, np.asarray(M.nonzeros())
+
+
+def _sparse(M: ca.DM) -> sp.csr_matrix:
+    r, c, v = _triplets(M)
+    return sp.csr_matrix((v, (r, c)), shape=M.shape)
 
 
 class HorizonSolver(SolverChain):
