@@ -1,0 +1,309 @@
+"""Local versus receding horizon versus whole movement: do the predicted activations differ?
+
+The FE-hydrostat analogue of Anderson & Pandy (2001), "Static and dynamic
+optimization solutions for gait are practically equivalent". For each model
+(ArtiSynth tongue when its data are available, the built-in tongue) and each
+of the paper's three tasks it runs
+
+- ``local``: the paper's per-step controller (velocity target + feedback, L2);
+- ``horizon`` N ∈ {1, 2, 5, 10, 20}: receding horizons with stage-wise
+  position targets + L2, weighted like the local controller
+  (:func:`hydrostat.control.horizon.default_horizon_terms`);
+- ``trajectory``: whole-movement optimisation of the same objective, warm
+  started from the local run (when ``hydrostat.control.trajectory`` is there).
+
+Every case is scored by one objective, the whole-movement
+J = Σ_k (w_m/h²)/2 ‖p*(t_{k+1}) − p_{k+1}‖² + (w_a/2)‖a_k‖², evaluated by
+:func:`hydrostat.control.evaluate.score` from the run's record, so no method
+is judged by its own cost. Also per case: RMS and max tip error, effort
+Σ h‖a‖², peak activations, each muscle's correlation with the local time
+course, onset lead over local, compute time.
+
+Runs are cached in ``--runs`` (default ``out/horizon``): a finished case is
+read back, not recomputed. Writes ``results/horizon/summary.json`` (list
+``cases``), ``tables.md``, ``fig2_<model>.md/.png`` (peak activations per
+method) and the figures ``activations_<model>_<task>.png``,
+``error_effort_<model>.png``, ``compute_<model>.png``.
+
+Usage: python studies/horizon.py [--models artisynth tongue] [--tasks …] [--N 1 2 5 10 20]
+       [--no-trajectory] [--quick]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from hydrostat.control.controller import ControllerSettings
+from hydrostat.control.evaluate import score
+from hydrostat.control.horizon import HorizonController, HorizonSettings, default_horizon_terms
+from hydrostat.fe.step import Simulator
+from hydrostat.output import compare
+from hydrostat.output.figures import peak_activation_table
+from hydrostat.output.io import write_atomic, write_json
+from hydrostat.output.plot import group_colour
+from hydrostat.output.run import RunRecord, track
+
+TASKS = ("protrusion", "upward-bending", "left-lateral-bending")
+HORIZONS = (1, 2, 5, 10, 20)
+RESULTS = Path(__file__).resolve().parents[1] / "results" / "horizon"
+
+
+def _setup(name, task_name, artisynth):
+    from problems import get_model_with_exciters, model_spec
+    from problems.tasks import TASK_EXCITERS, controller_defaults, get_task
+
+    model = get_model_with_exciters(model_spec(name, artisynth), TASK_EXCITERS[task_name])
+    task = get_task(task_name, model, data_dir=artisynth if name == "artisynth" else None)
+    return model, task, ControllerSettings(**controller_defaults(model))
+
+
+def _finished(run: Path, steps: int) -> RunRecord | None:
+    try:
+        rec = RunRecord.load(run)
+    except Exception:  # an absent or unreadable cache entry is recomputed
+        return None
+    return rec if rec.n_steps >= steps and (run / "case.json").is_file() else None
+
+
+def run_case(name, task_name, method, N, artisynth, runs: Path, steps=None):
+    """One case, from the cache when it is complete; returns (record, case info)."""
+    model, task, settings = _setup(name, task_name, artisynth)
+    label = method if N is None else f"{method}_N{N}"
+    run = runs / name / task_name / label
+    sim = Simulator(model)
+    n_steps = steps or int(np.ceil(task.duration / sim.settings.h - 1e-9))
+    rec = _finished(run, n_steps)
+    if rec is not None:
+        return rec, json.loads((run / "case.json").read_text())
+    t0 = time.perf_counter()
+    info = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        if method == "local":
+            rec = track(sim, task, out=run, settings=settings, steps=n_steps, frames=False, progress=True,
+                        resume=True)
+        elif method == "horizon":
+            ctl = HorizonController.for_task(sim, task, settings=settings, horizon=HorizonSettings(n_stages=N),
+                                             n_steps=n_steps)
+            rec = track(sim, task, out=run, controller=ctl, steps=n_steps, frames=False, progress=True, resume=True)
+        else:
+            from hydrostat.control.trajectory import optimise
+
+            local, _ = run_case(name, task_name, "local", None, artisynth, runs, steps)
+            rec, result = optimise(sim, task, settings=None, out=run, warm_start=local,
+                                   terms=default_horizon_terms(settings, HorizonSettings(), sim.settings.h))
+            info["optimisation"] = {k: v for k, v in vars(result).items() if np.isscalar(v) or isinstance(v, str)}
+    info["seconds"] = time.perf_counter() - t0
+    write_json(run / "case.json", info)
+    return rec, info
+
+
+def case_row(name, task_name, method, N, rec, info, local, artisynth) -> dict:
+    model, task, settings = _setup(name, task_name, artisynth)
+    sim = Simulator(model)
+    from hydrostat.control.targets import Targets
+
+    targets = Targets.of_nodes(task.nodes)
+    max_force = np.asarray(sim.disc.excitation.T @ sim.disc.segments.max_force).ravel()
+    terms = default_horizon_terms(settings, HorizonSettings(), rec.h)
+    J = score(rec, terms, targets, max_force)
+    row = {
+        "model": name, "task": task_name, "method": method, "N": N,
+        "rms_tip_error_m": rec.rms_tip_error, "max_tip_error_m": float(rec.node_errors().max()),
+        "effort": compare.effort(rec), "objective": J["objective"], "objective_terms": J["terms"],
+        "peak_activation": rec.peak_activation(),
+        "correlation_with_local": compare.correlations(rec, local),
+        "onset_lead_over_local_s": compare.onset_leads(rec, local),
+    }
+    if method == "trajectory":
+        row["total_s"] = info.get("optimisation", {}).get("wall_time_s", info.get("seconds"))
+        row["optimisation"] = info.get("optimisation", {})
+    else:
+        t = rec.median_timings()
+        row["ms_per_step"] = t.get("total", float("nan"))
+        row["phase_ms"] = t
+    return row
+
+
+# -- figures ------------------------------------------------------------------------------------------
+def _label(row) -> str:
+    return row["method"] if row["N"] is None else f"N = {row['N']}"
+
+
+def _shown_horizon(rows) -> int | None:
+    """The horizon drawn beside local and whole movement: N = 10 if it was run, else the longest."""
+    Ns = [r["N"] for r in rows if r["method"] == "horizon"]
+    return 10 if 10 in Ns else max(Ns, default=None)
+
+
+def activation_figure(rows, records, model_name, task_name) -> Figure:
+    """Activation time courses of the active muscles: local (solid), N = 10 (dashed), whole movement (dotted)."""
+    shown = _shown_horizon(rows)
+    chosen = [r for r in rows if r["method"] == "local" or r["N"] == shown or r["method"] == "trajectory"]
+    names = list(records[0].exciter_names)
+    peak = np.max([[r["peak_activation"][n] for n in names] for r in chosen], axis=0)
+    active = [n for n, p in zip(names, peak) if p >= 0.02] or names[:1]
+    cols = 4
+    nrow = int(np.ceil(len(active) / cols))
+    fig = Figure(figsize=(3.0 * cols, 2.0 * nrow + 0.6), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(nrow, cols, sharex=True, sharey=True, squeeze=False)).ravel()
+    styles = {"local": "-", "horizon": "--", "trajectory": ":"}
+    for ax, n in zip(axes, active):
+        j = names.index(n)
+        for r, rec in zip(rows, records):
+            if r not in chosen:
+                continue
+            A = compare.activation_matrix(rec)
+            ax.plot(np.asarray(rec.times[:len(A)]), 100 * A[:, j], styles[r["method"]], color=group_colour(n),
+                    lw=1.6, label=_label(r))
+        ax.set_title(n, fontsize=9)
+        ax.grid(alpha=0.3)
+    for ax in axes[len(active):]:
+        ax.set_visible(False)
+    axes[0].legend(fontsize=7, loc="upper right")
+    fig.supxlabel("time (s)", fontsize=9)
+    fig.supylabel("activation (%)", fontsize=9)
+    fig.suptitle(f"{task_name} on {model_name}: local (solid), horizon N = {shown} (dashed), whole movement "
+                 "(dotted)", fontsize=10)
+    return fig
+
+
+def error_effort_figure(rows, model_name) -> Figure:
+    fig = Figure(figsize=(10, 3.4), layout="constrained")
+    axes = fig.subplots(1, 3)
+    keys = (("rms_tip_error_m", 1e3, "RMS tip error (mm)"), ("effort", 1.0, "effort Σ h‖a‖² (s)"),
+            ("objective", 1.0, "whole-movement objective J"))
+    for ax, (key, scale, label) in zip(axes, keys):
+        for i, task in enumerate(TASKS):
+            rs = [r for r in rows if r["task"] == task]
+            if not rs:
+                continue
+            colour = f"C{i}"
+            hz = sorted((r for r in rs if r["method"] == "horizon"), key=lambda r: r["N"])
+            ax.plot([r["N"] for r in hz], [scale * r[key] for r in hz], "o-", color=colour, label=task)
+            for r in rs:
+                if r["method"] == "local":
+                    ax.axhline(scale * r[key], color=colour, ls=":", lw=1)
+                if r["method"] == "trajectory":
+                    ax.plot([40], [scale * r[key]], "*", ms=12, color=colour)
+        ax.set_xscale("log")
+        ax.set_xticks([1, 2, 5, 10, 20, 40], ["1", "2", "5", "10", "20", "whole"])
+        ax.set_xlabel("horizon N (steps)")
+        ax.set_title(label, fontsize=10)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"{model_name}: horizons (lines), local controller (dotted), whole movement (stars)", fontsize=10)
+    return fig
+
+
+def compute_figure(rows, model_name) -> Figure:
+    fig = Figure(figsize=(5, 3.6), layout="constrained")
+    ax = fig.subplots()
+    for i, task in enumerate(TASKS):
+        rs = [r for r in rows if r["task"] == task]
+        hz = sorted((r for r in rs if r["method"] == "horizon"), key=lambda r: r["N"])
+        if hz:
+            ax.plot([r["N"] for r in hz], [r["ms_per_step"] for r in hz], "o-", color=f"C{i}", label=task)
+        for r in rs:
+            if r["method"] == "local":
+                ax.axhline(r["ms_per_step"], color=f"C{i}", ls=":", lw=1)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xticks([1, 2, 5, 10, 20], ["1", "2", "5", "10", "20"])
+    ax.set_xlabel("horizon N (steps)")
+    ax.set_ylabel("compute time per 10 ms step (ms)")
+    ax.axhline(10.0, color="k", lw=0.8)
+    ax.text(1, 10.5, "real time", fontsize=8)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    ax.set_title(f"{model_name}: controller cost (dotted: local)", fontsize=10)
+    return fig
+
+
+def _save(fig: Figure, path: Path):
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    write_atomic(path, buf.getvalue())
+
+
+def tables(rows) -> str:
+    lines = ["| model | task | method | RMS error (mm) | max error (mm) | effort (s) | objective J | "
+             "compute | mean corr. with local | mean onset lead (ms) |", "|---|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        corr = [v for v in r["correlation_with_local"].values() if np.isfinite(v)]
+        lead = [v for v in r["onset_lead_over_local_s"].values() if np.isfinite(v)]
+        cost = f"{r['ms_per_step']:.0f} ms/step" if "ms_per_step" in r else f"{r['total_s']:.0f} s total"
+        lines.append(f"| {r['model']} | {r['task']} | {_label(r)} | {1e3 * r['rms_tip_error_m']:.2f} | "
+                     f"{1e3 * r['max_tip_error_m']:.2f} | {r['effort']:.4f} | {r['objective']:.4g} | {cost} | "
+                     f"{np.mean(corr) if corr else float('nan'):.3f} | "
+                     f"{1e3 * np.mean(lead) if lead else float('nan'):.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
+    p.add_argument("--models", nargs="*", default=["artisynth", "tongue"])
+    p.add_argument("--tasks", nargs="*", default=list(TASKS))
+    p.add_argument("--N", nargs="*", type=int, default=list(HORIZONS))
+    p.add_argument("--no-trajectory", action="store_true", help="leave out whole-movement optimisation")
+    p.add_argument("--quick", action="store_true", help="30 steps, N ∈ {1, 5}: a smoke run in minutes")
+    p.add_argument("--runs", default="out/horizon")
+    p.add_argument("--results", default=str(RESULTS))
+    args = p.parse_args()
+    steps, Ns = (30, [1, 5]) if args.quick else (None, args.N)
+    runs, results = Path(args.runs), Path(args.results)
+    rows = []
+    for name in args.models:
+        if name == "artisynth" and not args.artisynth:
+            print("skipping the ArtiSynth tongue: pass --artisynth PATH or set HYDROSTAT_ARTISYNTH_DIR")
+            continue
+        model_rows, model_name = [], name
+        for task_name in args.tasks:
+            methods = [("local", None)] + [("horizon", N) for N in Ns]
+            if not args.no_trajectory:
+                methods.append(("trajectory", None))
+            local = None
+            task_rows, task_records = [], []
+            for method, N in methods:
+                try:
+                    rec, info = run_case(name, task_name, method, N, args.artisynth, runs, steps)
+                except ImportError as e:
+                    print(f"{name} {task_name} {method}: not available ({e})")
+                    continue
+                model_name = rec.model
+                local = rec if method == "local" else local
+                row = case_row(name, task_name, method, N, rec, info, local, args.artisynth)
+                print(f"{name:9s} {task_name:21s} {_label(row):10s} RMS {1e3 * row['rms_tip_error_m']:.2f} mm  "
+                      f"J {row['objective']:.4g}  effort {row['effort']:.4f}", flush=True)
+                task_rows.append(row)
+                task_records.append(rec)
+            model_rows += task_rows
+            if task_rows:
+                _save(activation_figure(task_rows, task_records, model_name, task_name),
+                      results / f"activations_{name}_{task_name}.png")
+        rows += model_rows
+        if model_rows:
+            _save(error_effort_figure(model_rows, model_name), results / f"error_effort_{name}.png")
+            _save(compute_figure(model_rows, model_name), results / f"compute_{name}.png")
+            shown = _shown_horizon(model_rows)
+            chosen = [r for r in model_rows if r["method"] != "horizon" or r["N"] == shown]
+            text, fig = peak_activation_table([(f"{r['task']} / {_label(r)}", r["peak_activation"]) for r in chosen])
+            write_atomic(results / f"fig2_{name}.md", text.encode())
+            _save(fig, results / f"fig2_{name}.png")
+    write_json(results / "summary.json", {"cases": rows})
+    write_atomic(results / "tables.md", tables(rows).encode())
+    print(f"wrote {results}")
+
+
+if __name__ == "__main__":
+    main()
