@@ -130,7 +130,10 @@ class CondensedQP:
         Tall = T.reshape(N * nz, self.nx)
         Hall = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                              shape=(N * nz, N * nz))
-        Q = Tall.T @ (Hall @ Tall)
+        # only the stage quantities some term weighs take part (e.g. no velocity rows under position tracking)
+        used = np.unique(Hall.indices)
+        Tu = Tall[used]
+        Q = Tu.T @ (Hall[used][:, used] @ Tu)
         c = Tall.T @ g.ravel()
         if stages.trajectory is not None:
             f, grad, H = stages.trajectory(t.ravel(), pi.T.ravel(order="F"))
@@ -257,8 +260,11 @@ class HorizonController(TrackingController):
         sim = self.sim
         s0, n, m = sim.state, sim.disc.n, sim.m
         t1 = time.perf_counter()
+        # re-plans fall on the steps k ≡ 0 (mod stride), so a resumed run re-plans where the original did
+        # (it starts with a fresh plan when resumed between two re-plans)
         done = None if step_index is None else step_index - self._plan_start
-        if self._plan is not None and done is not None and 0 < done < min(self.horizon.stride, len(self._plan)):
+        if self._plan is not None and done is not None and 0 < done < len(self._plan) \
+                and step_index % self.horizon.stride != 0:
             a = self._plan[done]
             x = ls.solve(ls.rhs0 + ls.rhs_activation @ a)
             qp = QPResult(a.copy(), "plan", f"stage {done} of the plan made at step {self._plan_start}", 0.0)
