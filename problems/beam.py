@@ -30,7 +30,17 @@ def beam(length: float = 0.06, width: float = 0.02, height: float = 0.02, divisi
          longitudinal_force: float = 0.5, transverse_force: float = 0.5, vertical_force: float = 0.5,
          **model_options) -> Model:
     """The Fig. 7 beam. Forces are group maxima in N; the rest goes to :class:`Model`."""
-    nx, ny, nz = divisions
+    from hydrostat import validate as v
+
+    for name, val in (("length", length), ("width", width), ("height", height)):
+        v.positive(name, val, "beam dimension, m", maximum=10.0)
+    for name, val in (("longitudinal_force", longitudinal_force), ("transverse_force", transverse_force),
+                      ("vertical_force", vertical_force)):
+        v.nonnegative(name, val, "group maximum force, N", maximum=1e4)
+    if len(tuple(divisions)) != 3:
+        raise v.ParameterError("divisions", divisions, "three integers (nx, ny, nz)", "elements along x, y, z")
+    nx, ny, nz = (v.integer(f"divisions[{i}]", d, "elements along an axis", minimum=1, maximum=200)
+                  for i, d in enumerate(divisions))
     if ny % 2 or nz % 2:
         raise ValueError(f"divisions in y and z must be even so that the quadrants split on nodes, got {divisions}")
     mesh = box((length, width, height), divisions, origin=(0.0, -width / 2, -height / 2))

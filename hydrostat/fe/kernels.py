@@ -33,6 +33,18 @@ class Incompressibility:
     """'mixed': one dilatation per hex, J = V_e/V_e0 (mean dilatation, no locking);
     'displacement': J at every Gauss point (the classic locking element, for comparison)."""
 
+    def __post_init__(self):
+        from .. import validate as v
+
+        if not isinstance(self.hard, bool):
+            raise v.ParameterError("incompressibility.hard", self.hard, "True or False",
+                                   "hold element volumes by hard constraints")
+        if self.bulk_modulus is not None:
+            v.nonnegative("incompressibility.bulk_modulus", self.bulk_modulus,
+                          "bulk modulus κ of the soft volume term, Pa (None: 10·c10)", maximum=1e12)
+        v.choice("incompressibility.formulation", self.formulation, ("mixed", "displacement"),
+                 "how the dilatation is sampled")
+
     def kappa(self, material) -> float:
         return 10.0 * material.c10 if self.bulk_modulus is None else float(self.bulk_modulus)
 

@@ -51,6 +51,17 @@ class MooneyRivlin:
         a, b = I1 - 3.0, I2 - 3.0
         return self.c10 * a + self.c01 * b + self.c11 * a * b + self.c20 * a**2 + self.c02 * b**2
 
+    def __post_init__(self):
+        from ..validate import real
+
+        for name in ("c10", "c01", "c11", "c20", "c02"):
+            real(f"material.{name}", getattr(self, name), "Mooney–Rivlin coefficient, Pa", minimum=-1e9, maximum=1e9)
+        if self.c10 + self.c01 <= 0:
+            from ..validate import ParameterError
+
+            raise ParameterError("material.c10", self.c10, "such that the shear modulus 2(c10 + c01) > 0",
+                                 "Mooney–Rivlin coefficient, Pa")
+
     def key(self) -> tuple:
         return ("MooneyRivlin", self.c10, self.c01, self.c11, self.c20, self.c02)
 

@@ -23,6 +23,12 @@ class RayleighDamping:
     beta: float = 0.03
     """Stiffness-proportional coefficient β, s."""
 
+    def __post_init__(self):
+        from ..validate import nonnegative
+
+        nonnegative("damping.alpha", self.alpha, "mass-proportional Rayleigh damping α, 1/s", maximum=1e6)
+        nonnegative("damping.beta", self.beta, "stiffness-proportional Rayleigh damping β, s", maximum=1e3)
+
 
 @dataclass
 class Model:
@@ -95,8 +101,16 @@ class Model:
                     bad = int(f[(f < 0) | (f >= self.mesh.n_nodes)][0])
                     raise ModelError(f"group {g.name}, fascicle {j} passes through node index {bad}; the mesh "
                                      f"has nodes 0…{self.mesh.n_nodes - 1}")
-        if self.density <= 0:
-            raise ModelError(f"density must be positive, got {self.density}")
+        from .. import validate as v
+
+        self.density = v.positive("density", self.density, "tissue density, kg/m³", maximum=1e5)
+        if not isinstance(self.damping, RayleighDamping):
+            raise v.ParameterError("damping", self.damping, "a RayleighDamping", "Rayleigh damping coefficients")
+        self.gravity = tuple(v.reals("gravity", self.gravity, "gravitational acceleration, m/s²",
+                                     minimum=-1e3, maximum=1e3, shape=(3,)).tolist())
+        if not np.isfinite(self.mesh.nodes).all():
+            bad = int(np.flatnonzero(~np.isfinite(self.mesh.nodes).all(axis=1))[0])
+            raise ModelError(f"node {self.mesh.node_name(bad)} has a non-finite coordinate")
         if self.mass not in ("lumped", "consistent"):
             raise ModelError(f"mass must be 'lumped' or 'consistent', got {self.mass!r}")
 

@@ -56,6 +56,20 @@ class StepSettings:
     on a falling limb of f_L is left out of M̂ (a quasi-Newton step with the same
     right-hand side): stable when strongly activated fibres are stretched."""
 
+    def __post_init__(self):
+        from .. import validate as v
+
+        v.positive("h", self.h, "time step of the forward step, s", maximum=10.0)
+        v.choice("linear_solver", self.linear_solver, ("auto", "pardiso", "superlu", "superlu-kkt", "mumps", "ldl", "csparse", "qr"),
+                 "sparse direct solver of the step system")
+        v.positive("max_speed", self.max_speed, "nodal speed, m/s, above which a run is taken as diverging")
+        v.real("volume_tolerance", self.volume_tolerance,
+               "relative element-volume error the constraint iterations drive to", minimum=0.0, maximum=1.0)
+        v.integer("constraint_iterations", self.constraint_iterations,
+                  "maximum chord iterations on the element volumes (0 disables them)", minimum=0, maximum=1000)
+        v.choice("fibre_stiffness", self.fibre_stiffness, ("exact", "nonnegative"),
+                 "fibre tangent in the step matrix")
+
 
 @dataclass
 class State:
@@ -240,8 +254,13 @@ class Simulator:
             raise HydrostatError(
                 f"activation vector has {a.size} entries, the model has {self.m} exciters: {self.model.exciter_names}"
             )
-        if not np.isfinite(a).all():
-            raise HydrostatError(f"activation vector has non-finite entries: {a}")
+        bad = ~np.isfinite(a) | (a < 0.0) | (a > 1.0)
+        if bad.any():
+            from ..validate import ParameterError
+
+            j = int(np.flatnonzero(bad)[0])
+            raise ParameterError(f"activation of exciter {self.model.exciter_names[j]}", float(a[j]),
+                                 "a finite number in [0, 1]", "fraction of the exciter's maximum force")
         return a
 
     def guarded(self, solve) -> State:
