@@ -22,7 +22,7 @@ MODELS = {"beam": _beam, "tongue": _tongue}
 def get_model(name: str, **options):
     """Build a model by name (``tongue``, the procedural default, or ``beam``); ``artisynth[:PATH]``
     reads the ArtiSynth tongue."""
-    key, _, arg = name.partition(":")
+    key, sep, arg = name.partition(":")
     if key == "artisynth":
         try:
             from .artisynth import load_artisynth
@@ -31,7 +31,11 @@ def get_model(name: str, **options):
         return load_artisynth(arg or None, **options)
     if key not in MODELS:
         raise ModelError(f"unknown model {name!r}; choose one of: {', '.join(sorted(MODELS))}, artisynth[:PATH]")
-    return MODELS[key](**options)
+    if sep:
+        raise ModelError(f"model {key!r} takes no argument, got {name!r}; only artisynth:PATH names a data folder")
+    model = MODELS[key](**options)
+    model.source = {"spec": key, **{k: v for k, v in model.source.items() if k != "spec"}}
+    return model
 
 
 def model_spec(name: str, artisynth_dir: str | None = None) -> str:

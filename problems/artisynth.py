@@ -860,5 +860,13 @@ def load_artisynth(path: str | Path | None = None,
         raise ArtisynthError(f"tip nodes {tip.tolist()} are not all in the mesh's {n} nodes")
     fixed = np.unique(np.concatenate([jaw, hyoid, styloid]))
     sets = {"tip": tip, "jaw": jaw, "hyoid": hyoid, "styloid": styloid}
+    root = root.resolve()
+    files = sorted(["tongue.node", "tongue.elem", "CreateMuscles.mac", "Fibers.mac", "MuscleMaxForce.txt",
+                    "jawAttachments.txt", "hyoidAttachments.txt"]
+                   + ([f"exciters/{p.name}" for p in sorted((root / "exciters").glob("*.art"))]
+                      if exciters == "unilateral" else []))
+    from hydrostat.output.provenance import file_hash
+
+    source = {"spec": f"artisynth:{root}", "data_dir": str(root), "files": {f: file_hash(root / f) for f in files}}
     return Model(m.mesh, fixed_nodes=fixed, muscles=MuscleSystem(groups, ex),
-                 name=f"artisynth_tongue_{exciters}", node_sets=sets)
+                 name=f"artisynth_tongue_{exciters}", node_sets=sets, source=source)

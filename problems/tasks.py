@@ -20,8 +20,9 @@ Where the targets come from (:func:`get_task`):
   right lateral bending is the left one mirrored (y → −y, and each node takes
   the target of its mirror partner so that node i's target stays node i's).
 * Any other model: the model's ``node_sets["tip"]`` rest positions, translated
-  rigidly by the task's mean displacement — from the probe files when they are
-  available, else from :data:`SPEC_MEAN_DISPLACEMENT`. A rigid translation of
+  rigidly by the task's mean displacement — from the probe files of an explicit
+  ``data_dir``, else from :data:`SPEC_MEAN_DISPLACEMENT` (never from the
+  environment variable, which names the ArtiSynth data only). A rigid translation of
   the tip asks the body to deform (like the rigid tip targets of the paper).
 
 The beam (``frame="beam"``, chosen automatically when ``model.name`` starts
@@ -500,7 +501,14 @@ def get_task(name: str, model: Model, data_dir: str | Path | None = None,
         if len(tip) != len(TIP_NODES) or (tip != TIP_NODES).any():
             raise ModelError(f"the ArtiSynth probes target nodes {TIP_NODES.tolist()}; "
                              f"model {model.name} has tip nodes {tip.tolist()}")
-        task = _probe_task(name, _probe_dir(data_dir, required=True), tip)
+        if data_dir is None and model.source.get("data_dir"):
+            data_dir = model.source["data_dir"]  # artisynth:PATH means PATH for the tasks too
+        tasks_dir = _probe_dir(data_dir, required=True)
+        task = _probe_task(name, tasks_dir, tip)
+        from hydrostat.output.provenance import file_hash
+
+        base = "left-lateral-bending" if name == "right-lateral-bending" else name
+        object.__setattr__(task, "files", {f"tasks/{PROBE_FILES[base]}": file_hash(tasks_dir / PROBE_FILES[base])})
         off = np.abs(task.keyframes[0] - rest).max()
         if off > MIRROR_TOL:
             raise ArtisynthError(f"{task.source}: the rest targets are {off * 1e3:.3f} mm from the model's "
@@ -509,7 +517,10 @@ def get_task(name: str, model: Model, data_dir: str | Path | None = None,
     frame = frame or ("beam" if model.name.startswith("beam") else "tongue")
     if frame not in ("tongue", "beam"):
         raise ModelError(f"frame must be 'tongue' or 'beam', got {frame!r}")
-    means, source = _mean_displacements(data_dir)
+    # only an explicit data_dir brings the probes' means: the environment variable names the
+    # ArtiSynth data, it must not change another model's task
+    means, source = _mean_displacements(data_dir) if data_dir is not None else (
+        {k: np.array(v) for k, v in SPEC_MEAN_DISPLACEMENT.items()}, "SPEC §4 mean displacement")
     d = means[name]
     if frame == "beam":
         length = np.ptp(model.mesh.nodes[model.mesh.nodes_in_elements(), 0])

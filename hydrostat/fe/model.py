@@ -64,6 +64,9 @@ class Model:
     """A label for summaries and file names."""
     node_sets: dict[str, np.ndarray] = field(default_factory=dict)
     """Named node sets, e.g. ``"tip"`` (target nodes) or ``"jaw"`` (attachments)."""
+    source: dict = field(default_factory=dict, compare=False)
+    """Where the model comes from: ``spec`` (as ``problems.get_model`` takes it, with the
+    resolved data path), ``data_dir`` and ``files`` (file name → SHA-256) when read from files."""
 
     def __post_init__(self):
         fixed = np.unique(np.asarray(self.fixed_nodes, dtype=np.int64))

@@ -31,7 +31,37 @@ def write_atomic(path: Path, data: bytes) -> None:
 
 
 def write_json(path: Path, obj) -> None:
-    write_atomic(path, (json.dumps(obj, indent=2, default=_plain) + "\n").encode())
+    """Strict JSON: a non-finite number is refused (naming where it is) before anything is written."""
+    write_atomic(path, (strict_json(obj, where=Path(path).name) + "\n").encode())
+
+
+def strict_json(obj, where: str = "value", indent: int | None = 2) -> str:
+    _refuse_non_finite(obj, where)
+    return json.dumps(obj, indent=indent, default=_plain, allow_nan=False)
+
+
+def _refuse_non_finite(obj, where: str) -> None:
+    from ..errors import HydrostatError
+
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            _refuse_non_finite(v, f"{where}.{k}")
+    elif isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            _refuse_non_finite(v, f"{where}[{i}]")
+    elif isinstance(obj, np.ndarray):
+        if obj.dtype.kind in "fc" and not np.isfinite(obj).all():
+            raise HydrostatError(f"refusing to write {where}: it holds a non-finite number (JSON has none)")
+    elif isinstance(obj, (float, np.floating)) and not np.isfinite(obj):
+        raise HydrostatError(f"refusing to write {where} = {float(obj)}: JSON has no NaN or Infinity")
+
+
+def read_json(path: Path):
+    """Strict JSON reading: NaN/Infinity tokens are refused (ValueError)."""
+    def bad(token):
+        raise ValueError(f"non-finite number {token} (not JSON)")
+
+    return json.loads(Path(path).read_text(encoding="utf-8"), parse_constant=bad)
 
 
 def write_npz(path: Path, **arrays) -> None:
