@@ -13,6 +13,72 @@ from .errors import HydrostatError, SimulationError
 from .output.io import write_json, write_npz
 
 
+# -- checks of the options (hydrostat.validate names option, value, range and meaning) -------------
+def _opt_real(name, value, meaning, **kw):
+    from . import validate as v
+
+    return None if value is None else v.real(name, value, meaning, **kw)
+
+
+def _opt_steps(value):
+    from . import validate as v
+
+    if value is None:
+        return None
+    try:
+        value = int(value) if str(value).strip().lstrip("+-").isdigit() else value
+    except ValueError:
+        pass
+    return v.integer("--steps", value, "number of time steps to run", minimum=1, maximum=10_000_000)
+
+
+def _opt_h(value, duration=None):
+    from . import validate as v
+
+    return v.positive("--h", value, "time step, s" + (f" (the task lasts {duration:g} s)" if duration else ""),
+                      maximum=duration if duration else 10.0)
+
+
+def _opt_feedback(value):
+    """``off``/``none`` turns the feedback off; otherwise a positive time constant (0 is refused: it meant off)."""
+    from . import validate as v
+
+    if value is None:
+        return "default"
+    if isinstance(value, str) and value.strip().lower() in ("off", "none"):
+        return None
+    return v.positive("--feedback", value, "position feedback time constant τ, s; 'off' turns the feedback off",
+                      maximum=1e6)
+
+
+def _out_dir(path) -> Path:
+    """A run directory that can be written, checked before anything is computed."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise HydrostatError(f"--out {out} is an existing file, not a directory; name a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".hydrostat-write-test-{__import__('os').getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise HydrostatError(f"--out {out} cannot be written ({e.strerror or e}); choose another directory") from None
+    return out
+
+
+def _print_checks(checks) -> None:
+    print("\nplausibility checks:")
+    for c in checks:
+        print("  " + c.line())
+
+
+def _require_plausible(model, task=None, allow_free=False) -> None:
+    from .fe.checks import require_plausible
+
+    require_plausible(model, task, allow_free=allow_free,
+                      warn=lambda c: print(f"hydrostat: warning: {c.name}: {c.message}", file=sys.stderr))
+
+
 def cmd_show(args) -> int:
     """A model's summary (nodes, elements, DOF, constraints, groups), optionally its
     Fig. 1-like picture (PNG) and a ParaView file of mesh and fibres (VTU)."""
@@ -20,9 +86,19 @@ def cmd_show(args) -> int:
 
     from problems import get_model_with_exciters
 
+    from .fe.checks import check_model
+
     model = get_model_with_exciters(args.model, args.exciters)
     print(summary_markdown(model))
     print(f"\nexciters ({len(model.exciter_names)}): {', '.join(model.exciter_names)}")
+    checks = check_model(model, allow_free=args.allow_free)
+    _print_checks(checks)
+    if args.vtu and Path(args.vtu).is_dir():
+        args.vtu = str(Path(args.vtu) / f"{model.name}.vtu")
+    if args.vtu and Path(args.vtu).suffix != ".vtu":
+        raise HydrostatError(f"--vtu {args.vtu}: name a .vtu file or an existing directory")
+    if args.png and Path(args.png).is_dir():
+        args.png = str(Path(args.png) / f"{model.name}.png")
     if args.png:
         from .output.plot import save_model_figure
 
@@ -31,7 +107,7 @@ def cmd_show(args) -> int:
         from .output.vtk import write_vtu
 
         print(f"wrote {write_vtu(args.vtu, model)}")
-    return 0
+    return 1 if any(c.status == "fail" for c in checks) else 0
 
 
 def cmd_simulate(args) -> int:
@@ -41,15 +117,23 @@ def cmd_simulate(args) -> int:
     from problems import get_model
     from .fe.step import Simulator, StepSettings
 
+    from . import validate as v
+
+    args.h = _opt_h(args.h)
+    args.steps = _opt_steps(args.steps)
+    step_settings = StepSettings(h=args.h, linear_solver=args.linear_solver)
     model = get_model(args.model)
-    sim = Simulator(model, StepSettings(h=args.h, linear_solver=args.linear_solver))
-    a = np.zeros(sim.m)
+    _require_plausible(model, allow_free=args.allow_free)
+    a = np.zeros(len(model.exciter_names))
     for item in args.activate:
-        name, _, val = item.partition("=")
+        name, eq, val = item.partition("=")
         if name not in model.exciter_names:
             raise HydrostatError(f"unknown exciter {name!r}; the model has: {', '.join(model.exciter_names)}")
-        a[model.exciter_names.index(name)] = float(val or 1.0)
-    out = Path(args.out)
+        a[model.exciter_names.index(name)] = v.real(f"--activate {name}", val if eq else 1.0,
+                                                    f"activation of exciter {name}, a fraction of its maximum force",
+                                                    minimum=0.0, maximum=1.0)
+    out = _out_dir(args.out)
+    sim = Simulator(model, step_settings)
     xs, ts = [sim.state.x.copy()], [0.0]
     times = []
     status = "finished"
@@ -65,6 +149,8 @@ def cmd_simulate(args) -> int:
     except SimulationError as e:
         status = f"stopped: {e}"
         print(f"hydrostat: {e}", file=sys.stderr)
+    except KeyboardInterrupt:
+        status = "interrupted"
     finally:
         write_npz(out / "trajectory.npz", t=np.array(ts), x=np.array(xs), elements=model.mesh.elements)
         write_json(out / "summary.json", {
@@ -74,6 +160,9 @@ def cmd_simulate(args) -> int:
             "dof": sim.disc.n, "constraints": sim.disc.n_constraints,
         })
     print(f"wrote {out / 'trajectory.npz'} and {out / 'summary.json'} ({len(ts) - 1} steps, {status})")
+    if status == "interrupted":
+        print(f"hydrostat: interrupted; {len(ts) - 1} steps saved in {out}", file=sys.stderr)
+        return 130
     return 0 if status == "finished" else 1
 
 
@@ -104,26 +193,52 @@ def cmd_track(args) -> int:
     if args.task not in TASK_NAMES:
         raise HydrostatError(f"unknown task {args.task!r}; choose one of: {', '.join(TASK_NAMES)}")
     from problems import get_model_with_exciters
-
-    model = get_model_with_exciters(args.model, TASK_EXCITERS[args.task])
-    task = get_task(args.task, model)
-    sim = Simulator(model, StepSettings(h=args.h, linear_solver=args.linear_solver))
     from problems.tasks import controller_defaults
 
-    chosen = {"w_m": args.wm, "w_a": args.wa, "feedback_time": args.feedback}
-    values = {**controller_defaults(model), **{k: v for k, v in chosen.items() if v is not None}}
-    if values.get("feedback_time") is not None and values["feedback_time"] <= 0:
-        values["feedback_time"] = None
+    from . import validate as v
+
+    chosen = {"w_m": _opt_real("--wm", args.wm, "weight of the motion-target term", minimum=0.0, maximum=1e12),
+              "w_a": _opt_real("--wa", args.wa, "weight of the L2 activation regulariser", minimum=0.0, maximum=1e12)}
+    feedback = _opt_feedback(args.feedback)
+    steps = _opt_steps(args.steps)
+    v.positive("--h", args.h, "time step, s")
+    if args.out:
+        _out_dir(args.out)
+    model = get_model_with_exciters(args.model, TASK_EXCITERS[args.task])
+    out = _out_dir(args.out if args.out else Path("out") / f"{args.task}_{model.name}")
+    task = get_task(args.task, model)
+    h = _opt_h(args.h, task.duration)
+    _require_plausible(model, task, allow_free=args.allow_free)
+    sim = Simulator(model, StepSettings(h=h, linear_solver=args.linear_solver))
+    values = {**controller_defaults(model), **{k: x for k, x in chosen.items() if x is not None}}
+    if feedback != "default":
+        values["feedback_time"] = feedback
     settings = ControllerSettings(solver=args.solver, **values)
-    out = Path(args.out) if args.out else Path("out") / f"{args.task}_{model.name}"
     status = 0
     try:
-        record = track(sim, task, out=out, settings=settings, steps=args.steps, progress=not args.quiet,
-                       frames=not args.no_frames, resume=args.resume,
-                       meta={"model_spec": args.model.partition(":")[0]})
+        record = track(sim, task, out=out, settings=settings, steps=steps, progress=not args.quiet,
+                       frames=not args.no_frames, resume=args.resume, override=args.override,
+                       meta={"model_spec": model.source.get("spec", args.model)})
     except SimulationError as e:
         print(f"hydrostat: {e}; every finished step is in {out}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        from .output.run import RunRecord
+
+        try:
+            saved = RunRecord.load(out).n_steps
+        except HydrostatError:
+            saved = 0
+        argv = list(getattr(args, "argv", []) or [])
+        if "--out" not in argv and not any(a.startswith("--out=") for a in argv):
+            argv += ["--out", str(out)]
+        if "--resume" not in argv:
+            argv.append("--resume")
+        import shlex
+
+        print(f"\nhydrostat: interrupted; {saved} step(s) saved in {out}. Continue with:\n"
+              f"  hydrostat {shlex.join(argv)}", file=sys.stderr)
+        return 130
     if not args.no_figures:
         status = _figures(model, record, out, animation=not args.no_animation)
     _print_run(record, out)
@@ -144,6 +259,8 @@ def cmd_replay(args) -> int:
     from .output.run import RunRecord, replay
     from .fe.step import Simulator, StepSettings
 
+    from .output.provenance import provenance, refuse_differences
+
     record = RunRecord.load(args.run)
     spec = args.model or record.settings.get("model_spec")
     if spec is None:
@@ -155,7 +272,20 @@ def cmd_replay(args) -> int:
     if list(model.exciter_names) != list(record.exciter_names):
         raise HydrostatError(f"model {model.name} has exciters {model.exciter_names}, the run {record.exciter_names}")
     step = record.settings.get("step", {})
-    sim = Simulator(model, StepSettings(**step) if step else StepSettings(h=record.h))
+    try:
+        step_settings = StepSettings(**step) if step else StepSettings(h=record.h)
+    except TypeError as e:
+        raise HydrostatError(f"damaged run record: {args.run}: step settings {step} ({e})") from None
+    recorded = record.settings.get("provenance")
+    if recorded:
+        from problems.tasks import TASK_NAMES, get_task
+
+        now = {"model_hash": provenance(model, _NoTask(), record.h)["model_hash"],
+               "model_files": model.source.get("files", {})}
+        if record.task in TASK_NAMES and recorded.get("task_hash"):
+            now = provenance(model, get_task(record.task, model), record.h, recorded.get("model_spec"))
+        refuse_differences(recorded, now, f"replay {args.run}")
+    sim = Simulator(model, step_settings)
     states = replay(sim, record, progress=not args.quiet)
     dev = np.array([np.abs(s.x - x).max() for s, x in zip(states, record.positions)])
     result = {"run": str(args.run), "steps": len(states) - 1, "max_deviation_m": float(dev.max()),
@@ -166,6 +296,13 @@ def cmd_replay(args) -> int:
     return 0
 
 
+class _NoTask:
+    name, nodes, duration, source = "", np.zeros(0, dtype=np.int64), 0.0, ""
+
+    def position(self, t):
+        return np.zeros(0)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hydrostat", description="Muscle activations for FE muscular hydrostats")
     sub = p.add_subparsers(dest="command", required=True)
@@ -174,12 +311,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--exciters", choices=("bilateral", "unilateral"), default=None,
                    help="exciter set of the tongues (default bilateral)")
     s.add_argument("--png", default=None, help="write a Fig. 1-like picture here")
-    s.add_argument("--vtu", default=None, help="write mesh and fibres for ParaView here")
+    s.add_argument("--vtu", default=None, help="write mesh and fibres for ParaView here (a .vtu file or a directory)")
+    s.add_argument("--allow-free", action="store_true", help="accept a model without fixed nodes (a free body)")
     s.set_defaults(func=cmd_show)
     s = sub.add_parser("simulate", help="forward simulation with constant activations")
     s.add_argument("--model", default="beam")
-    s.add_argument("--steps", type=int, default=50)
-    s.add_argument("--h", type=float, default=0.01, help="time step, s")
+    s.add_argument("--steps", default=50, help="number of steps (≥ 1)")
+    s.add_argument("--h", default=0.01, help="time step, s")
+    s.add_argument("--allow-free", action="store_true", help="accept a model without fixed nodes (a free body)")
     s.add_argument("--activate", nargs="*", default=["UL_L=1", "UL_R=1"], metavar="EXCITER[=A]")
     s.add_argument("--linear-solver", default="auto")
     s.add_argument("--out", default="out/simulate")
@@ -189,17 +328,21 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("task", help="protrusion, upward-bending, left-lateral-bending or right-lateral-bending")
     s.add_argument("--model", default="tongue", help="tongue (built-in), artisynth[:PATH] or beam")
     s.add_argument("--solver", default="qpoases", help="qpoases, daqp, osqp, proxqp, highs or ipopt")
-    s.add_argument("--wm", type=float, default=None,
+    s.add_argument("--wm", default=None,
                    help=f"weight of the motion target (default {ControllerDefaults.w_m})")
-    s.add_argument("--wa", type=float, default=None,
+    s.add_argument("--wa", default=None,
                    help=f"weight of the L2 regulariser (default {ControllerDefaults.w_a}; the model's own where it has one)")
-    s.add_argument("--feedback", type=float, default=None,
-                   help=f"position feedback time constant τ, s; 0 turns it off (default {ControllerDefaults.feedback_time})")
-    s.add_argument("--h", type=float, default=0.01, help="time step, s")
-    s.add_argument("--steps", type=int, default=None, help="number of steps (default: the task's duration)")
+    s.add_argument("--feedback", default=None,
+                   help=f"position feedback time constant τ, s (> 0), or 'off' (default {ControllerDefaults.feedback_time})")
+    s.add_argument("--h", default=0.01, help="time step, s (> 0, at most the task's duration)")
+    s.add_argument("--steps", default=None, help="number of steps, ≥ 1 (default: the task's duration)")
     s.add_argument("--linear-solver", default="auto")
     s.add_argument("--out", default=None, help="run directory (default out/TASK_MODEL)")
-    s.add_argument("--resume", action="store_true", help="continue the run in --out from its last step")
+    s.add_argument("--resume", action="store_true", help="continue the run in --out from its last step "
+                   "(refused when a setting, the model or the task differs from the run's)")
+    s.add_argument("--override", action="store_true", help="with --resume: continue although settings differ "
+                   "(recorded in the run; never for h, model or task)")
+    s.add_argument("--allow-free", action="store_true", help="accept a model without fixed nodes (a free body)")
     s.add_argument("--no-frames", action="store_true", help="do not write the ParaView time series")
     s.add_argument("--no-figures", action="store_true", help="do not draw the run's figures")
     s.add_argument("--no-animation", action="store_true", help="draw the figures but not the animation")
@@ -214,12 +357,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
+    args.argv = argv
     try:
         return args.func(args)
     except HydrostatError as e:
         print(f"hydrostat: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("\nhydrostat: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

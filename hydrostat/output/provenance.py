@@ -54,11 +54,12 @@ def reference_grid(duration: float, h: float) -> np.ndarray:
     return h * np.arange(n + 2)
 
 
-def task_hash(task, h: float) -> str:
-    """SHA-256 of the task's name, nodes and reference positions on the grid t = k h over its duration."""
+def task_hash(task, h: float | None = None) -> str:
+    """SHA-256 of the task's name, nodes, duration and reference positions at 201 times over its duration
+    (independent of the step h, so that a changed h is reported as such)."""
     dig = hashlib.sha256()
-    _update(dig, str(task.name), np.asarray(task.nodes, dtype=np.int64))
-    for t in reference_grid(task.duration, h):
+    _update(dig, str(task.name), np.asarray(task.nodes, dtype=np.int64), float(task.duration))
+    for t in np.linspace(0.0, float(task.duration), 201):
         _update(dig, np.round(np.asarray(task.position(float(t)), dtype=float), 15))
     return dig.hexdigest()
 

@@ -530,6 +530,8 @@ def _diff(a, b, prefix: str = "") -> list[tuple[str, object, object]]:
             else:
                 out += _diff(a[k], b[k], key)
         return out
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        return [d for i, (x, y) in enumerate(zip(a, b)) for d in _diff(x, y, f"{prefix}[{i}]")]
     return [] if a == b else [(prefix, a, b)]
 
 
@@ -546,7 +548,7 @@ def _compare_settings(record: RunRecord, now: dict, override: bool) -> None:
         text = json.dumps(x, default=str)
         return text if len(text) <= 80 else text[:77] + "..."
     listing = "; ".join(f"{k}: run {show(a)}, now {show(b)}" for k, a, b in diffs)
-    fixed = [k for k, _, _ in diffs if k in ("step.h",) or k.startswith("provenance.")]
+    fixed = [k for k, _, _ in diffs if k == "step.h" or k.startswith("provenance.")]
     if not override or fixed:
         why = (f" ({', '.join(fixed)} cannot be overridden: a run has one step size, one model and one task)"
                if override else "; pass --override (override=True) to continue with the new settings anyway")
