@@ -36,7 +36,7 @@ def beam(length: float = 0.06, width: float = 0.02, height: float = 0.02, divisi
         v.positive(name, val, "beam dimension, m", maximum=10.0)
     for name, val in (("longitudinal_force", longitudinal_force), ("transverse_force", transverse_force),
                       ("vertical_force", vertical_force)):
-        v.nonnegative(name, val, "group maximum force, N", maximum=1e4)
+        v.nonnegative(name, val, "group maximum force, N (plausibility: hydrostat.fe.checks)", maximum=1e9)
     if len(tuple(divisions)) != 3:
         raise v.ParameterError("divisions", divisions, "three integers (nx, ny, nz)", "elements along x, y, z")
     nx, ny, nz = (v.integer(f"divisions[{i}]", d, "elements along an axis", minimum=1, maximum=200)

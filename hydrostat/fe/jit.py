@@ -58,12 +58,35 @@ def compile_function(f: ca.Function, enabled: bool = True) -> ca.Function:
         src = Path(tmp, f"{name}.c").read_bytes()
         digest = hashlib.sha256(src + " ".join(CFLAGS).encode() + ca.__version__.encode()).hexdigest()[:20]
         so = cache_dir() / f"{name}-{digest}.so"
-        if not so.exists():
-            part = so.with_suffix(f".{os.getpid()}.tmp")
-            cmd = [cc, *CFLAGS, str(Path(tmp, f"{name}.c")), "-o", str(part), "-lm"]
-            res = subprocess.run(cmd, capture_output=True, text=True)
-            if res.returncode != 0:
-                warnings.warn(f"compiling kernel {name} failed, running uncompiled:\n{res.stderr[-2000:]}", stacklevel=2)
-                return f
-            os.replace(part, so)  # atomic: concurrent builders never see half a file
-    return ca.external(name, str(so))
+        if so.exists():
+            loaded = _load(name, so)
+            if loaded is not None:
+                return loaded
+            # a damaged entry (0 bytes, truncated, foreign file): drop it and build again
+            warnings.warn(f"cached kernel {so.name} does not load; rebuilding it", stacklevel=2)
+            try:
+                so.unlink()
+            except OSError:
+                pass
+        part = so.with_name(f".{so.name}.{os.getpid()}.tmp")
+        cmd = [cc, *CFLAGS, str(Path(tmp, f"{name}.c")), "-o", str(part), "-lm"]
+        res = subprocess.run(cmd, capture_output=True, text=True)
+        if res.returncode != 0:
+            warnings.warn(f"compiling kernel {name} failed, running uncompiled:\n{res.stderr[-2000:]}", stacklevel=2)
+            return f
+        os.replace(part, so)  # atomic: concurrent builders never see half a file
+    loaded = _load(name, so)
+    if loaded is None:
+        warnings.warn(f"kernel {so.name} was built but does not load, running uncompiled", stacklevel=2)
+        return f
+    return loaded
+
+
+def _load(name: str, so: Path) -> ca.Function | None:
+    """The kernel in ``so``, or None when the file is not a loadable library with that function."""
+    try:
+        if so.stat().st_size == 0:
+            return None
+        return ca.external(name, str(so))
+    except (OSError, RuntimeError):
+        return None

@@ -27,3 +27,24 @@ def test_uncompiled_fallback_when_disabled(monkeypatch):
     x = ca.SX.sym("x")
     f = ca.Function("nojit_probe", [x], [2 * x])
     assert jit.compile_function(f) is f
+
+
+def test_damaged_cached_kernel_is_rebuilt(tmp_path, monkeypatch):
+    """A 0-byte (or garbage) cache entry is not loaded: it is rebuilt, with a warning."""
+    import pytest
+
+    monkeypatch.setenv("HYDROSTAT_CACHE_DIR", str(tmp_path / "cache"))
+    real_load = jit._load
+    for i, damage in enumerate((b"", b"not a shared library")):
+        x = ca.SX.sym("x", 2)
+        f = ca.Function(f"jit_damaged_probe{i}", [x], [ca.cos(x) + x * i])
+        monkeypatch.setattr(jit, "_load", lambda name, so: "built")  # build the entry without loading it
+        assert jit.compile_function(f) == "built"
+        monkeypatch.setattr(jit, "_load", real_load)
+        (so,) = (tmp_path / "cache").glob(f"jit_damaged_probe{i}-*.so")
+        so.write_bytes(damage)
+        with pytest.warns(UserWarning, match="does not load; rebuilding"):
+            g = jit.compile_function(f)
+        assert so.stat().st_size > 100
+        v = np.array([0.1, 0.7])
+        np.testing.assert_allclose(np.asarray(g(v)).ravel(), np.asarray(f(v)).ravel(), rtol=1e-14)
