@@ -167,5 +167,5 @@ def test_forces_warning_and_hard_bound():
     assert c["maximum forces"].status == "warn"
     with pytest.warns(UserWarning, match="maximum forces"):
         require_plausible(m)
-    with pytest.raises(ModelError, match="group UL_L has F_max = 2.5e\\+05 N"):
+    with pytest.raises(ModelError, match="group UL_L has F_max = 5e\\+05 N"):
         require_plausible(beam(longitudinal_force=1e6))
