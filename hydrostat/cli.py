@@ -35,8 +35,9 @@ def _opt_steps(value):
 def _opt_h(value, duration=None):
     from . import validate as v
 
-    return v.positive("--h", value, "time step, s" + (f" (the task lasts {duration:g} s)" if duration else ""),
-                      maximum=duration if duration else 10.0)
+    # at least 1 µs: a smaller step is a typo, and would need more than a million steps per second simulated
+    return v.real("--h", value, "time step, s" + (f" (the task lasts {duration:g} s)" if duration else ""),
+                  minimum=1e-6, maximum=duration if duration else 10.0)
 
 
 def _opt_feedback(value):
@@ -201,7 +202,7 @@ def cmd_track(args) -> int:
               "w_a": _opt_real("--wa", args.wa, "weight of the L2 activation regulariser", minimum=0.0, maximum=1e12)}
     feedback = _opt_feedback(args.feedback)
     steps = _opt_steps(args.steps)
-    v.positive("--h", args.h, "time step, s")
+    _opt_h(args.h)
     if args.out:
         _out_dir(args.out)
     model = get_model_with_exciters(args.model, TASK_EXCITERS[args.task])

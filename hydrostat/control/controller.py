@@ -57,19 +57,22 @@ class ControllerSettings:
         from .. import validate as v
 
         # weights: 0 switches a term off; negative makes the QP non-convex; huge ones overflow it
-        v.nonnegative("w_m", self.w_m, "weight of the motion-target term", maximum=1e12)
-        v.nonnegative("w_a", self.w_a, "weight of the L2 activation regulariser", maximum=1e12)
+        object.__setattr__(self, "w_m", v.nonnegative("w_m", self.w_m, "weight of the motion-target term", maximum=1e12))
+        object.__setattr__(self, "w_a", v.nonnegative("w_a", self.w_a, "weight of the L2 activation regulariser",
+                                                      maximum=1e12))
         if self.w_m == 0 and self.w_a == 0:
             raise v.ParameterError("w_m", self.w_m, "> 0 when w_a is 0 too (the objective would be empty)",
                                    "weight of the motion-target term")
         if self.feedback_time is not None:
-            v.positive("feedback_time", self.feedback_time,
-                       "time constant τ of the position feedback, s (None turns the feedback off)", maximum=1e6)
+            object.__setattr__(self, "feedback_time", v.positive(
+                "feedback_time", self.feedback_time,
+                "time constant τ of the position feedback, s (None turns the feedback off)", maximum=1e6))
         if not isinstance(self.solver, str) or not self.solver:
             raise v.ParameterError("solver", self.solver, "a solver name", "activation QP solver")
         if isinstance(self.fallbacks, str) or not all(isinstance(f, str) for f in self.fallbacks):
             raise v.ParameterError("fallbacks", self.fallbacks, "a tuple of solver names",
                                    "solvers tried when the first fails")
+        object.__setattr__(self, "fallbacks", tuple(self.fallbacks))
 
 
 @dataclass

@@ -26,8 +26,10 @@ class RayleighDamping:
     def __post_init__(self):
         from ..validate import nonnegative
 
-        nonnegative("damping.alpha", self.alpha, "mass-proportional Rayleigh damping α, 1/s", maximum=1e6)
-        nonnegative("damping.beta", self.beta, "stiffness-proportional Rayleigh damping β, s", maximum=1e3)
+        object.__setattr__(self, "alpha", nonnegative("alpha", self.alpha, "mass-proportional Rayleigh damping α, 1/s",
+                                                      maximum=1e6))
+        object.__setattr__(self, "beta", nonnegative("beta", self.beta, "stiffness-proportional Rayleigh damping β, s",
+                                                     maximum=1e3))
 
 
 @dataclass

@@ -59,14 +59,16 @@ class StepSettings:
     def __post_init__(self):
         from .. import validate as v
 
-        v.positive("h", self.h, "time step of the forward step, s", maximum=10.0)
+        set_ = object.__setattr__
+        set_(self, "h", v.real("h", self.h, "time step of the forward step, s", minimum=1e-9, maximum=10.0))
         v.choice("linear_solver", self.linear_solver, ("auto", "pardiso", "superlu", "superlu-kkt", "mumps", "ldl", "csparse", "qr"),
                  "sparse direct solver of the step system")
-        v.positive("max_speed", self.max_speed, "nodal speed, m/s, above which a run is taken as diverging")
-        v.real("volume_tolerance", self.volume_tolerance,
-               "relative element-volume error the constraint iterations drive to", minimum=0.0, maximum=1.0)
-        v.integer("constraint_iterations", self.constraint_iterations,
-                  "maximum chord iterations on the element volumes (0 disables them)", minimum=0, maximum=1000)
+        set_(self, "max_speed", v.positive("max_speed", self.max_speed,
+                                           "nodal speed, m/s, above which a run is taken as diverging"))
+        set_(self, "volume_tolerance", v.real("volume_tolerance", self.volume_tolerance,
+             "relative element-volume error the constraint iterations drive to", minimum=0.0, maximum=1.0))
+        set_(self, "constraint_iterations", v.integer("constraint_iterations", self.constraint_iterations,
+             "maximum chord iterations on the element volumes (0 disables them)", minimum=0, maximum=1000))
         v.choice("fibre_stiffness", self.fibre_stiffness, ("exact", "nonnegative"),
                  "fibre tangent in the step matrix")
 

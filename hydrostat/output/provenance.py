@@ -69,7 +69,7 @@ def check_reference(task, h: float, n_steps: int) -> None:
     from ..validate import ParameterError
 
     n_nodes = len(np.asarray(task.nodes).ravel())
-    times = h * np.arange(max(n_steps, int(np.ceil(float(task.duration) / h - 1e-9))) + 2)
+    times = h * np.arange(n_steps + 2)  # the times a run of n_steps asks for (the controller reads t_k + h)
     for t in times:
         p = np.asarray(task.position(float(t)), dtype=float)
         if p.size != 3 * n_nodes:
@@ -101,6 +101,11 @@ def differences(recorded: dict, now: dict, what: str) -> list[str]:
             changed = sorted(k for k in set(fa) | set(fb) if fa.get(k) != fb.get(k))
             detail = f" (files that differ: {', '.join(changed)})" if changed else ""
             out.append(f"{key.split('_')[0]} content hash differs: the run's {a[:12]}…, {what} {str(b)[:12]}…{detail}")
+        elif recorded.get(files) and now.get(files) is not None:
+            fa, fb = recorded[files], now[files]
+            changed = sorted(k for k in set(fa) | set(fb) if fa.get(k) != fb.get(k))
+            if changed:
+                out.append(f"{key.split('_')[0]} data files differ from the run's (SHA-256): {', '.join(changed)}")
     if recorded.get("model_spec") and now.get("model_spec") and recorded["model_spec"] != now["model_spec"]:
         out.append(f"model spec differs: the run's {recorded['model_spec']!r}, {what} {now['model_spec']!r}")
     return out
