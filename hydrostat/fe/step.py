@@ -64,7 +64,8 @@ class StepSettings:
         v.choice("linear_solver", self.linear_solver, ("auto", "pardiso", "superlu", "superlu-kkt", "mumps", "ldl", "csparse", "qr"),
                  "sparse direct solver of the step system")
         set_(self, "max_speed", v.positive("max_speed", self.max_speed,
-                                           "nodal speed, m/s, above which a run is taken as diverging"))
+                                           "nodal speed, m/s, above which a run is taken as diverging",
+                                           maximum=1e6))
         set_(self, "volume_tolerance", v.real("volume_tolerance", self.volume_tolerance,
              "relative element-volume error the constraint iterations drive to", minimum=0.0, maximum=1.0))
         set_(self, "constraint_iterations", v.integer("constraint_iterations", self.constraint_iterations,
