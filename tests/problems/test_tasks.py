@@ -362,9 +362,14 @@ def test_non_artisynth_model_uses_probe_means(data_dir):
 
 @pytest.mark.artisynth
 def test_artisynth_tasks_need_the_data(tongue, monkeypatch, tmp_path):
+    import copy
+
     monkeypatch.delenv(ENV_VAR, raising=False)
+    get_task("protrusion", tongue)  # artisynth:PATH means PATH for the tasks too (issue 11)
+    anonymous = copy.copy(tongue)
+    anonymous.source = {}  # a model that does not say where its data are
     with pytest.raises(ArtisynthError, match=ENV_VAR):
-        get_task("protrusion", tongue)
+        get_task("protrusion", anonymous)
     with pytest.raises(ArtisynthError, match="probe files missing"):
         get_task("protrusion", tongue, tmp_path)
 
