@@ -101,12 +101,23 @@ def cmd_track(args) -> int:
     from .output.run import track
     from .fe.step import Simulator, StepSettings
 
-    if args.task not in TASK_NAMES:
-        raise HydrostatError(f"unknown task {args.task!r}; choose one of: {', '.join(TASK_NAMES)}")
-    from problems import get_model_with_exciters
+    task_file = args.task_file or (args.task if (args.task or "").endswith(".toml") else None)
+    if task_file is not None:  # markers from a task file (hydrostat.data.taskfile)
+        from problems.files import model_and_task
 
-    model = get_model_with_exciters(args.model, TASK_EXCITERS[args.task])
-    task = get_task(args.task, model)
+        from .data.taskfile import task_model_spec
+
+        args.model = args.model or task_model_spec(task_file)
+        model, task = model_and_task(task_file, args.model)
+    else:
+        if args.task not in TASK_NAMES:
+            raise HydrostatError(f"unknown task {args.task!r}; choose one of: {', '.join(TASK_NAMES)}, "
+                                 "or --task FILE.toml")
+        from problems import get_model_with_exciters
+
+        args.model = args.model or "tongue"
+        model = get_model_with_exciters(args.model, TASK_EXCITERS[args.task])
+        task = get_task(args.task, model)
     sim = Simulator(model, StepSettings(h=args.h, linear_solver=args.linear_solver))
     from problems.tasks import controller_defaults
 
@@ -115,12 +126,12 @@ def cmd_track(args) -> int:
     if values.get("feedback_time") is not None and values["feedback_time"] <= 0:
         values["feedback_time"] = None
     settings = ControllerSettings(solver=args.solver, **values)
-    out = Path(args.out) if args.out else Path("out") / f"{args.task}_{model.name}"
+    out = Path(args.out) if args.out else Path("out") / f"{task.name}_{model.name}"
     status = 0
     try:
         record = track(sim, task, out=out, settings=settings, steps=args.steps, progress=not args.quiet,
                        frames=not args.no_frames, resume=args.resume,
-                       meta={"model_spec": args.model.partition(":")[0]})
+                       meta={"model_spec": args.model if args.model.endswith(".toml") else args.model.partition(":")[0]})
     except SimulationError as e:
         print(f"hydrostat: {e}; every finished step is in {out}", file=sys.stderr)
         return 1
@@ -128,6 +139,15 @@ def cmd_track(args) -> int:
         status = _figures(model, record, out, animation=not args.no_animation)
     _print_run(record, out)
     return status
+
+
+def cmd_export(args) -> int:
+    """Write a built-in model as a model file (TOML) with its mesh (VTU) beside it."""
+    from problems.files import export_model
+
+    path = export_model(args.model, args.out)
+    print(f"wrote {path} and its mesh {path.with_suffix('.vtu').name}")
+    return 0
 
 
 def _figures(model, record, out, animation: bool) -> int:
@@ -170,7 +190,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hydrostat", description="Muscle activations for FE muscular hydrostats")
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser("show", help="summary of a model, its picture (--png) and a ParaView file (--vtu)")
-    s.add_argument("model", nargs="?", default="tongue", help="tongue (built-in), beam or artisynth[:PATH]")
+    s.add_argument("model", nargs="?", default="tongue",
+                   help="tongue (built-in), beam, artisynth[:PATH] or a model file MODEL.toml")
     s.add_argument("--exciters", choices=("bilateral", "unilateral"), default=None,
                    help="exciter set of the tongues (default bilateral)")
     s.add_argument("--png", default=None, help="write a Fig. 1-like picture here")
@@ -186,8 +207,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_simulate)
     s = sub.add_parser("track", help="predict the activations that make the tip follow a task")
-    s.add_argument("task", help="protrusion, upward-bending, left-lateral-bending or right-lateral-bending")
-    s.add_argument("--model", default="tongue", help="tongue (built-in), artisynth[:PATH] or beam")
+    s.add_argument("task", nargs="?", default=None,
+                   help="protrusion, upward-bending, left-lateral-bending or right-lateral-bending")
+    s.add_argument("--task", dest="task_file", default=None, metavar="TASK.toml",
+                   help="a task file of markers and their trajectories (instead of a named task)")
+    s.add_argument("--model", default=None,
+                   help="tongue (built-in, the default), artisynth[:PATH], beam or MODEL.toml; "
+                        "with --task: the task file's model unless given")
     s.add_argument("--solver", default="qpoases", help="qpoases, daqp, osqp, proxqp, highs or ipopt")
     s.add_argument("--wm", type=float, default=None,
                    help=f"weight of the motion target (default {ControllerDefaults.w_m})")
@@ -205,6 +231,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-animation", action="store_true", help="draw the figures but not the animation")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_track)
+    s = sub.add_parser("export", help="write a built-in model as a model file (TOML + VTU mesh)")
+    s.add_argument("model", help="beam, tongue or artisynth[:PATH]")
+    s.add_argument("out", help="model file to write, e.g. tongue.toml (the mesh goes beside it as .vtu)")
+    s.set_defaults(func=cmd_export)
     s = sub.add_parser("replay", help="re-run a recorded run's activations open loop")
     s.add_argument("run", help="run directory written by hydrostat track")
     s.add_argument("--model", default=None, help="model (default: the one the run names)")

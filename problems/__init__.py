@@ -21,7 +21,11 @@ MODELS = {"beam": _beam, "tongue": _tongue}
 
 def get_model(name: str, **options):
     """Build a model by name (``tongue``, the procedural default, or ``beam``); ``artisynth[:PATH]``
-    reads the ArtiSynth tongue."""
+    reads the ArtiSynth tongue; a path ending in ``.toml`` reads a model file."""
+    if name.endswith(".toml"):  # a model file (hydrostat.data.modelfile)
+        from hydrostat.data.modelfile import read_model
+
+        return read_model(name, **options)
     key, _, arg = name.partition(":")
     if key == "artisynth":
         try:
@@ -42,9 +46,9 @@ def model_spec(name: str, artisynth_dir: str | None = None) -> str:
 def get_model_with_exciters(spec: str, exciters: str | None = None):
     """The model ``spec`` with the exciter set a task asks for ('bilateral' or 'unilateral').
 
-    The tongues build either set; the beam has its one set, so ``exciters`` is not passed to it.
+    The tongues build either set (a model file the sets it has); the beam has its one set, so ``exciters`` is not passed to it.
     """
-    key = spec.partition(":")[0]
-    if key in ("tongue", "artisynth") and exciters is not None:
+    key = "file" if spec.endswith(".toml") else spec.partition(":")[0]
+    if key in ("tongue", "artisynth", "file") and exciters is not None:
         return get_model(spec, exciters=exciters)
     return get_model(spec)

@@ -483,7 +483,7 @@ def _tip_nodes(model: Model) -> np.ndarray:
 
 def get_task(name: str, model: Model, data_dir: str | Path | None = None,
              frame: Frame | None = None) -> Task:
-    """The task ``name`` (one of :data:`TASK_NAMES`) for ``model``.
+    """The task ``name`` (one of :data:`TASK_NAMES`, or a task file ``*.toml`` of markers) for ``model``.
 
     ArtiSynth model: the probe files of ``data_dir`` (default
     ``$HYDROSTAT_ARTISYNTH_DIR``) for the 14 tip nodes; they must be there and
@@ -493,6 +493,10 @@ def get_task(name: str, model: Model, data_dir: str | Path | None = None,
     (default ``"beam"`` for a model named beam…, else ``"tongue"``; see the
     module docstring).
     """
+    if str(name).endswith(".toml"):  # a task file of markers (hydrostat.data.taskfile)
+        from hydrostat.data.taskfile import read_task
+
+        return read_task(name, model)
     _check_name(name)
     tip = _tip_nodes(model)
     rest = model.mesh.nodes[tip]

@@ -110,14 +110,18 @@ def _markers(record: RunRecord, x: np.ndarray, i: int) -> tuple[np.ndarray, np.n
     nodes = np.asarray(record.target_nodes, dtype=np.int64)
     _, first = np.unique(nodes, return_index=True)
     uniq = nodes[np.sort(first)]  # in the record's order
-    actual = x[uniq].copy()
+    # markers (ids ≥ n_nodes, hydrostat.data.markers) are no node: their actual position is their rows'
+    actual = np.where((uniq < len(x))[:, None], x[np.minimum(uniq, len(x) - 1)], np.nan)
     goal = actual.copy()
     where = {n: k for k, n in enumerate(uniq)}
     target = np.asarray(record.targets[i], dtype=float)
+    measured = np.asarray(record.actual[i], dtype=float)
     for r, label in enumerate(record.target_labels):
         axis = label.rsplit(".", 1)[-1]
         if axis in _AXES:
             goal[where[nodes[r]], _AXES.index(axis)] = target[r]
+            if nodes[r] >= len(x):
+                actual[where[nodes[r]], _AXES.index(axis)] = measured[r]
     return goal, actual
 
 
@@ -307,6 +311,7 @@ def _views(model: Model, record: RunRecord) -> list[tuple[str, int, int, np.ndar
     X = model.mesh.nodes
     nodes = np.asarray(record.target_nodes, dtype=np.int64)
     body = X[model.mesh.nodes_in_elements()]
+    nodes = nodes[nodes < len(X)]  # markers are not nodes
     tip_low = len(nodes) == 0 or X[nodes, 0].mean() <= body[:, 0].mean()
     sign = 1.0 if tip_low else -1.0
     front = (f"front (facing the tip, looking along {'+' if tip_low else '−'}x)", 1, 2,

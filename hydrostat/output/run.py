@@ -211,7 +211,8 @@ def track(sim: Simulator, task, out: str | Path | None = None, settings: Control
     with a :class:`TrackingWarning` stating the error. ``meta`` is stored
     with the settings (e.g. how to rebuild the model for a replay).
     """
-    ctl = TrackingController.for_task(sim, task, terms=terms, settings=settings)
+    ctl = task.controller(sim, terms=terms, settings=settings) if hasattr(task, "controller") else \
+        TrackingController.for_task(sim, task, terms=terms, settings=settings)  # markers: hydrostat.data
     h = sim.settings.h
     n_steps = int(np.ceil(task.duration / h - 1e-9)) if steps is None else int(steps)
     record = None
