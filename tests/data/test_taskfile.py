@@ -1,0 +1,208 @@
+"""Marker tasks from a task file and a CSV: reading, resampling, tracking on the beam, bad input."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+from hydrostat.control.controller import ControllerSettings
+from hydrostat.data.errors import DataFileError
+from hydrostat.data.modelfile import _toml
+from hydrostat.data.taskfile import read_task, read_trajectories
+from hydrostat.fe.step import Simulator
+from hydrostat.output.run import track
+from problems import get_model
+from problems.tasks import controller_defaults, get_task
+
+
+def write_csv(path: Path, times, names, positions, unit: str | None = None, scale: float = 1.0) -> Path:
+    """CSV ``time, <name>.x, .y, .z …`` of positions (K, n, 3) in metres, written × ``scale``."""
+    suffix = f" [{unit}]" if unit else ""
+    rows = [",".join(["time"] + [f"{n}.{c}{suffix}" for n in names for c in "xyz"])]
+    for t, p in zip(times, positions):
+        rows.append(",".join([repr(float(t))] + [repr(float(v)) for v in (np.asarray(p) * scale).ravel()]))
+    path.write_text("\n".join(rows) + "\n")
+    return path
+
+
+def write_task(path: Path, csv_name: str, markers: list[dict], **top) -> Path:
+    lines = [f"trajectories = {_toml(csv_name)}"] + [f"{k} = {_toml(v)}" for k, v in top.items()]
+    for m in markers:
+        lines.append("\n[[marker]]")
+        lines += [f"{k} = {_toml(v)}" for k, v in m.items()]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.fixture(scope="module")
+def beam():
+    return get_model("beam", divisions=(6, 2, 2))
+
+
+def node_task_files(tmp_path: Path, beam, rate=250.0, nodes=None, **top):
+    """The beam's upward-bending task as markers at (the rest positions of) its tip nodes, sampled at ``rate``."""
+    task = get_task("upward-bending", beam)
+    nodes = task.nodes if nodes is None else nodes
+    sel = [list(task.nodes).index(n) for n in nodes]
+    t = np.arange(0.0, task.duration + 1e-9, 1.0 / rate)
+    names = [f"n{n}" for n in nodes]
+    write_csv(tmp_path / "ema.csv", t, names, task.position(t)[:, sel])
+    markers = [{"name": f"n{n}", "position": beam.mesh.nodes[n].tolist()} for n in nodes]
+    return task, write_task(tmp_path / "task.toml", "ema.csv", markers, **top)
+
+
+def test_spline_reproduces_a_cubic_and_its_derivative(tmp_path, beam):
+    X = beam.mesh.nodes[beam.node_sets["tip"][0]]
+    t = np.linspace(0, 0.4, 21)
+    path = beam.mesh.nodes[beam.mesh.elements[5]].mean(axis=0)
+    pos = path + np.outer(1e-3 * (t ** 3 - t), [1.0, 0.5, -0.2])
+    write_csv(tmp_path / "c.csv", t, ["m"], pos[:, None, :])
+    write_task(tmp_path / "t.toml", "c.csv", [{"name": "m", "position": path.tolist()}])
+    task = read_task(tmp_path / "t.toml", beam)
+    s = np.linspace(0, 0.4, 57)
+    want = path + np.outer(1e-3 * (s ** 3 - s), [1.0, 0.5, -0.2])
+    assert np.allclose(task.position(s)[:, 0], want, atol=1e-15)
+    assert np.allclose(task.velocity(s)[:, 0], np.outer(1e-3 * (3 * s ** 2 - 1), [1.0, 0.5, -0.2]), atol=1e-12)
+    assert np.allclose(task.position(1.0), want[-1])  # held after the last sample
+    assert X.shape == (3,)
+
+
+def test_task_from_csv_at_250_hz_tracks_like_the_node_task(tmp_path, beam):
+    steps = 30
+    settings = ControllerSettings(**controller_defaults(beam))
+    node_task, file = node_task_files(tmp_path, beam, rate=250.0)
+    mtask = read_task(file, beam)
+    assert mtask.targets().support.shape == (3 * len(node_task.nodes), 8)
+    r_nodes = track(Simulator(beam), node_task, settings=settings, steps=steps, progress=False)
+    r_marks = track(Simulator(beam), mtask, settings=settings, steps=steps, progress=False)
+    e_nodes, e_marks = r_nodes.rms_tip_error, r_marks.rms_tip_error
+    assert r_marks.target_labels[0] == f"n{node_task.nodes[0]}.x"
+    assert len(np.unique(r_marks.target_nodes)) == len(node_task.nodes)  # one point per marker
+    assert e_marks == pytest.approx(e_nodes, rel=0.05, abs=2e-5)
+    assert np.allclose(r_marks.activations, r_nodes.activations, atol=0.02)
+
+
+def test_axes_and_weights(tmp_path, beam):
+    tip = beam.node_sets["tip"][:2]
+    _, file = node_task_files(tmp_path, beam, nodes=tip)
+    text = file.read_text().replace(f'name = "n{tip[1]}"', f'name = "n{tip[1]}"\naxes = "xz"\nweight = 4.0')
+    file.write_text(text)
+    task = read_task(file, beam)
+    t = task.targets()
+    assert list(t.labels) == [f"n{tip[0]}.x", f"n{tip[0]}.y", f"n{tip[0]}.z", f"n{tip[1]}.x", f"n{tip[1]}.z"]
+    assert task.reference(0.3).shape == (5,)
+    ctl = task.controller(Simulator(beam))
+    assert ctl.terms[0].node_weights[int(task.ids[1])] == 4.0
+
+
+def _blank(lines, t0, t1, columns=slice(4, 7)):
+    """Empty the cells ``columns`` of the rows with t0 < time < t1 (NaN for one marker's coordinates)."""
+    out = [lines[0]]
+    for line in lines[1:]:
+        cells = line.split(",")
+        if t0 < float(cells[0]) < t1:
+            cells[columns] = ["nan" if i % 2 else "" for i in range(3)]
+        out.append(",".join(cells))
+    return "\n".join(out)
+
+
+@pytest.mark.parametrize("t0, t1, match", [
+    (0.2, 0.21, None),  # a few missing samples: a short gap is interpolated over
+    (0.2, 0.4, r"ema\.csv: marker n\d+ has no sample from t = 0\.2 s to t = 0\.4 s"),
+    (-1.0, 0.3, r"ema\.csv: marker n\d+ has no sample from t = 0 s to t = 0\.3"),
+])
+def test_nan_and_gaps(tmp_path, beam, t0, t1, match):
+    tip = beam.node_sets["tip"][:2]
+    _, file = node_task_files(tmp_path, beam, nodes=tip)
+    csv = tmp_path / "ema.csv"
+    csv.write_text(_blank(csv.read_text().splitlines(), t0, t1))
+    if match is None:
+        task = read_task(file, beam)
+        assert np.isfinite(task.position(np.linspace(0, 1, 101))).all()
+    else:
+        with pytest.raises(DataFileError, match=match):
+            read_task(file, beam)
+
+
+def test_bad_inputs_name_the_item(tmp_path, beam):
+    tip = beam.node_sets["tip"][:2]
+    _, file = node_task_files(tmp_path, beam, nodes=tip)
+    csv = tmp_path / "ema.csv"
+    good = csv.read_text()
+    lines = good.splitlines()
+    name = f"n{tip[1]}"
+
+    def fails(match):
+        with pytest.raises(DataFileError, match=match):
+            read_task(file, beam)
+
+    csv.write_text(good.replace(f"{name}.y,", f"{name}.w,"))
+    fails(rf"ema\.csv, line 1: missing column '{name}\.y' \(marker {name}\)")
+    csv.write_text("\n".join(lines[:5] + [lines[7], lines[6]] + lines[8:]))
+    fails(r"ema\.csv, line 7: time 0\.02 does not increase")
+    head = lines[0].split(",")
+    head = [h + (" [mm]" if i == 1 else " [m]" if i > 1 else "") for i, h in enumerate(head)]
+    csv.write_text("\n".join([",".join(head)] + lines[1:]))
+    fails(r"mixed units: column .* is in m, .* in mm|mixed units: column .* is in mm, .* in m")
+    cells = lines[3].split(",")
+    csv.write_text("\n".join(lines[:3] + [",".join(cells[:2] + [""] + cells[3:])] + lines[4:]))
+    fails(rf"ema\.csv, line 4: marker n{tip[0]} has some coordinates missing at t = 0\.008 s")
+    csv.write_text("\n".join(lines[:3] + [lines[3].split(",")[0] + ",1.2.3," + ",".join(lines[3].split(",")[2:])]
+                             + lines[4:]))
+    fails(rf"ema\.csv, line 4, column n{tip[0]}\.x: not a number")
+    # wrong unit: rest positions in millimetres, declared (by default) as metres, lie far outside
+    csv.write_text(good)
+    text = file.read_text()
+    for n in tip:
+        text = text.replace(_toml(beam.mesh.nodes[n].tolist()), _toml((1e3 * beam.mesh.nodes[n]).tolist()))
+    file.write_text(text)
+    fails(rf"task\.toml, marker\[0\]: marker n{tip[0]} at .* is outside the mesh")
+    # trajectories in mm declared as m: the first sample is far from the rest position
+    _, file = node_task_files(tmp_path, beam, nodes=tip)
+    t = np.linspace(0, 0.1, 11)
+    write_csv(csv, t, [f"n{n}" for n in tip], np.repeat(beam.mesh.nodes[tip][None], len(t), 0), scale=1e3)
+    fails(r"task\.toml, unit: marker .* trajectory starts .* is the unit \('m'\) right")
+    write_csv(csv, t, [f"n{n}" for n in tip], np.repeat(beam.mesh.nodes[tip][None], len(t), 0), unit="mm", scale=1e3)
+    assert read_task(file, beam).samples.shape == (11, 2, 3)  # declared in the header: fine
+    file.write_text(file.read_text().replace('name = "n', 'name = "m', 1))
+    fails(r"missing column 'm")
+
+
+def test_marker_outside_and_bad_marker_keys(tmp_path, beam):
+    _, file = node_task_files(tmp_path, beam, nodes=beam.node_sets["tip"][:1])
+    good = file.read_text()
+    file.write_text(good.replace("position = [", "position = [1.0, 1.0, 1.0]\n#["))
+    with pytest.raises(DataFileError, match=r"marker n\d+ at \[1\.0, 1\.0, 1\.0\] m is outside the mesh"):
+        read_task(file, beam)
+    file.write_text(good.replace("position = [", "element = 999\nxi = [0, 0, 0]\n#["))
+    with pytest.raises(DataFileError, match=r"marker n\d+: element 999 is not in the mesh"):
+        read_task(file, beam)
+    file.write_text(good + "colour = 1\n")
+    with pytest.raises(DataFileError, match=r"marker\[0\]\.colour: unknown key"):
+        read_task(file, beam)
+    file.write_text(good.replace("trajectories", "trajectory"))
+    with pytest.raises(DataFileError, match=r"task\.toml, trajectory: unknown key"):
+        read_task(file, beam)
+
+
+_cell = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=32).map(repr), st.just(""),
+                  st.text(alphabet="0123456789.eE+-nax ", max_size=6))
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(rows=st.lists(st.lists(_cell, min_size=0, max_size=5), max_size=6),
+       header=st.lists(st.sampled_from(["time", "a.x", "a.y", "a.z", "a.x [mm]", "time (ms)", "b.x", "time [h]"]),
+                       max_size=5))
+def test_csv_fuzz_raises_only_file_errors(tmp_path_factory, rows, header):
+    path = tmp_path_factory.mktemp("fuzz") / "f.csv"
+    path.write_text("\n".join([",".join(header)] + [",".join(r) for r in rows]))
+    try:
+        t, X = read_trajectories(path, ["a"], "m", max_gap=1e9)
+    except DataFileError as e:
+        assert "f.csv" in str(e)
+    else:
+        assert np.isfinite(t).all() and (np.diff(t) > 0).all() and X.shape == (len(t), 1, 3)
+        assert math.isclose(t[0], 0.0)
