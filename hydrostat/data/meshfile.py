@@ -87,8 +87,9 @@ def read_mesh(path: str | Path) -> MeshFile:
         raise DataFileError(path, None, "mesh file does not exist")
     try:
         m = meshio.read(path)
-    except Exception as exc:  # meshio raises many types (ReadError, KeyError, ValueError, …)
-        raise DataFileError(path, None, f"meshio cannot read this mesh file: {type(exc).__name__}: {exc}") from exc
+    except (Exception, SystemExit) as exc:  # meshio raises many types, and exits on some unreadable files
+        raise DataFileError(path, None, f"meshio cannot read this mesh file ({type(exc).__name__}"
+                                     f"{': ' + str(exc) if str(exc) and not isinstance(exc, SystemExit) else ''})") from exc
     for block in m.cells:
         if block.type in REFUSED:
             raise DataFileError(path, None, f"the mesh has {len(block.data)} {block.type} cells: {REFUSED[block.type]}")
