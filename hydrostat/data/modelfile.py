@@ -123,33 +123,31 @@ class _Doc:
         self.lines = self.text.split("\n")
 
     def line(self, key: str) -> int | None:
-        """Best-effort 1-based line of ``key`` (``muscle[2].tag``): the n-th ``[[muscle]]`` header,
-        then the first ``tag =`` after it before the next header."""
-        start, parts = 0, key.split(".")
-        for i, part in enumerate(parts):
-            m = re.fullmatch(r"(\w+)\[(\d+)\]", part)
-            if m:
-                name, n = m.group(1), int(m.group(2))
-                hits = [j for j in range(start, len(self.lines))
-                        if re.match(rf"\s*\[\[\s*(?:[\w.]+\.)?{re.escape(name)}\s*\]\]", self.lines[j])]
-                if n >= len(hits):
-                    return None
-                start = hits[n] + 1
-                if i == len(parts) - 1:
-                    return start
-                continue
-            for j in range(start, len(self.lines)):
-                s = self.lines[j]
-                if j > start and re.match(r"\s*\[", s) and i == len(parts) - 1 and start > 0:
-                    break
-                if re.match(rf"\s*\[\s*{re.escape(part)}\s*\]", s):
-                    start = j + 1
-                    break
-                if re.match(rf"\s*{re.escape(part)}\s*=", s):
-                    return j + 1
-            else:
+        """Best-effort 1-based line of ``key`` (``muscle[2].tag``, ``fixed.where[0]``): the n-th
+        ``[[muscle]]`` header or ``[fixed]`` table, then the first ``tag =`` line after it."""
+        start, end = 0, len(self.lines)
+        for part in key.split("."):
+            m = re.fullmatch(r"(\w+)(?:\[(\d+)\])?", part)
+            if not m:
                 return None
-        return start or None
+            name, n = m.group(1), m.group(2)
+            header = re.compile(rf"\s*\[\[?\s*(?:[\w.]+\.)?{re.escape(name)}\s*\]\]?\s*(#.*)?$")
+            hits = [j for j in range(start, end) if header.match(self.lines[j])]
+            k = int(n) if n is not None else 0
+            if hits and k < len(hits):
+                start = hits[k] + 1
+                nxt = [j for j in range(start, len(self.lines)) if re.match(r"\s*\[", self.lines[j])
+                       and not header.match(self.lines[j]) and "." not in self.lines[j].split("]")[0]]
+                end = min([j for j in range(start, len(self.lines)) if header.match(self.lines[j])] + nxt +
+                          [len(self.lines)])
+                found = start
+                continue
+            assign = re.compile(rf"\s*{re.escape(name)}\s*=")
+            rows = [j for j in range(start, end) if assign.match(self.lines[j])]
+            if not rows:
+                return None
+            return rows[0] + 1
+        return found if key else None
 
     def error(self, key: str | None, reason: str) -> DataFileError:
         line = self.line(key) if key else None
@@ -383,7 +381,10 @@ def read_model(path: str | Path, exciters: str | None = None) -> Model:
     if "mesh" not in d:
         raise doc.error("mesh", "missing key 'mesh': the mesh file (VTU, Gmsh .msh, Abaqus .inp, …)")
     mesh_path = (path.parent / _str(doc, d["mesh"], "mesh")).resolve()
-    mf = read_mesh(mesh_path)
+    try:
+        mf = read_mesh(mesh_path)
+    except DataFileError as exc:
+        raise doc.error("mesh", str(exc)) from exc
     mesh = mf.mesh
     kw: dict = {"name": _str(doc, d.get("name", path.stem), "name")}
     if "density" in d:

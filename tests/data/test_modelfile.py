@@ -1,0 +1,203 @@
+"""Model files: export → read reproduces the built-in models; fibres from directions; bad input named."""
+from __future__ import annotations
+
+import os
+
+import meshio
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+from hydrostat.data.errors import DataFileError
+from hydrostat.data.fibres import chains
+from hydrostat.data.modelfile import read_model
+from hydrostat.errors import HydrostatError
+from hydrostat.fe.mesh import box
+from problems import get_model, get_model_with_exciters
+from problems.files import export_model
+
+
+def assert_same_model(a, b):
+    assert a.name == b.name
+    assert np.array_equal(a.mesh.nodes, b.mesh.nodes) and np.array_equal(a.mesh.elements, b.mesh.elements)
+    for la, lb in ((a.mesh.node_labels, b.mesh.node_labels), (a.mesh.element_labels, b.mesh.element_labels)):
+        assert (la is None and lb is None) or np.array_equal(la, lb)
+    assert np.array_equal(a.fixed_nodes, b.fixed_nodes)
+    assert a.node_sets.keys() == b.node_sets.keys()
+    assert all(np.array_equal(a.node_sets[k], b.node_sets[k]) for k in a.node_sets)
+    assert [g.name for g in a.muscles.groups] == [g.name for g in b.muscles.groups]
+    for ga, gb in zip(a.muscles.groups, b.muscles.groups):
+        assert ga.max_force == gb.max_force and len(ga.fascicles) == len(gb.fascicles)
+        assert all(np.array_equal(f, g) for f, g in zip(ga.fascicles, gb.fascicles))
+        assert (ga.elements is None) == (gb.elements is None)
+        assert ga.elements is None or np.array_equal(ga.elements, gb.elements)
+    assert a.muscles.exciters == b.muscles.exciters
+    sa, sb = a.muscles.segments(a.mesh), b.muscles.segments(b.mesh)
+    assert np.array_equal(sa.nodes, sb.nodes) and np.array_equal(sa.max_force, sb.max_force)
+    for f in ("material", "incompressibility", "density", "damping", "mass", "passive_fibres", "gravity"):
+        assert getattr(a, f) == getattr(b, f), f
+
+
+@pytest.mark.parametrize("spec", ["beam", "tongue"])
+def test_round_trip_builtin(tmp_path, spec):
+    path = export_model(spec, tmp_path / f"{spec}.toml")
+    assert (tmp_path / f"{spec}.vtu").is_file()
+    if spec == "beam":
+        assert_same_model(get_model("beam"), get_model(str(path)))
+    else:
+        for ex in ("bilateral", "unilateral"):
+            assert_same_model(get_model(spec, exciters=ex), get_model_with_exciters(str(path), ex))
+
+
+@pytest.mark.artisynth
+def test_round_trip_artisynth(tmp_path, data_dir):
+    spec = f"artisynth:{data_dir}"
+    path = export_model(spec, tmp_path / "artisynth.toml")
+    for ex in ("bilateral", "unilateral"):
+        assert_same_model(get_model(spec, exciters=ex), read_model(path, exciters=ex))
+
+
+def _block(tmp_path, cell_data=None, point_sets=None, cell_sets=None):
+    m = box((0.04, 0.02, 0.02), (4, 2, 2))
+    meshio.Mesh(m.nodes, [("hexahedron", m.elements)], cell_data=cell_data or {}, point_sets=point_sets or {},
+                cell_sets=cell_sets or {}).write(tmp_path / "block.vtu" if not point_sets else tmp_path / "block.inp")
+    return m
+
+
+def _write(tmp_path, body: str, mesh="block.vtu"):
+    p = tmp_path / "m.toml"
+    p.write_text(f'mesh = "{mesh}"\n' + body)
+    return p
+
+
+def test_per_element_directions_build_grid_lines(tmp_path):
+    m = box((0.04, 0.02, 0.02), (4, 2, 2))
+    d = np.tile([[1.0, 0.05, -0.02]], (m.n_elements, 1))
+    d[::2] *= -1  # fibres are axial: the sign does not matter
+    _block(tmp_path, {"fibre": [d], "region": [np.arange(m.n_elements) % 2]})
+    model = read_model(_write(tmp_path, '''
+[fixed]
+where = ["x < 1e-9"]
+[[muscle]]
+name = "LONG"
+max_force = 1.0
+elements = [%s]
+fibres = { cell_data = "fibre" }
+[[muscle]]
+name = "UP"
+max_force = 1.0
+tag = "region"
+value = 0
+fibres = { direction = [0.0, 0.0, 2.0] }
+''' % ", ".join(map(str, range(m.n_elements)))))
+    long = model.muscles.group("LONG")
+    X = m.nodes
+    assert len(long.fascicles) == 3 * 3  # one per grid line along x
+    for f in long.fascicles:
+        assert len(f) == 5 and np.ptp(X[f, 1]) == 0 and np.ptp(X[f, 2]) == 0 and (np.diff(X[f, 0]) > 0).all()
+    up = model.muscles.group("UP")
+    assert np.array_equal(up.elements, np.arange(0, m.n_elements, 2))
+    assert all(np.ptp(X[f, 0]) == 0 and np.ptp(X[f, 1]) == 0 for f in up.fascicles)
+    assert np.array_equal(model.fixed_nodes, np.flatnonzero(X[:, 0] < 1e-9))
+
+
+def test_circumferential_field_makes_rings(tmp_path):
+    m = _block(tmp_path)
+    model = read_model(_write(tmp_path, '''
+[fixed]
+where = ["x < 1e-9"]
+[[muscle]]
+name = "CIRC"
+max_force = 1.0
+elements = [%s]
+fibres = { field = "circumferential", axis = [1.0, 0.0, 0.0], origin = [0.0, 0.01, 0.01] }
+''' % ", ".join(map(str, range(m.n_elements)))))
+    rings = model.muscles.group("CIRC").fascicles
+    assert all(np.ptp(m.nodes[f, 0]) == 0 for f in rings)  # each in a cross-section
+    assert chains(np.array([[0, 1], [1, 2], [2, 0]]))[0].tolist() == [0, 1, 2, 0]
+
+
+def test_sets_from_abaqus(tmp_path):
+    _block(tmp_path, point_sets={"ROOT": np.arange(0, 45, 5)}, cell_sets={"TOP": [np.array([8, 9, 10, 11])]})
+    model = read_model(_write(tmp_path, '''
+[node_sets]
+root = { set = "ROOT" }
+front = { where = "x > 0.039 and z >= 0.01" }
+[fixed]
+sets = ["root"]
+[[muscle]]
+name = "T"
+max_force = 2.0
+element_set = "TOP"
+fibres = { direction = [1.0, 0.0, 0.0] }
+[[exciter]]
+name = "ALL"
+groups = ["T"]
+''', mesh="block.inp"))
+    assert np.array_equal(model.fixed_nodes, np.arange(0, 45, 5))
+    assert model.exciter_names == ["ALL"] and len(model.node_sets["front"]) == 6
+
+
+GOOD = '''
+[fixed]
+where = ["x < 1e-9"]
+[[muscle]]
+name = "A"
+max_force = 1.0
+elements = [0, 1]
+fibres = { direction = [1.0, 0.0, 0.0] }
+'''
+
+
+@pytest.mark.parametrize("edit, match", [
+    (lambda s: s.replace('mesh = "block.vtu"', 'mesh = "none.vtu"'), r"none\.vtu: mesh file does not exist"),
+    (lambda s: s.replace('mesh = "block.vtu"\n', ""), r"m\.toml, mesh: missing key 'mesh'"),
+    (lambda s: s.replace("max_force = 1.0\n", ""), r"m\.toml, muscle\[0\] \(line 5\): group A: missing key 'max_force'"),
+    (lambda s: s.replace("elements = [0, 1]", 'tag = "region"\nvalue = 7'),
+     r"muscle\[0\]\.tag \(line 8\): group A: cell data 'region' = 7 selects no element"),
+    (lambda s: s.replace("[1.0, 0.0, 0.0]", "[0.0, 0.0, 0.0]"), r"muscle\[0\]\.fibres\.direction.*zero length"),
+    (lambda s: s.replace('"x < 1e-9"', '"x < -1"'), r"fixed\.where\[0\] \(line 4\): selector 'x < -1' selects no node"),
+    (lambda s: s.replace('"x < 1e-9"', '"x << 1"'), r"fixed\.where\[0\].*cannot read selector"),
+    (lambda s: s + '[[exciter]]\nname = "E"\ngroups = ["B"]\n', r"exciter E names unknown group 'B'"),
+    (lambda s: s.replace("elements = [0, 1]", "elements = [0, 99]"),
+     r"muscle\[0\]\.elements\[1\] \(line 8\): element index 99 is not in the mesh"),
+    (lambda s: s.replace("[fixed]", "[fixd]"), r"m\.toml, fixd \(line 3\): unknown key 'fixd'"),
+    (lambda s: s.replace("max_force = 1.0", "max_force = 1.0 2"), r"m\.toml: not valid TOML.*line 7"),
+    (lambda s: s.replace('fibres = { direction = [1.0, 0.0, 0.0] }', 'fibres = { cell_data = "fibre" }'),
+     r"fibres.*element 1 has zero length"),
+])
+def test_bad_model_files_name_file_key_and_line(tmp_path, edit, match):
+    m = box((0.04, 0.02, 0.02), (4, 2, 2))
+    d = np.ones((m.n_elements, 3))
+    d[1] = 0
+    _block(tmp_path, {"region": [np.arange(m.n_elements) % 2], "fibre": [d]})
+    p = _write(tmp_path, GOOD)
+    read_model(p)
+    p.write_text(edit(p.read_text()))
+    with pytest.raises(DataFileError, match=match):
+        read_model(p)
+
+
+_token = st.sampled_from(['"A"', "1.0", "-1", "0", "[0, 1]", "[]", '"x < 0"', "true", '{ set = "Q" }', "[[0]]",
+                          '{ direction = [0.0, 1.0, 0.0] }', '"region"', "nan", "1e400"])
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(line=st.integers(0, 9), value=_token, drop=st.integers(0, 9))
+def test_model_file_fuzz_raises_only_named_errors(tmp_path_factory, line, value, drop):
+    tmp = tmp_path_factory.mktemp("fuzz")
+    _block(tmp, {"region": [np.arange(16) % 2]})
+    lines = (f'mesh = "block.vtu"' + GOOD).splitlines()
+    keyed = [i for i, l in enumerate(lines) if " = " in l]
+    i = keyed[line % len(keyed)]
+    lines[i] = lines[i].split(" = ")[0] + " = " + value
+    if drop % 3 == 0:
+        del lines[keyed[drop % len(keyed)]]
+    p = tmp / "m.toml"
+    p.write_text("\n".join(lines) + "\n")
+    try:
+        read_model(p)
+    except DataFileError as e:
+        assert "toml" in str(e) or "vtu" in str(e)
+    except HydrostatError as e:  # pragma: no cover - every error should come out named by the reader
+        pytest.fail(f"unnamed error: {e}")
