@@ -1,0 +1,39 @@
+"""The CLI on files: export a model, show it, track a marker task from a task file."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from hydrostat.cli import main
+from problems import get_model
+from problems.tasks import get_task
+
+
+def test_export_show_and_track_a_task_file(tmp_path, capsys):
+    model_file = tmp_path / "beam.toml"
+    assert main(["export", "beam", str(model_file)]) == 0
+    assert main(["show", str(model_file)]) == 0
+    assert "exciters (7)" in capsys.readouterr().out
+    beam = get_model(str(model_file))
+    task = get_task("upward-bending", beam)
+    t = np.arange(0.0, 1.0 + 1e-9, 1 / 250)
+    tip = task.nodes[:3]
+    pos = task.position(t)[:, :3]
+    head = "time," + ",".join(f"n{n}.{c} [mm]" for n in tip for c in "xyz")
+    rows = [head] + [",".join([f"{s:.4f}"] + [repr(float(v)) for v in 1e3 * p.ravel()]) for s, p in zip(t, pos)]
+    (tmp_path / "ema.csv").write_text("\n".join(rows) + "\n")
+    markers = "".join(f'\n[[marker]]\nname = "n{n}"\nnode = {int(n)}\n' for n in tip)
+    (tmp_path / "task.toml").write_text(f'name = "ema"\nmodel = "beam.toml"\nunit = "mm"\n'
+                                        f'trajectories = "ema.csv"\n{markers}')
+    out = tmp_path / "run"
+    rc = main(["track", "--task", str(tmp_path / "task.toml"), "--steps", "5", "--out", str(out), "--quiet",
+               "--no-frames", "--no-animation"])
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["task"] == "ema" and summary["targets"][0] == f"n{tip[0]}.x"
+    assert summary["settings"]["model_spec"].endswith("beam.toml")
+    assert (out / "tracking.csv").read_text().splitlines()[0].startswith("time,error_m,solver,target_n")
+    # the named tasks still run on a model file
+    assert main(["track", "protrusion", "--model", str(model_file), "--steps", "2", "--out", str(tmp_path / "p"),
+                 "--quiet", "--no-frames", "--no-figures"]) == 0
