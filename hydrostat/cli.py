@@ -191,9 +191,6 @@ def cmd_track(args) -> int:
     from .output.run import track
     from .fe.step import Simulator, StepSettings
 
-    if args.task not in TASK_NAMES:
-        raise HydrostatError(f"unknown task {args.task!r}; choose one of: {', '.join(TASK_NAMES)}")
-    from problems import get_model_with_exciters
     from problems.tasks import controller_defaults
 
     from . import validate as v
@@ -207,10 +204,25 @@ def cmd_track(args) -> int:
     if args.out:
         _out_dir(args.out)
     horizon = _horizon_settings(args)  # checked before the model is built
-    model = get_model_with_exciters(args.model, TASK_EXCITERS[args.task])
+    task_file = args.task_file or (args.task if (args.task or "").endswith(".toml") else None)
+    if task_file is not None:  # markers from a task file (hydrostat.data.taskfile)
+        from problems.files import model_and_task
+
+        from .data.taskfile import task_model_spec
+
+        args.model = args.model or task_model_spec(task_file)
+        model, task = model_and_task(task_file, args.model)
+    else:
+        if args.task not in TASK_NAMES:
+            raise HydrostatError(f"unknown task {args.task!r}; choose one of: {', '.join(TASK_NAMES)}, "
+                                 "or --task FILE.toml")
+        from problems import get_model_with_exciters
+
+        args.model = args.model or "tongue"
+        model = get_model_with_exciters(args.model, TASK_EXCITERS[args.task])
+        task = get_task(args.task, model)
     suffix = f"_N{horizon.n_stages}" if horizon is not None else ""
-    out = _out_dir(args.out if args.out else Path("out") / f"{args.task}_{model.name}{suffix}")
-    task = get_task(args.task, model)
+    out = _out_dir(args.out if args.out else Path("out") / f"{task.name}_{model.name}{suffix}")
     h = _opt_h(args.h, task.duration)
     _require_plausible(model, task, allow_free=args.allow_free)
     sim = Simulator(model, StepSettings(h=h, linear_solver=args.linear_solver))
@@ -291,6 +303,15 @@ def _horizon_controller(args, sim, task, settings, steps):
     return HorizonController.for_task(sim, task, settings=settings, horizon=horizon, n_steps=n_steps)
 
 
+def cmd_export(args) -> int:
+    """Write a built-in model as a model file (TOML) with its mesh (VTU) beside it."""
+    from problems.files import export_model
+
+    path = export_model(args.model, args.out)
+    print(f"wrote {path} and its mesh {path.with_suffix('.vtu').name}")
+    return 0
+
+
 def _figures(model, record, out, animation: bool) -> int:
     try:
         from .output.figures import save_run_figures
@@ -353,7 +374,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hydrostat", description="Muscle activations for FE muscular hydrostats")
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser("show", help="summary of a model, its picture (--png) and a ParaView file (--vtu)")
-    s.add_argument("model", nargs="?", default="tongue", help="tongue (built-in), beam or artisynth[:PATH]")
+    s.add_argument("model", nargs="?", default="tongue",
+                   help="tongue (built-in), beam, artisynth[:PATH] or a model file MODEL.toml")
     s.add_argument("--exciters", choices=("bilateral", "unilateral"), default=None,
                    help="exciter set of the tongues (default bilateral)")
     s.add_argument("--png", default=None, help="write a Fig. 1-like picture here")
@@ -371,8 +393,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_simulate)
     s = sub.add_parser("track", help="predict the activations that make the tip follow a task")
-    s.add_argument("task", help="protrusion, upward-bending, left-lateral-bending or right-lateral-bending")
-    s.add_argument("--model", default="tongue", help="tongue (built-in), artisynth[:PATH] or beam")
+    s.add_argument("task", nargs="?", default=None,
+                   help="protrusion, upward-bending, left-lateral-bending or right-lateral-bending")
+    s.add_argument("--task", dest="task_file", default=None, metavar="TASK.toml",
+                   help="a task file of markers and their trajectories (instead of a named task)")
+    s.add_argument("--model", default=None,
+                   help="tongue (built-in, the default), artisynth[:PATH], beam or MODEL.toml; "
+                        "with --task: the task file's model unless given")
     s.add_argument("--solver", default="qpoases", help="qpoases, daqp, osqp, proxqp, highs or ipopt")
     s.add_argument("--wm", default=None,
                    help=f"weight of the motion target (default {ControllerDefaults.w_m})")
@@ -400,6 +427,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-animation", action="store_true", help="draw the figures but not the animation")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_track)
+    s = sub.add_parser("export", help="write a built-in model as a model file (TOML + VTU mesh)")
+    s.add_argument("model", help="beam, tongue or artisynth[:PATH]")
+    s.add_argument("out", help="model file to write, e.g. tongue.toml (the mesh goes beside it as .vtu)")
+    s.set_defaults(func=cmd_export)
     s = sub.add_parser("replay", help="re-run a recorded run's activations open loop")
     s.add_argument("run", help="run directory written by hydrostat track")
     s.add_argument("--model", default=None, help="model (default: the one the run names)")

@@ -124,7 +124,10 @@ class TrackingController:
 
     @classmethod
     def for_task(cls, sim: Simulator, task, **kw) -> "TrackingController":
-        """Track a task's nodes in x, y and z (``task.nodes``, ``task.position(t)`` (n, 3))."""
+        """Track a task's nodes in x, y and z (``task.nodes``, ``task.position(t)`` (n, 3)); a task with its
+        own target rows (``task.targets()`` and ``task.reference(t)``, e.g. markers) is tracked on those."""
+        if callable(getattr(task, "targets", None)) and callable(getattr(task, "reference", None)):
+            return cls(sim, task.targets(), task.reference, **kw)
         targets = Targets.of_nodes(task.nodes)
         return cls(sim, targets, lambda t: np.asarray(task.position(t)).ravel(), **kw)
 

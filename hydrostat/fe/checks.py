@@ -189,7 +189,8 @@ def check_task(model, task, times=None) -> Check:
     ts = np.asarray(getattr(task, "times", None) if times is None else times, dtype=float)
     if ts.ndim != 1 or not len(ts):
         ts = np.linspace(0.0, float(task.duration), 21)
-    rest = model.mesh.nodes[nodes]
+    # a task of material points (markers) knows their rest positions; node tasks are at their nodes
+    rest = task.rest_positions(model) if callable(getattr(task, "rest_positions", None)) else model.mesh.nodes[nodes]
     worst, where = 0.0, (0.0, 0)
     for t in ts:
         p = np.asarray(task.position(float(t)), dtype=float).reshape(len(nodes), 3)
@@ -201,7 +202,9 @@ def check_task(model, task, times=None) -> Check:
     rule = f"allowed {TARGET_REACH:g} × model size {size * 1e3:.3g} mm"
     if worst > TARGET_REACH * size:
         t, j = where
-        return Check("target reach", "fail", f"task {task.name}: target of node {model.mesh.node_name(int(nodes[j]))} "
+        point = f"node {model.mesh.node_name(int(nodes[j]))}" if nodes[j] < model.mesh.n_nodes else \
+            f"marker {getattr(task, 'markers', [None] * (j + 1))[j].name if hasattr(task, 'markers') else j}"
+        return Check("target reach", "fail", f"task {task.name}: target of {point} "
                                              f"is {worst * 1e3:.4g} mm from its rest position at t = {t:g} s ({rule})")
     return Check("target reach", "pass", f"task {task.name}: farthest target {worst * 1e3:.3g} mm ({rule})")
 

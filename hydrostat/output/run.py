@@ -456,8 +456,12 @@ def track(sim: Simulator, task, out: str | Path | None = None, settings: Control
         v.integer("steps", steps, "number of steps to run", minimum=1, maximum=10_000_000)
     v.integer("checkpoint_every", checkpoint_every, "steps between checkpoints", minimum=1)
     check_reference(task, h, n_steps)
-    ctl = controller if controller is not None else TrackingController.for_task(sim, task, terms=terms,
-                                                                                 settings=settings)
+    if controller is not None:
+        ctl = controller
+    elif hasattr(task, "controller"):  # a task with its own targets and default terms (markers: hydrostat.data)
+        ctl = task.controller(sim, terms=terms, settings=settings)
+    else:
+        ctl = TrackingController.for_task(sim, task, terms=terms, settings=settings)
     meta = dict(meta or {})
     spec = meta.get("model_spec")
     run_settings = canonical({"controller": asdict(ctl.settings), "method": ctl.describe(),
