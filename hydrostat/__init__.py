@@ -31,6 +31,8 @@ _PUBLIC = {
     **dict.fromkeys(("Targets",), "hydrostat.control.targets"),
     **dict.fromkeys(("Term", "TermContext", "Constraint", "MotionTarget", "L2", "WeightedL2", "L1",
                      "ActivationRate", "Effort", "Bounds", "Paralysis"), "hydrostat.control.terms"),
+    **dict.fromkeys(("StiffnessTarget",), "hydrostat.control.stiffness"),
+    **dict.fromkeys(("stiffness",), "hydrostat.fe.stiffness"),
     **dict.fromkeys(("ActivationProblem", "ActivationSolver", "QP_SOLVERS", "SOLVERS"), "hydrostat.control.qp"),
     **dict.fromkeys(("TrackingController", "ControllerSettings"), "hydrostat.control.controller"),
     **dict.fromkeys(("RunRecord", "track", "replay"), "hydrostat.output.run"),

@@ -159,7 +159,8 @@ class TrackingController:
         H_m = self.J @ H[:n]
         v0 = self.J @ x0[:n]
         v_bar = self.target_velocity(s0.t, s0.x) - v0
+        extra = {"step_data": self.problem.prepare(ls, a_prev)} if self.problem.needs_step_data else {}
         t_response = time.perf_counter() - t1
         qp = self.solver.solve(H_m, v_bar, a_prev, step_index, v0=v0, p0=self.targets.measure(s0.x),
-                               p_star=self.reference(s0.t + sim.settings.h), t=s0.t)
+                               p_star=self.reference(s0.t + sim.settings.h), t=s0.t, **extra)
         return qp, x0 + H @ qp.a, v0 + H_m @ qp.a, t_response

@@ -106,12 +106,21 @@ class ActivationProblem:
         p_star = ca.SX.sym("p_star", k)
         time = ca.SX.sym("t")
         velocity = v0 + ca.mtimes(H_m, a)
+        # per-step data the terms declare (terms.py, "Per-step data"), appended to p in term order
+        self.step_layout: list[tuple[Term, str, int]] = []
+        step_syms, step_data = [], {}
+        for i, t in enumerate(self.terms):
+            for name, size in dict(t.step_parameters(m, k)).items():
+                sym = ca.SX.sym(f"{type(t).__name__}{i}_{name}", int(size))
+                self.step_layout.append((t, name, int(size)))
+                step_syms.append(sym)
+                step_data[(id(t), name)] = sym
         self.ctx = StageContext(
             a=a, a_prev=a_prev, velocity=velocity, position=p0 + h * velocity, velocity_target=v0 + v_bar,
             position_target=p_star, exciter_names=tuple(exciter_names), max_force=np.asarray(max_force, dtype=float),
             target_labels=tuple(targets.labels), target_nodes=np.asarray(targets.nodes),
             target_axes=np.asarray(targets.directions), h=h, stage=0, time=time, n_stages=1, terminal=True,
-            problem="local", _H_m=H_m, _v_bar=v_bar)
+            problem="local", _H_m=H_m, _v_bar=v_bar, _step_data=step_data)
         f = ca.SX(0)
         lower, upper = np.zeros(m), np.ones(m)
         g, lbg, ubg = [], [], []
@@ -143,7 +152,7 @@ class ActivationProblem:
         # the objective is scaled per step so that its Hessian's largest diagonal
         # entry is 1: solver tolerances are absolute, the data's units are not
         scale = ca.SX.sym("scale")
-        p = ca.vertcat(ca.vec(H_m), v0, v_bar, a_prev, p0, p_star, time)
+        p = ca.vertcat(ca.vec(H_m), v0, v_bar, a_prev, p0, p_star, time, *step_syms)
         self.n_parameters = p.numel()
         self.hessian_diagonal = ca.Function("hessian_diagonal", [a, p], [ca.diag(ca.hessian(f, a)[0])])
         self.nlp = {"x": a, "p": ca.vertcat(p, scale), "f": scale * f}
@@ -153,11 +162,23 @@ class ActivationProblem:
         self.ubg = np.concatenate(ubg) if g else np.zeros(0)
         self.objective = ca.Function("objective", [a, p], [f])
 
+    @property
+    def needs_step_data(self) -> bool:
+        return bool(self.step_layout)
+
+    def prepare(self, ls, a_prev: np.ndarray) -> dict:
+        """Every term's per-step data for the step factorised in ``ls``: {term: {name: values}}."""
+        out = {}
+        for t in dict.fromkeys(t for t, _, _ in self.step_layout):
+            out[t] = dict(t.prepare(ls, np.asarray(a_prev, dtype=float)))
+        return out
+
     def parameters(self, H_m: np.ndarray, v_bar: np.ndarray, a_prev: np.ndarray, v0=None, p0=None, p_star=None,
-                   t: float = 0.0) -> np.ndarray:
+                   t: float = 0.0, step_data: dict | None = None) -> np.ndarray:
         """The parameter vector of one step. ``v0`` = J_m u₀ (velocity at a = 0), ``p0`` = p_k and
         ``p_star`` = p*(t_{k+1}) are needed by velocity-level terms that look at v itself and by position
-        terms; the tracking controller passes them all."""
+        terms; the tracking controller passes them all. ``step_data`` ({term: {name: values}}, from
+        :meth:`prepare`) fills the terms' declared per-step parameters."""
         H_m = np.asarray(H_m, dtype=float)
         if H_m.shape != (self.k, self.m):
             raise HydrostatError(f"H_m has shape {H_m.shape}, the problem expects ({self.k}, {self.m})")
@@ -167,7 +188,18 @@ class ActivationProblem:
         for name, x, n in zip(("v0", "v_bar", "a_prev", "p0", "p_star"), parts, (self.k, self.k, self.m, self.k, self.k)):
             if x.shape != (n,):
                 raise HydrostatError(f"{name} has {x.size} entries, the problem expects {n}")
-        p = np.concatenate([H_m.ravel(order="F"), *parts, [float(t)]])
+        extra = []
+        for term, name, size in self.step_layout:
+            values = (step_data or {}).get(term, {}).get(name)
+            if values is None:
+                raise HydrostatError(f"no step data {name!r} for {type(term).__name__}: pass step_data="
+                                     "problem.prepare(ls, a_prev) (the tracking controller does)")
+            values = np.ravel(np.asarray(values, dtype=float))
+            if values.shape != (size,):
+                raise HydrostatError(f"step data {name!r} of {type(term).__name__} has {values.size} entries, "
+                                     f"declared {size}")
+            extra.append(values)
+        p = np.concatenate([H_m.ravel(order="F"), *parts, [float(t)], *extra])
         if not np.isfinite(p).all():
             raise HydrostatError("non-finite data in the activation problem (response, targets or previous "
                                  "activations): the simulation or the reference produced NaN/inf")

@@ -28,7 +28,23 @@ Writing a term (the README shows one)::
             return -0.01 * ctx.a[ctx.index("GGP")]
 
 Stage data are CasADi symbols, so a problem is built and its solver set up
-once and only re-evaluated. For the QP solvers, objectives must be at most
+once and only re-evaluated.
+
+Per-step data. A term that needs numbers the stage does not carry (e.g. a
+stiffness and its sensitivity to the activations at the current state)
+declares them and fills them each step, and stays a QP term:
+
+- ``step_parameters(m, k) -> {name: size}`` names the data and their sizes;
+  the problem makes a parameter symbol of each, reachable in the hooks as
+  ``ctx.step_data(self, name)`` (an SX column of that size);
+- ``prepare(ls, a_prev) -> {name: values}`` is called by the tracking
+  controller once per step, before the QP, with the factorised step ``ls``
+  (:class:`~hydrostat.fe.step.LinearisedStep`, its ``state``, ``disc`` and
+  ``solve``) and the previous activations; whatever it returns becomes the
+  parameters' values for that step.
+
+Only the local problem provides step data so far; in a horizon or
+trajectory problem ``ctx.step_data`` raises a clear error. For the QP solvers, objectives must be at most
 quadratic and constraints affine in the stage quantities; a term that is not
 is refused by name. Ipopt accepts any smooth term.
 """
@@ -101,6 +117,19 @@ class StageContext:
     """'local', 'horizon' or 'trajectory'."""
     _H_m: ca.SX | None = field(default=None, repr=False)
     _v_bar: ca.SX | None = field(default=None, repr=False)
+    _step_data: dict | None = field(default=None, repr=False)
+
+    def step_data(self, term: "Term", name: str) -> ca.SX:
+        """The per-step parameter ``name`` that ``term`` declared in ``step_parameters`` (module doc)."""
+        if self._step_data is None:
+            raise HydrostatError(
+                f"{type(term).__name__} needs per-step data ({name!r}, filled by its prepare hook), which only the "
+                f"local one-step problem provides so far, not a {self.problem} problem")
+        try:
+            return self._step_data[(id(term), name)]
+        except KeyError:
+            raise HydrostatError(f"{type(term).__name__} asks for step data {name!r} it did not declare in "
+                                 "step_parameters") from None
 
     @property
     def m(self) -> int:
@@ -229,6 +258,14 @@ class Term:
 
     def _bounds(self, ctx: StageContext):
         return None
+
+    def step_parameters(self, m: int, k: int) -> dict[str, int]:
+        """Names and sizes of the per-step data this term needs (module doc); none by default."""
+        return {}
+
+    def prepare(self, ls, a_prev: np.ndarray) -> dict[str, np.ndarray]:
+        """Values of the per-step data for the step factorised in ``ls`` (module doc)."""
+        return {}
 
     def __repr__(self) -> str:
         fields = ", ".join(f"{k}={v!r}" for k, v in vars(self).items())

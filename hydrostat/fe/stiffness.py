@@ -97,10 +97,12 @@ class StiffnessSystem:
     Built from a :class:`~hydrostat.fe.step.LinearisedStep`'s tissue and fibre
     states (no re-evaluation of the kernels); ``pressure`` are the hard
     constraints' static multipliers (the step's impulses / h) whose curvature
-    λ∇²V enters K.
+    λ∇²V enters K. The static K need not have a positive diagonal (exact fibre
+    tangent, pressure curvature), so the default solver is a full sparse LU of
+    the KKT matrix rather than the step's regularised Cholesky.
     """
 
-    def __init__(self, ls, a, linear_solver: str = "auto", pressure=None):
+    def __init__(self, ls, a, linear_solver: str = "superlu-kkt", pressure=None):
         disc = self.disc = ls.disc
         self.a = np.asarray(a, dtype=float)
         self.fib = ls.fib
@@ -170,7 +172,7 @@ def stiffness_system(sim, a=None, state=None) -> StiffnessSystem:
         sim.state = old
     s = state or old
     pressure = s.constraint_impulse / sim.settings.h if len(s.constraint_impulse) == sim.disc.n_constraints else None
-    return StiffnessSystem(ls, a, sim.settings.linear_solver, pressure)
+    return StiffnessSystem(ls, a, pressure=pressure)
 
 
 def stiffness(sim, nodes, direction, a=None, state=None, gradient: bool = False):

@@ -1,0 +1,109 @@
+r"""Stiffness targets: the static stiffness seen by chosen nodes along a direction, as a QP term.
+
+The stiffness k(a) of :mod:`hydrostat.fe.stiffness` is nonlinear (concave) in
+the activations. The term uses its exact first-order model about the
+previous activations a_prev at the current state,
+
+    k_lin(a) = k(a_prev) + ∇k(a_prev) · (a − a_prev),
+
+whose gradient costs no solve beyond the one that gives k (each fibre's
+stiffness is linear in its activation; envelope theorem). The model's error
+is exactly the strain energy of the change of deflection shape,
+
+    k_lin(a) − k(a) = (x̂_prev − x̂_a)ᵀ K(a) (x̂_prev − x̂_a) ≥ 0,
+
+so it never underestimates: a step that meets k_lin = k* lands at or below
+k*, and the next step (re-linearised about the new activations) closes the
+gap — a Newton iteration on a concave function, converging from below.
+Measured on the built-in tongue (tests/control/test_stiffness.py,
+results/redundancy/stiffness.json): a few per cent for a step from rest to
+the activations that double the tip stiffness, below 1 % once the
+activations change by a few per cent per step. The model is also evaluated
+at the current state q_k: motion over the step changes K, a second source of
+error that the zero-velocity posture keeps small.
+"""
+from __future__ import annotations
+
+import numpy as np
+import casadi as ca
+
+from .. import validate
+from ..fe.stiffness import StiffnessSystem, load_vector, unit_direction
+from .terms import ResidualTerm
+
+
+def _system(ls, a_prev) -> StiffnessSystem:
+    """One static factorisation per step and activation, shared by every stiffness term of the step."""
+    cache = ls.__dict__.setdefault("_stiffness_systems", {})
+    key = np.asarray(a_prev, dtype=float).tobytes()
+    if key not in cache:
+        s = ls.state
+        nc = ls.disc.n_constraints
+        pressure = s.constraint_impulse / ls.h if len(s.constraint_impulse) == nc and nc else None
+        cache[key] = StiffnessSystem(ls, a_prev, pressure=pressure)
+    return cache[key]
+
+
+class StiffnessTarget(ResidualTerm):
+    r"""Relative stiffness error r = (k_lin(a) − k*) / k* of ``nodes`` along ``direction``.
+
+    As a cost (default): (w/2) r². With ``as_constraint=True``: lower ≤ r ≤
+    upper, by default r ≥ 0, i.e. k_lin(a) ≥ k* (activations only add
+    stiffness, so an equality would be infeasible whenever k* is below the
+    passive value; with any effort term the bound is met with equality when
+    it binds); ``upper=0`` makes it k_lin = k*. k* in N/m, the force per mean
+    displacement of the nodes along the direction for a load spread evenly
+    over them (:func:`hydrostat.fe.stiffness.stiffness`). The linear model
+    and its error are described in the module doc: k_lin ≥ k, with the
+    difference the energy of the change of deflection shape.
+
+    ``ramp_time`` T > 0 raises the target linearly, k*(t) = k_target·min(1, t/T):
+    activations that jump in one step from rest make the semi-implicit step
+    violent (the fibre stiffness in the step matrix lags by one step) and the
+    linear model poor; a ramp keeps each step's change small.
+
+    A QP term with per-step data (terms.py, "Per-step data"): ``prepare``
+    measures k and ∇k at the current state and a_prev with one solve.
+    """
+
+    def __init__(self, nodes, direction, k_target: float, weight: float = 1.0, as_constraint: bool = False,
+                 lower: float = 0.0, upper: float = np.inf, stages: str = "all", ramp_time: float = 0.0):
+        nodes = np.atleast_1d(np.asarray(nodes))
+        if nodes.size == 0 or nodes.dtype.kind not in "iu":
+            raise validate.ParameterError("StiffnessTarget.nodes", nodes.tolist(), "a nonempty list of node indices",
+                                          "nodes whose stiffness is targeted")
+        self.nodes = nodes.astype(np.int64)
+        try:
+            self.direction = unit_direction(direction)
+        except validate.ParameterError as e:
+            raise validate.ParameterError("StiffnessTarget.direction", e.value, e.allowed,
+                                          "direction of the targeted stiffness") from None
+        self.k_target = validate.positive("StiffnessTarget.k_target", k_target, "target stiffness in N/m")
+        self._setup(weight, "constraint" if as_constraint else "cost", stages, lower, upper)
+        self.ramp_time = validate.nonnegative("StiffnessTarget.ramp_time", ramp_time,
+                                              "time over which the target rises linearly from 0 to k_target, s")
+
+    def step_parameters(self, m, k):
+        return {"k": 1, "gradient": m}
+
+    def prepare(self, ls, a_prev):
+        meas = _system(ls, a_prev).measure(load_vector(ls.disc, self.nodes, self.direction))
+        return {"k": [meas.k], "gradient": meas.gradient}
+
+    def linear_stiffness(self, ctx) -> ca.SX:
+        """k_lin(a) as an expression of the stage's activations."""
+        k0, g = ctx.step_data(self, "k"), ctx.step_data(self, "gradient")
+        return k0 + ca.dot(g, ctx.a - ctx.a_prev)
+
+    def target(self, ctx):
+        """k* at the end of the stage: k_target, or its linear ramp from 0 over ``ramp_time``."""
+        if self.ramp_time == 0:
+            return self.k_target
+        return self.k_target * ca.fmin(1.0, (ctx.time + ctx.h) / self.ramp_time)
+
+    def _residual(self, ctx):
+        return (self.linear_stiffness(ctx) - self.target(ctx)) / self.k_target, None
+
+    def __repr__(self):
+        return (f"StiffnessTarget(nodes={self.nodes.tolist()}, direction={self.direction.tolist()}, "
+                f"k_target={self.k_target!r}, weight={self.weight!r}, mode={self.mode!r})")
