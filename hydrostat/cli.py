@@ -186,6 +186,26 @@ def cmd_replay(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    """Run the study ``studies/NAME.py`` (its ``main(argv)``) with the remaining options, e.g. --quick,
+    --scheduler ADDRESS; studies are found in ./studies or next to the installed package."""
+    import importlib.util
+
+    roots = [Path.cwd() / "studies", Path(__file__).resolve().parents[1] / "studies"]
+    for root in roots:
+        path = root / f"{args.name}.py"
+        if path.is_file():
+            break
+    else:
+        known = sorted({p.stem for r in roots if r.is_dir() for p in r.glob("*.py")})
+        raise HydrostatError(f"unknown study {args.name!r}; studies found: {', '.join(known) or 'none'} "
+                             f"(looked in {', '.join(str(r) for r in roots)})")
+    spec = importlib.util.spec_from_file_location(f"studies_{args.name}", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return int(mod.main(args.options) or 0)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hydrostat", description="Muscle activations for FE muscular hydrostats")
     sub = p.add_subparsers(dest="command", required=True)
@@ -236,6 +256,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--model", default=None, help="model (default: the one the run names)")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_replay)
+    s = sub.add_parser("sweep", help="run a study's sweep by name (studies/NAME.py), e.g. redundancy --quick")
+    s.add_argument("name", help="study name, e.g. redundancy")
+    s.add_argument("options", nargs=argparse.REMAINDER, help="the study's options (--quick, --scheduler ADDRESS, …)")
+    s.set_defaults(func=cmd_sweep)
     return p
 
 

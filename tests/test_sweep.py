@@ -1,0 +1,111 @@
+"""Sweeps on dask: identical to serial, robust to a killed worker, cached by configuration and code version."""
+import json
+import os
+import time
+
+import pytest
+
+pytest.importorskip("dask.distributed")
+
+from hydrostat.errors import HydrostatError  # noqa: E402
+from hydrostat.sweep import WORKER_ENV, case_key, connect, local_cluster, run_sweep  # noqa: E402
+from problems.cases import build_terms  # noqa: E402
+
+BEAM_CASES = [{"model": "beam", "task": t, "steps": 3, "w_a": w}
+              for t in ("protrusion", "upward-bending") for w in (0.1, 1.0)]
+
+
+@pytest.fixture(scope="module")
+def client():
+    from dask.distributed import Client
+
+    cluster = local_cluster(2)
+    c = Client(cluster)
+    yield c
+    c.close()
+    cluster.close()
+
+
+def _no_temporaries(path):
+    return [p.name for p in (path / "cases").iterdir() if p.name.startswith(".")]
+
+
+def test_four_beam_cases_on_two_workers_equal_the_serial_run(tmp_path, client):
+    serial = run_sweep("problems.cases:tracking_case", BEAM_CASES, tmp_path / "serial", scheduler="serial",
+                       progress=False)
+    dist = run_sweep("problems.cases:tracking_case", BEAM_CASES, tmp_path / "dask", client=client, progress=False)
+    assert [r["status"] for r in dist] == ["ok"] * 4
+    for a, b in zip(serial, dist):
+        assert a["key"] == b["key"] and a["result"] == b["result"]
+    env = client.run(lambda: {k: os.environ.get(k) for k in WORKER_ENV})
+    assert len(env) == 2 and all(e == WORKER_ENV for e in env.values())
+    assert all(n == 1 for n in client.nthreads().values())
+
+
+def _slow_case(config):
+    time.sleep(config["sleep"])
+    if config.get("fail"):
+        raise ValueError("this case fails on purpose")
+    return {"x": config["i"] ** 2}
+
+
+def test_a_failed_case_is_recorded_and_the_others_finish(tmp_path):
+    cases = [{"i": i, "sleep": 0.0, "fail": i == 1} for i in range(3)]
+    recs = run_sweep(_slow_case, cases, tmp_path, scheduler="serial", progress=False)
+    assert [r["status"] for r in recs] == ["ok", "failed", "ok"]
+    assert "on purpose" in recs[1]["error"] and "Traceback" in recs[1]["traceback"]
+    assert json.loads((tmp_path / "cases" / f"{recs[1]['key']}.json").read_text())["status"] == "failed"
+
+
+def test_killing_a_worker_mid_sweep_still_completes_with_nothing_half_written(tmp_path, client):
+    import threading
+
+    import signal
+
+    cases = [{"i": i, "sleep": 1.5} for i in range(4)]
+    pids = client.run(os.getpid)  # the worker processes this test's cluster started
+    victim = sorted(pids.values())[0]
+    killed = []
+
+    def kill_one():
+        time.sleep(0.8)  # both workers are inside their first case
+        os.kill(victim, signal.SIGKILL)
+        killed.append(victim)
+
+    threading.Thread(target=kill_one, daemon=True).start()
+    recs = run_sweep("tests.test_sweep:_slow_case", cases, tmp_path, client=client, progress=False)
+    for r in recs:  # every case either finished (resubmitted by dask) or is reported as lost
+        assert r["status"] in ("ok", "lost")
+        assert r["status"] == "lost" or r["result"] == {"x": r["config"]["i"] ** 2}
+    files = list((tmp_path / "cases").glob("*.json"))
+    assert len(files) == 4 and all(json.loads(f.read_text())["key"] for f in files)
+    assert _no_temporaries(tmp_path) == []
+    assert killed == [victim] and victim not in client.run(os.getpid).values()  # the nanny restarted it
+
+
+def test_cache_reuses_finished_cases_and_recomputes_older_code_versions(tmp_path):
+    cases = [{"i": i, "sleep": 0.0} for i in range(2)]
+    first = run_sweep(_slow_case, cases, tmp_path, scheduler="serial", progress=False, version="v1")
+    again = run_sweep(_slow_case, cases, tmp_path, scheduler="serial", progress=False, version="v1")
+    assert [r["seconds"] for r in again] == [r["seconds"] for r in first]  # the cached records
+    newer = run_sweep(_slow_case, cases, tmp_path, scheduler="serial", progress=False, version="v2")
+    assert all(r["code_version"] == "v2" for r in newer)
+    stored = json.loads((tmp_path / "cases" / f"{first[0]['key']}.json").read_text())
+    assert stored["code_version"] == "v2"
+
+
+def test_case_key_depends_on_the_full_configuration():
+    a = case_key("m:f", {"x": 1, "y": [1, 2]})
+    assert a == case_key("m:f", {"y": [1, 2], "x": 1})
+    assert a != case_key("m:f", {"x": 1, "y": [1, 3]}) and a != case_key("m:g", {"x": 1, "y": [1, 2]})
+
+
+def test_unreachable_scheduler_says_to_drop_the_option():
+    with pytest.raises(HydrostatError, match="drop --scheduler") as e:
+        connect("tcp://127.0.0.1:9", timeout=1.0)
+    assert "127.0.0.1:9" in str(e.value)
+
+
+def test_unknown_muscle_in_a_lesion_list_names_it():
+    with pytest.raises(HydrostatError, match="'XYZ'"):
+        build_terms([["Paralysis", {"names": ["GGP", "XYZ"]}]], ["GGP", "GGM"])
