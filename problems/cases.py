@@ -80,3 +80,40 @@ def tracking_case(config: dict) -> dict:
         out["times"] = list(map(float, rec.times[1:]))
         out["activations"] = np.asarray(rec.activations).tolist()
     return out
+
+
+def hemiparesis_case(config: dict) -> dict:
+    """Forward experiment: the bilateral run's activations replayed with one side's muscles switched off.
+
+    config: ``model``, ``task`` (default protrusion), ``steps``, ``side`` ('L' or 'R': the paralysed side).
+    Tracks the task with the bilateral exciters, maps each bilateral activation to both of its unilateral
+    exciters (SL to SL_L and SL_R), zeroes the paralysed side and simulates open loop; returns the tip's
+    mean lateral deviation (final y minus the intact replay's final y, m).
+    """
+    from hydrostat.fe.step import Simulator
+
+    from . import get_model_with_exciters, model_spec
+
+    base = tracking_case({**config, "activations": True, "task": config.get("task", "protrusion")})
+    spec = model_spec("artisynth", os.environ.get("HYDROSTAT_ARTISYNTH_DIR")) if config["model"] == "artisynth" \
+        else config["model"]
+    uni = get_model_with_exciters(spec, "unilateral")
+    names = list(uni.exciter_names)
+    A = np.asarray(base["activations"])
+    col = {n: i for i, n in enumerate(base["exciters"])}
+    from .tasks import get_task
+
+    tip = get_task(base["task"] if "task" in base else "protrusion", uni,
+                   data_dir=spec.partition(":")[2] or None if spec.startswith("artisynth") else None).nodes
+
+    def replay(off: str | None):
+        sim = Simulator(uni)
+        for row in A:
+            a = np.array([0.0 if off and n.endswith("_" + off) else row[col[n[:-2]]] for n in names])
+            sim.step(a)
+        return sim.state.x[tip].mean(axis=0)
+
+    intact = replay(None)
+    lesioned = replay(config["side"])
+    return {"side": config["side"], "tip_dy_m": float(lesioned[1] - intact[1]), "tip_dx_m": float(lesioned[0] - intact[0]),
+            "tip_dz_m": float(lesioned[2] - intact[2]), "intact_tip_mean_m": intact.tolist(), "model": uni.name}

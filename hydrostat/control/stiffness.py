@@ -15,10 +15,15 @@ is exactly the strain energy of the change of deflection shape,
 so it never underestimates: a step that meets k_lin = k* lands at or below
 k*, and the next step (re-linearised about the new activations) closes the
 gap — a Newton iteration on a concave function, converging from below.
-Measured on the built-in tongue (tests/control/test_stiffness.py,
-results/redundancy/stiffness.json): a few per cent for a step from rest to
-the activations that double the tip stiffness, below 1 % once the
-activations change by a few per cent per step. The model is also evaluated
+Measured on the built-in tongue at rest, tip nodes (14), from a = 0 to all
+exciters at a: along x, k = 32.8 N/m passive; a = 0.05 gives k = 50.1 against
+k_lin = 66.0 (+32 %), a = 0.2: 75.4 against 165 (+119 %), a = 1: 156 against
+696. Along z: 9.7 N/m passive; a = 0.05: 20.2 against 26.9 (+33 %). So the
+model is good only for small activation changes per step (error ∝ Δa²; on the
+beam 1e-4 → < 1e-6 relative), which is what the ramp below is for. Note also
+that with every exciter at 1 the built-in tongue's tip reaches only 4.7×
+(x) and 7.4× (z) its passive stiffness: an 8× target is not reachable there.
+The model is also evaluated
 at the current state q_k: motion over the step changes K, a second source of
 error that the zero-velocity posture keeps small.
 """
