@@ -172,11 +172,12 @@ class ImplicitStep:
                     err = np.abs(r).max() / scale
                     if err <= self.tol:
                         break
-                    if solver is ls and err > self.refresh_rate * previous:
+                    if err > self.refresh_rate * previous:
                         # K̂ lacks the pressure term λ∇²V and K(q⁺): under load the chord contracts
-                        # slowly, so factorise the exact Jacobian at this iterate once (Newton step)
+                        # slowly, so factorise the exact Jacobian at this iterate (a Newton step)
                         solver = make_solver(self.linear_solver, n=disc.n)
                         solver.factorize(self._jacobian(x, w, a, xn, tis, fib, ls.tissue.K)[0])
+                        self.newton_refreshes += 1
                     previous = err
                     w = w + solver.solve(-r, refine=solver is not ls)
                 else:
@@ -185,7 +186,6 @@ class ImplicitStep:
                                           0, state)
             except (FloatingPointError, ArithmeticError, np.linalg.LinAlgError, ValueError) as e:
                 raise SimulationError(f"implicit step at t = {t:.4f} s failed: {e}", 0, state) from e
-        self.newton_refreshes += solver is not ls
         self.forward_steps += 1
         return ImplicitSolution(x, u, a, w, xn, ls, tis, fib, it, err, None if solver is ls else solver)
 

@@ -1,0 +1,294 @@
+r"""Whole-movement trajectory optimisation: the problem (SPEC §3; the solvers are in
+:mod:`hydrostat.control.trajectory_solvers`).
+
+Choose the activations a_0 … a_{K−1} of all K steps to minimise the terms'
+whole-movement objective (the same term objects as the local QP and the
+horizon, compiled by :class:`~hydrostat.control.stages.StageTerms` with
+``problem='trajectory'``)
+
+    J(a) = Σ_j ℓ_j(a_j, a_{j−1}, v_j, p_{j+1}; π_j) + ℓ_traj,     0 ≤ a ≤ 1 (and the terms' Bounds),
+
+subject to the nonlinear FE dynamics. The discrete map is the *fully
+implicit* backward-Euler step R(q_j, u_j, u_{j+1}, λ_j, a_j) = 0 of
+:func:`hydrostat.fe.symbolic.step_residual`, solved to a relative residual
+``step_tol`` (:class:`hydrostat.fe.implicit.ImplicitStep`); q_{j+1} = q_j +
+h u_{j+1}, v_j = J_m u_{j+1}, p_{j+1} = J_m q_{j+1}. Both methods optimise
+this map: the reduced method simulates it, the full-space method transcribes
+R as constraints. (The tracking controller's step is its first Newton
+iterate, so a local run replayed under this map moves by O(h² ‖u‖/L) less.)
+
+Targets: p*(t_{j+1}) from the task, and v*_j = (p*(t_{j+1}) − p*(t_j))/h;
+no position feedback (the whole movement is planned).
+
+Control grid: with ``grid = None`` every step's activations are variables;
+with ``grid = Δ`` (a multiple of h that divides the movement) they are
+piecewise linear between knots every Δ, a_j = Σ_i B_ji α_i with the hat
+functions B (K × (K h/Δ + 1)). Convex weights keep 0 ≤ α ≤ 1 ⇒ 0 ≤ a ≤ 1.
+
+Reduced gradient by the adjoint (Q, U: sensitivities of J to q_j, u_j):
+
+    Q_K = J_mᵀ ∂ℓ_{K−1}/∂p,  U_K = J_mᵀ ∂ℓ_{K−1}/∂v;  for j = K−1 … 0:
+    b = U_{j+1} + h Q_{j+1};   J_wᵀ μ = −(b, 0);
+    ∂J/∂a_j = ∂ℓ_j/∂a_j + ∂ℓ_{j+1}/∂a_prev + (∂R/∂a)ᵀμ,
+    Q_j = Q_{j+1} + (∂R/∂q)ᵀμ + J_mᵀ ∂ℓ_{j−1}/∂p,   U_j = (∂R/∂u)ᵀμ + J_mᵀ ∂ℓ_{j−1}/∂v,
+
+then ∂J/∂α = Bᵀ ∂J/∂a.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import validate
+from ..errors import HydrostatError
+from ..fe.implicit import ImplicitSolution, ImplicitStep
+from ..fe.step import Simulator
+from .controller import ControllerSettings
+from .horizon import HorizonSettings, default_horizon_terms
+from .stages import StageTerms
+from .targets import Targets
+from .terms import Term
+
+METHODS = ("reduced", "full")
+HESSIANS = ("limited-memory", "exact")
+
+
+@dataclass(frozen=True)
+class TrajectorySettings:
+    """Settings of whole-movement optimisation (the objective comes from the terms)."""
+
+    grid: float | None = None
+    """Control grid spacing Δ, s: piecewise-linear activation knots every Δ (a multiple of h that
+    divides the movement). None: every step's activations are variables."""
+    method: str = "reduced"
+    """'reduced' (simulate, adjoint gradient; the method for the tongues) or 'full' (direct
+    transcription of the implicit step; small meshes)."""
+    max_iter: int = 200
+    """Ipopt iteration limit; reaching it ends with the best point saved and the status written."""
+    tol: float = 1e-6
+    """Stationarity tolerance: ‖α − Π(α − ∇Ĵ(α))‖∞ with Ĵ = J / J(warm start) and Π the projection
+    onto the bounds (the reported ``stationarity``); also Ipopt's ``tol``."""
+    hessian: str | None = None
+    """'limited-memory' (L-BFGS) or 'exact' (full method only). None: L-BFGS for 'reduced',
+    exact for 'full'."""
+    warm_start: object = "local"
+    """'local' (a local-tracking run first, the default), 'zero', or a RunRecord whose activations
+    start the optimisation."""
+    step_tol: float = 1e-11
+    """Relative residual to which every implicit step is solved (and GMRES's for the adjoint)."""
+
+    def __post_init__(self):
+        if self.grid is not None:
+            validate.positive("grid", self.grid, "control grid spacing in seconds")
+        validate.choice("method", self.method, METHODS, "trajectory optimisation method")
+        validate.integer("max_iter", self.max_iter, "Ipopt iteration limit", minimum=0)
+        validate.positive("tol", self.tol, "stationarity tolerance", maximum=1.0)
+        if self.hessian is not None:
+            validate.choice("hessian", self.hessian, HESSIANS, "Hessian approximation")
+            if self.method == "reduced" and self.hessian == "exact":
+                raise validate.ParameterError("hessian", self.hessian, "'limited-memory' with method='reduced'",
+                                              "the reduced method has exact gradients, not Hessians")
+        if isinstance(self.warm_start, str):
+            validate.choice("warm_start", self.warm_start, ("local", "zero"), "starting activations")
+        elif not hasattr(self.warm_start, "activations"):
+            raise validate.ParameterError("warm_start", type(self.warm_start).__name__,
+                                          "'local', 'zero' or a RunRecord", "starting activations")
+        validate.positive("step_tol", self.step_tol, "relative residual of the implicit step", maximum=1e-3)
+
+    @property
+    def hessian_approximation(self) -> str:
+        return self.hessian or ("limited-memory" if self.method == "reduced" else "exact")
+
+
+def grid_matrix(n_steps: int, h: float, grid: float | None) -> np.ndarray:
+    """B (K × n_knots): a_j = Σ_i B_ji α_i, hat functions on knots every ``grid`` (identity for None)."""
+    if grid is None:
+        return np.eye(n_steps)
+    ratio = grid / h
+    g = int(round(ratio))
+    if g < 1 or abs(ratio - g) > 1e-9 * max(1.0, ratio):
+        raise validate.ParameterError("grid", grid, f"a whole multiple of the step h = {h:g} s",
+                                      "control grid spacing in seconds")
+    if n_steps % g:
+        raise validate.ParameterError("grid", grid, f"a divisor of the movement's {n_steps} steps × h = "
+                                      f"{n_steps * h:g} s (e.g. {_divisor_hint(n_steps, h)})",
+                                      "control grid spacing in seconds")
+    knots = n_steps // g + 1
+    j = np.arange(n_steps)
+    i, frac = j // g, (j % g) / g
+    B = np.zeros((n_steps, knots))
+    B[j, i] = 1.0 - frac
+    B[j, i + 1] += frac
+    return B
+
+
+def _divisor_hint(n: int, h: float) -> str:
+    ds = [d for d in range(2, n + 1) if n % d == 0][:4]
+    return ", ".join(f"{d * h:g}" for d in ds) or f"{h:g}"
+
+
+@dataclass
+class Evaluation:
+    """J and (optionally) ∂J/∂α at one α, with the simulated steps."""
+
+    alpha: np.ndarray
+    objective: float
+    gradient: np.ndarray | None
+    steps: list[ImplicitSolution]
+    seconds_forward: float = 0.0
+    seconds_adjoint: float = 0.0
+
+
+class TrajectoryProblem:
+    """The whole-movement problem of a task on a simulator (module doc).
+
+    ``terms`` default to :func:`~hydrostat.control.horizon.default_horizon_terms`
+    of ``controller`` (stage-wise position target w_m/h² plus L2 w_a: one stage
+    weighs like the local controller's step). ``steps`` shortens the movement.
+    The simulator's current state is the initial state.
+    """
+
+    def __init__(self, sim: Simulator, task, terms: list[Term] | None = None,
+                 settings: TrajectorySettings = TrajectorySettings(),
+                 controller: ControllerSettings = ControllerSettings(), steps: int | None = None):
+        self.sim, self.task, self.settings, self.controller = sim, task, settings, controller
+        disc, h = sim.disc, sim.settings.h
+        self.disc, self.h = disc, h
+        K = int(np.ceil(task.duration / h - 1e-9)) if steps is None else \
+            validate.integer("steps", steps, "number of steps of the movement", minimum=1)
+        self.n_steps = K
+        self.B = grid_matrix(K, h, settings.grid)
+        self.n_knots = self.B.shape[1]
+        self.targets = Targets.of_nodes(task.nodes)
+        self.terms = list(terms) if terms is not None else default_horizon_terms(controller, HorizonSettings(), h)
+        names = list(sim.model.exciter_names)
+        max_force = np.asarray(disc.excitation.T @ disc.segments.max_force).ravel() if disc.m else np.zeros(0)
+        self.stages = StageTerms(self.terms, names, max_force, self.targets, h, K, "trajectory")
+        self.m = disc.m
+        self.n_stage_constraints = sum(self.stages.stage(j).n_constraints for j in range(K))
+        if settings.method == "reduced" and self.n_stage_constraints:
+            bad = [repr(t) for t in self.terms if getattr(t, "mode", "cost") == "constraint" or t._constraints]
+            raise HydrostatError(f"method='reduced' takes cost terms only; {', '.join(bad) or 'a term'} adds "
+                                 "constraints on the stage quantities: use method='full' or mode='cost'")
+        J = self.targets.matrix(disc.n_nodes)
+        self.J = J[:, disc.free_dofs_full].tocsr()
+        x0 = sim.state.x.copy()
+        self.x0, self.u0 = x0, disc.reduce(sim.state.u.ravel())
+        self.t0 = sim.state.t
+        self.a_init = sim.state.a.copy() if len(sim.state.a) == self.m else np.zeros(self.m)
+        ref = lambda t: np.asarray(task.position(t)).ravel()  # noqa: E731
+        self.reference = ref
+        P = np.array([ref(self.t0 + (j + 1) * h) for j in range(K)])
+        P_prev = np.vstack([ref(self.t0)[None], P[:-1]])
+        self.stage_pi = self.stages.stage_data((P - P_prev) / h, P, self.t0)
+        lo, up = self.stages.bounds()
+        lo, up = lo.reshape(K, self.m), up.reshape(K, self.m)
+        # knot bounds: the tightest stage bounds (the terms' Bounds are the same at every stage)
+        self.lower = np.tile(lo.max(axis=0), self.n_knots)
+        self.upper = np.tile(up.min(axis=0), self.n_knots)
+        if (self.lower > self.upper).any():
+            i = int(np.flatnonzero(self.lower > self.upper)[0]) % self.m
+            raise HydrostatError(f"bounds of exciter {names[i]} are empty: lower {self.lower[i]:g} > upper "
+                                 f"{self.upper[i]:g} (the terms' Bounds contradict each other)")
+        s = sim.settings
+        self.step = ImplicitStep(disc, h, s.linear_solver, tol=settings.step_tol, adjoint_tol=settings.step_tol,
+                                 fibre_stiffness=s.fibre_stiffness)
+        funcs = {}
+        if self.stages.interior is not None:
+            funcs["interior"] = self.stages.interior.objective.map(K)
+        funcs["terminal"] = self.stages.terminal.objective
+        self._objective_functions = funcs
+        self.forward_simulations = 0
+        self.adjoint_simulations = 0
+
+    # -- activations ---------------------------------------------------------------------
+    @property
+    def n_variables(self) -> int:
+        return self.n_knots * self.m
+
+    def activations(self, alpha: np.ndarray) -> np.ndarray:
+        """a_j (K, m) from the knot values α (n_knots·m, knot-major)."""
+        return self.B @ np.asarray(alpha, dtype=float).reshape(self.n_knots, self.m)
+
+    def knots_from(self, A: np.ndarray) -> np.ndarray:
+        """The knot values whose activations are closest (least squares) to A (K, m), within the bounds."""
+        A = np.asarray(A, dtype=float).reshape(self.n_steps, self.m)
+        alpha = np.linalg.lstsq(self.B, A, rcond=None)[0].ravel()
+        return np.clip(alpha, self.lower, self.upper)
+
+    # -- simulation and objective -------------------------------------------------------------
+    def simulate(self, A: np.ndarray) -> list[ImplicitSolution]:
+        """The implicit map from the initial state with activations A (K, m)."""
+        x, u, t = self.x0, self.u0, self.t0
+        out = []
+        for j in range(self.n_steps):
+            sol = self.step.solve(x, u, A[j], t)
+            out.append(sol)
+            x, u, t = sol.x_next, sol.w[: self.disc.n], t + self.h
+        self.forward_simulations += 1
+        return out
+
+    def stage_quantities(self, A: np.ndarray, steps: list[ImplicitSolution]) -> np.ndarray:
+        """Z (K, nz): rows z_j = (a_j, a_{j−1}, v_j, p_{j+1})."""
+        n = self.disc.n
+        A_prev = np.vstack([self.a_init[None], A[:-1]])
+        V = np.array([self.J @ s.w[:n] for s in steps])
+        P = np.array([self.targets.measure(s.x_next) for s in steps])
+        return np.hstack([A, A_prev, V, P])
+
+    def objective_of(self, Z: np.ndarray, gradient: bool = True):
+        """J and ∂J/∂Z (K, nz) from the stage functions."""
+        K, pi = self.n_steps, self.stage_pi
+        G = np.zeros_like(Z)
+        total = 0.0
+        if "interior" in self._objective_functions:
+            f, g, _ = self._objective_functions["interior"](Z.T, pi.T)
+            f, g = np.asarray(f).ravel(), np.asarray(g)
+            total += float(f[: K - 1].sum())
+            G[: K - 1] = g[:, : K - 1].T
+        f, g, _ = self._objective_functions["terminal"](Z[-1], pi[-1])
+        total += float(f)
+        G[-1] = np.asarray(g).ravel()
+        if self.stages.trajectory is not None:
+            f, g, _ = self.stages.trajectory(Z.T.ravel(order="F"), pi.T.ravel(order="F"))
+            total += float(f)
+            G += np.asarray(g).reshape(K, -1)
+        return total, G
+
+    def evaluate(self, alpha: np.ndarray, gradient: bool = True, steps=None) -> Evaluation:
+        """J(α) by one forward simulation and, with ``gradient``, ∂J/∂α by one adjoint sweep (module doc)."""
+        t0 = time.perf_counter()
+        A = self.activations(alpha)
+        steps = self.simulate(A) if steps is None else steps
+        Z = self.stage_quantities(A, steps)
+        value, G = self.objective_of(Z)
+        t1 = time.perf_counter()
+        ev = Evaluation(np.asarray(alpha, dtype=float).copy(), value, None, steps, t1 - t0)
+        if gradient:
+            ev.gradient = self.gradient(G, steps)
+            ev.seconds_adjoint = time.perf_counter() - t1
+        return ev
+
+    def gradient(self, G: np.ndarray, steps: list[ImplicitSolution]) -> np.ndarray:
+        """∂J/∂α from the stage gradients G = ∂J/∂Z by the adjoint recursion (module doc)."""
+        m, k, K, h = self.m, len(self.targets), self.n_steps, self.h
+        g_a, g_ap = G[:, :m], G[:, m:2 * m]
+        g_v, g_p = G[:, 2 * m:2 * m + k], G[:, 2 * m + k:]
+        Jt = self.J.T.tocsr()
+        dA = g_a.copy()
+        dA[:-1] += g_ap[1:]
+        Q, U = Jt @ g_p[K - 1], Jt @ g_v[K - 1]
+        for j in range(K - 1, -1, -1):
+            gq, gu, ga = self.step.adjoint(steps[j], U + h * Q)
+            dA[j] += ga
+            Q, U = Q + gq, gu
+            if j:
+                Q, U = Q + Jt @ g_p[j - 1], U + Jt @ g_v[j - 1]
+        self.adjoint_simulations += 1
+        return (self.B.T @ dA).ravel()
+
+    def stationarity(self, alpha: np.ndarray, gradient: np.ndarray) -> float:
+        """‖α − Π(α − ∇J)‖∞: zero exactly at a stationary point of the bound-constrained problem."""
+        return float(np.abs(alpha - np.clip(alpha - gradient, self.lower, self.upper)).max(initial=0.0))
