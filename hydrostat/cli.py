@@ -166,6 +166,42 @@ def cmd_replay(args) -> int:
     return 0
 
 
+def cmd_optimise(args) -> int:
+    """Whole-movement trajectory optimisation of a task (warm-started from local tracking)."""
+    from problems import get_model_with_exciters
+    from problems.tasks import TASK_EXCITERS, TASK_NAMES, controller_defaults, get_task
+
+    from .control.controller import ControllerSettings
+    from .control.trajectory import TrajectorySettings
+    from .fe.step import Simulator, StepSettings
+    from .output.optimise import optimise
+
+    if args.task not in TASK_NAMES:
+        raise HydrostatError(f"unknown task {args.task!r}; choose one of: {', '.join(TASK_NAMES)}")
+    model = get_model_with_exciters(args.model, TASK_EXCITERS[args.task])
+    task = get_task(args.task, model)
+    sim = Simulator(model, StepSettings(h=args.h))
+    chosen = {"w_m": args.wm, "w_a": args.wa}
+    controller = ControllerSettings(**{**controller_defaults(model), **{k: v for k, v in chosen.items()
+                                                                        if v is not None}})
+    settings = TrajectorySettings(grid=args.grid, method=args.method, max_iter=args.max_iter, tol=args.tol)
+    out = Path(args.out) if args.out else Path("out") / f"optimise_{args.task}_{model.name}"
+    record, result = optimise(sim, task, settings=settings, controller=controller, out=out, steps=args.steps,
+                              progress=not args.quiet, resume=args.resume,
+                              meta={"model_spec": args.model.partition(":")[0]})
+    if not args.no_figures:
+        _figures(model, record, out, animation=False)
+    print(f"{task.name} on {model.name}: {result.method} optimisation {result.status} after {result.iterations} "
+          f"iterations, objective {result.objective:.6g} (warm start {result.objective_start:.6g}), "
+          f"stationarity {result.stationarity:.2e} (tol {result.tol:g}), {result.wall_time_s:.1f} s")
+    _print_run(record, out)
+    if result.interrupted:
+        print(f"hydrostat: interrupted; the best point so far is in {out} (continue with --resume)",
+              file=sys.stderr)
+        return 130
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hydrostat", description="Muscle activations for FE muscular hydrostats")
     sub = p.add_subparsers(dest="command", required=True)
@@ -210,6 +246,23 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--model", default=None, help="model (default: the one the run names)")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_replay)
+    s = sub.add_parser("optimise", help="optimise the whole movement's activations (trajectory optimisation)")
+    s.add_argument("task", help="protrusion, upward-bending, left-lateral-bending or right-lateral-bending")
+    s.add_argument("--model", default="tongue", help="tongue (built-in), artisynth[:PATH] or beam")
+    s.add_argument("--grid", type=float, default=None, help="control grid spacing, s (default: every step)")
+    s.add_argument("--method", choices=("reduced", "full"), default="reduced",
+                   help="reduced (adjoint gradients; tongues) or full (direct transcription; small meshes)")
+    s.add_argument("--max-iter", type=int, default=200, help="Ipopt iteration limit")
+    s.add_argument("--tol", type=float, default=1e-6, help="stationarity tolerance (relative objective)")
+    s.add_argument("--wm", type=float, default=None, help="weight of the motion target (as for track)")
+    s.add_argument("--wa", type=float, default=None, help="weight of the L2 regulariser (as for track)")
+    s.add_argument("--h", type=float, default=0.01, help="time step, s")
+    s.add_argument("--steps", type=int, default=None, help="number of steps (default: the task's duration)")
+    s.add_argument("--out", default=None, help="run directory (default out/optimise_TASK_MODEL)")
+    s.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
+    s.add_argument("--no-figures", action="store_true", help="do not draw the run's figures")
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=cmd_optimise)
     return p
 
 

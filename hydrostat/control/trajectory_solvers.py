@@ -1,0 +1,369 @@
+r"""Solvers of the whole-movement problem (:mod:`hydrostat.control.trajectory`), both through Ipopt.
+
+- ``reduced``: min_α Ĵ(α) s.t. lower ≤ α ≤ upper, Ĵ = J / J(α₀); Ĵ and ∇Ĵ
+  from a CasADi Callback that simulates the implicit map and runs its adjoint
+  (one forward simulation per objective, one adjoint per gradient, cached
+  per α); limited-memory Hessian.
+- ``full``: direct transcription, variables α and per step (u_{j+1}, λ_j,
+  q_{j+1}); constraints R(q_j, u_j, u_{j+1}, λ_j, a_j) = 0 from
+  :func:`~hydrostat.fe.symbolic.step_residual` (rows scaled to velocity and
+  relative volume units) and q_{j+1} − q_j − h u_{j+1} = 0; the same stage
+  functions as objective; exact AD Hessian by default. Started from the
+  simulated warm start, so the first iterate is feasible.
+
+Both report the stationarity of the reduced problem at their answer,
+evaluated by one forward simulation and one adjoint.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from ..errors import HydrostatError, SimulationError
+from ..fe.symbolic import step_residual
+from .trajectory import Evaluation, TrajectoryProblem
+
+
+@dataclass
+class OptimisationResult:
+    """What an optimisation did (written to ``optimisation.json``)."""
+
+    method: str
+    status: str
+    """Ipopt's return status ('Solve_Succeeded', 'Maximum_Iterations_Exceeded', 'User_Requested_Stop' …)."""
+    success: bool
+    iterations: int
+    objective: float
+    """J at the returned (best) point."""
+    objective_start: float
+    """J at the warm start."""
+    objective_history: list[float]
+    stationarity: float
+    """‖α − Π(α − ∇Ĵ)‖∞ at the returned point (Ĵ = J / objective_scale)."""
+    tol: float
+    objective_scale: float
+    wall_time_s: float
+    forward_simulations: int
+    adjoint_simulations: int
+    alpha: np.ndarray = field(repr=False, default=None)
+    timings_s: dict = field(default_factory=dict)
+    ipopt_inf_du: float | None = None
+    interrupted: bool = False
+
+    def as_dict(self) -> dict:
+        out = {k: v for k, v in self.__dict__.items() if k != "alpha"}
+        return out
+
+
+class _Stop(Exception):
+    pass
+
+
+class Monitor:
+    """Per-iteration bookkeeping shared by the solvers: history, best point, checkpoint, progress, stop."""
+
+    def __init__(self, on_iteration=None):
+        self.history: list[float] = []
+        self.best_alpha = None
+        self.best_f = np.inf
+        self.on_iteration = on_iteration
+        self.stop_requested = False
+
+    def iteration(self, alpha: np.ndarray, f_scaled: float, stationarity: float | None) -> bool:
+        self.history.append(float(f_scaled))
+        if self.on_iteration is not None:
+            self.on_iteration(len(self.history) - 1, alpha, f_scaled, stationarity)
+        return self.stop_requested
+
+
+class _Evaluator:
+    """Caches simulations per α; tracks the best evaluated point."""
+
+    def __init__(self, problem: TrajectoryProblem, scale: float, monitor: Monitor):
+        self.problem, self.scale, self.monitor = problem, scale, monitor
+        self._key, self._ev = None, None
+        self.t_forward = self.t_adjoint = 0.0
+
+    def _eval(self, x: np.ndarray, gradient: bool) -> Evaluation | None:
+        key = x.tobytes()
+        if key == self._key and (self._ev is None or not gradient or self._ev.gradient is not None):
+            return self._ev
+        pb = self.problem
+        try:
+            if key == self._key and self._ev is not None:
+                t = time.perf_counter()
+                Z = pb.stage_quantities(pb.activations(x), self._ev.steps)
+                _, G = pb.objective_of(Z)
+                self._ev.gradient = pb.gradient(G, self._ev.steps)
+                self.t_adjoint += time.perf_counter() - t
+                return self._ev
+            ev = pb.evaluate(x, gradient=gradient)
+        except SimulationError:
+            self._key, self._ev = key, None
+            return None
+        self.t_forward += ev.seconds_forward
+        self.t_adjoint += ev.seconds_adjoint
+        self._key, self._ev = key, ev
+        if ev.objective < self.monitor.best_f:
+            self.monitor.best_f, self.monitor.best_alpha = ev.objective, x.copy()
+        return ev
+
+    def value(self, x) -> float:
+        ev = self._eval(x, False)
+        return np.inf if ev is None else ev.objective * self.scale
+
+    def gradient(self, x) -> np.ndarray:
+        ev = self._eval(x, True)
+        return np.full(x.size, np.nan) if ev is None else ev.gradient * self.scale
+
+    def cached_stationarity(self, x) -> float | None:
+        if self._key == x.tobytes() and self._ev is not None and self._ev.gradient is not None:
+            return self.problem.stationarity(x, self._ev.gradient * self.scale)
+        return None
+
+
+class _Objective(ca.Callback):
+    def __init__(self, ev: _Evaluator, nx: int):
+        ca.Callback.__init__(self)
+        self.ev, self.nx = ev, nx
+        self.construct("trajectory_objective", {"enable_fd": False})
+
+    def get_n_in(self):
+        return 1
+
+    def get_n_out(self):
+        return 1
+
+    def get_sparsity_in(self, i):
+        return ca.Sparsity.dense(self.nx, 1)
+
+    def get_sparsity_out(self, i):
+        return ca.Sparsity.dense(1, 1)
+
+    def eval(self, arg):
+        return [self.ev.value(np.asarray(arg[0], dtype=float).ravel())]
+
+    def has_jacobian(self):
+        return True
+
+    def get_jacobian(self, name, inames, onames, opts):
+        self._jac = _Gradient(name, self.ev, self.nx, opts)
+        return self._jac
+
+
+class _Gradient(ca.Callback):
+    def __init__(self, name, ev: _Evaluator, nx: int, opts):
+        ca.Callback.__init__(self)
+        self.ev, self.nx = ev, nx
+        self.construct(name, opts)
+
+    def get_n_in(self):
+        return 2
+
+    def get_n_out(self):
+        return 1
+
+    def get_sparsity_in(self, i):
+        return ca.Sparsity.dense(self.nx, 1) if i == 0 else ca.Sparsity.dense(1, 1)
+
+    def get_sparsity_out(self, i):
+        return ca.Sparsity.dense(1, self.nx)
+
+    def eval(self, arg):
+        return [self.ev.gradient(np.asarray(arg[0], dtype=float).ravel()).reshape(1, -1)]
+
+
+class _IterationCallback(ca.Callback):
+    """Ipopt's intermediate callback: returns 1 to stop (Ctrl-C or a request)."""
+
+    def __init__(self, nx: int, ng: int, handler):
+        ca.Callback.__init__(self)
+        self.nx, self.ng, self.handler = nx, ng, handler
+        self.construct("trajectory_iteration", {})
+
+    def get_n_in(self):
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self):
+        return 1
+
+    def get_name_in(self, i):
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i):
+        return "ret"
+
+    def get_sparsity_in(self, i):
+        name = ca.nlpsol_out(i)
+        if name == "f":
+            return ca.Sparsity.dense(1, 1)
+        if name in ("x", "lam_x"):
+            return ca.Sparsity.dense(self.nx, 1)
+        if name in ("g", "lam_g"):
+            return ca.Sparsity.dense(self.ng, 1)
+        return ca.Sparsity.dense(0, 1)
+
+    def eval(self, arg):
+        x = np.asarray(arg[0], dtype=float).ravel()
+        return [1 if self.handler(x, float(arg[1])) else 0]
+
+
+def _ipopt_options(problem: TrajectoryProblem, hessian: str, callback, max_iter: int, tol: float) -> dict:
+    return {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+            "ipopt.max_iter": int(max_iter), "ipopt.tol": tol, "ipopt.acceptable_iter": 0,
+            "ipopt.hessian_approximation": hessian, "ipopt.bound_relax_factor": 0.0,
+            "ipopt.nlp_scaling_method": "none", "ipopt.mu_strategy": "adaptive",
+            # start at the warm start itself: the default push into the interior (1e-2) moves
+            # every idle muscle to a visible activation and undoes the warm start
+            "ipopt.bound_push": 1e-8, "ipopt.bound_frac": 1e-8, "ipopt.mu_init": 1e-6,
+            "iteration_callback": callback, "iteration_callback_ignore_errors": False}
+
+
+def _finish(problem, method, evaluator_or_none, scale, monitor, status, success, stats, t_start, j_start,
+            alpha_final, interrupted, timings) -> OptimisationResult:
+    # the best point evaluated (never worse than the final iterate), clipped to the bounds
+    alpha = alpha_final
+    if monitor.best_alpha is not None and (alpha is None or monitor.best_f <= problem.evaluate(alpha, False).objective):
+        alpha = monitor.best_alpha
+    alpha = np.clip(alpha, problem.lower, problem.upper)
+    ev = problem.evaluate(alpha, gradient=True)
+    stat = problem.stationarity(alpha, ev.gradient * scale)
+    inf_du = None
+    it = stats.get("iterations", {}) if stats else {}
+    if it and it.get("inf_du"):
+        inf_du = float(it["inf_du"][-1])
+    return OptimisationResult(method, status, bool(success), int(stats.get("iter_count", len(monitor.history)))
+                              if stats else len(monitor.history), float(ev.objective), float(j_start),
+                              list(monitor.history), stat, problem.settings.tol, float(1.0 / scale),
+                              time.perf_counter() - t_start, problem.forward_simulations,
+                              problem.adjoint_simulations, alpha, timings, inf_du, interrupted)
+
+
+def solve_reduced(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
+                  scale: float | None = None) -> OptimisationResult:
+    """Ipopt on the reduced problem from α₀ (module doc)."""
+    t_start = time.perf_counter()
+    s = problem.settings
+    alpha0 = np.clip(np.asarray(alpha0, dtype=float), problem.lower, problem.upper)
+    ev = _Evaluator(problem, 1.0, monitor)
+    j0 = ev.value(alpha0)
+    if not np.isfinite(j0):
+        raise HydrostatError("the warm start's activations do not simulate (the implicit step failed)")
+    scale = scale if scale is not None else 1.0 / max(j0, 1e-300)
+    ev.scale = scale
+    nx = problem.n_variables
+    f = _Objective(ev, nx)
+    x = ca.MX.sym("alpha", nx)
+
+    def handler(xk, fk):
+        return monitor.iteration(xk, fk, ev.cached_stationarity(xk))
+
+    it_cb = _IterationCallback(nx, 0, handler)
+    solver = ca.nlpsol("trajectory_reduced", "ipopt", {"x": x, "f": f(x)},
+                       _ipopt_options(problem, "limited-memory", it_cb, s.max_iter, s.tol))
+    t_ipopt = time.perf_counter()
+    interrupted = False
+    try:
+        sol = solver(x0=alpha0, lbx=problem.lower, ubx=problem.upper)
+        alpha = np.asarray(sol["x"]).ravel()
+    except (RuntimeError, KeyboardInterrupt):
+        interrupted, alpha = True, None
+    stats = solver.stats()
+    wall = time.perf_counter() - t_ipopt
+    status = stats.get("return_status", "unknown")
+    interrupted |= monitor.stop_requested
+    timings = {"forward_s": ev.t_forward, "adjoint_s": ev.t_adjoint,
+               "ipopt_and_other_s": wall - ev.t_forward - ev.t_adjoint}
+    return _finish(problem, "reduced", ev, scale, monitor, "interrupted" if interrupted and status == "unknown"
+                   else status, stats.get("success", False), stats, t_start, j0 / 1.0, alpha, interrupted, timings)
+
+
+def solve_full(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
+               scale: float | None = None) -> OptimisationResult:
+    """Ipopt on the direct transcription of the implicit map (module doc)."""
+    t_start = time.perf_counter()
+    pb, s = problem, problem.settings
+    disc, h, K, m = pb.disc, pb.h, pb.n_steps, pb.m
+    n, nc, nk = disc.n, disc.n_constraints, pb.n_knots
+    alpha0 = np.clip(np.asarray(alpha0, dtype=float), pb.lower, pb.upper)
+    ev0 = pb.evaluate(alpha0, gradient=False)
+    j0 = ev0.objective
+    scale = scale if scale is not None else 1.0 / max(j0, 1e-300)
+    t_build = time.perf_counter()
+    R = step_residual(disc, h).map(K)
+    alpha = ca.MX.sym("alpha", nk * m)
+    U, L, Q = ca.MX.sym("U", n, K), ca.MX.sym("L", max(nc, 0), K), ca.MX.sym("Q", n, K)
+    A = ca.mtimes(ca.reshape(alpha, m, nk), ca.DM(pb.B.T))
+    q0, u0 = disc.reduce(pb.x0.ravel()), pb.u0
+    Qp = ca.horzcat(ca.DM(q0), Q[:, :K - 1]) if K > 1 else ca.DM(q0)
+    Up = ca.horzcat(ca.DM(u0), U[:, :K - 1]) if K > 1 else ca.DM(u0)
+    fext = ca.repmat(ca.DM(pb.step.f_ext), 1, K)
+    Ru, Rl = R(Qp, Up, U, L, A, fext)
+    mdiag = np.asarray(disc.M.diagonal()).ravel()
+    g = [ca.vec(Ru / ca.repmat(ca.DM(mdiag), 1, K)), ca.vec((Q - Qp - h * U) / h)]
+    if nc:
+        g.insert(1, ca.vec(Rl * h / ca.repmat(ca.DM(disc.V0), 1, K)))
+    # the stage quantities as expressions: z_j = (a_j, a_{j−1}, J u_{j+1}, J q_{j+1} + fixed part)
+    x_fixed = pb.x0.ravel().copy()
+    x_fixed[disc.free_dofs_full] = 0.0
+    Jfull = pb.targets.matrix(disc.n_nodes)
+    p_off = ca.DM(Jfull @ x_fixed)
+    Jm = ca.DM(pb.J)
+    A_prev = ca.horzcat(ca.DM(pb.a_init), A[:, :K - 1]) if K > 1 else ca.DM(pb.a_init)
+    Z = ca.vertcat(A, A_prev, ca.mtimes(Jm, U), ca.mtimes(Jm, Q) + ca.repmat(p_off, 1, K))
+    Pi = ca.DM(pb.stage_pi.T)
+    obj = 0
+    lbg_extra, ubg_extra = [], []
+    for j in range(K):
+        sf = pb.stages.stage(j)
+        obj = obj + sf.objective(Z[:, j], Pi[:, j])[0]
+        if sf.n_constraints:
+            g.append(sf.constraints(Z[:, j], Pi[:, j])[0])
+            lbg_extra.append(sf.lbg)
+            ubg_extra.append(sf.ubg)
+    if pb.stages.trajectory is not None:
+        obj = obj + pb.stages.trajectory(ca.vec(Z), ca.vec(Pi))[0]
+    X = ca.vertcat(alpha, ca.vec(U), ca.vec(L), ca.vec(Q))
+    G = ca.vertcat(*g)
+    n_dyn = G.numel() - sum(len(v) for v in lbg_extra)
+    lbg = np.concatenate([np.zeros(n_dyn)] + lbg_extra)
+    ubg = np.concatenate([np.zeros(n_dyn)] + ubg_extra)
+    nx = X.numel()
+    big = np.inf
+    lbx = np.concatenate([pb.lower, np.full(nx - nk * m, -big)])
+    ubx = np.concatenate([pb.upper, np.full(nx - nk * m, big)])
+    x0 = np.concatenate([alpha0, np.concatenate([st.w[:n] for st in ev0.steps]),
+                         np.concatenate([-st.w[n:] for st in ev0.steps]),
+                         np.concatenate([disc.reduce(st.x_next.ravel()) for st in ev0.steps])])
+
+    def handler(xk, fk):
+        a = xk[: nk * m]
+        monitor.best_alpha = a.copy()  # iterates are infeasible: the checkpoint is the current one
+        return monitor.iteration(a, fk, None)
+
+    it_cb = _IterationCallback(nx, G.numel(), handler)
+    opts = _ipopt_options(pb, s.hessian_approximation, it_cb, s.max_iter, s.tol)
+    opts["ipopt.constr_viol_tol"] = 1e-12
+    solver = ca.nlpsol("trajectory_full", "ipopt", {"x": X, "f": scale * obj, "g": G}, opts)
+    t_ipopt = time.perf_counter()
+    interrupted, alpha_out = False, None
+    try:
+        sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+        alpha_out = np.asarray(sol["x"]).ravel()[: nk * m]
+    except (RuntimeError, KeyboardInterrupt):
+        interrupted = True
+    stats = solver.stats()
+    monitor.best_f = np.inf  # the full method's answer is its final iterate (feasible at convergence)
+    best = monitor.best_alpha
+    monitor.best_alpha = None
+    status = stats.get("return_status", "unknown")
+    interrupted |= monitor.stop_requested
+    timings = {"build_s": t_ipopt - t_build, "ipopt_s": time.perf_counter() - t_ipopt}
+    res = _finish(pb, "full", None, scale, monitor, "interrupted" if interrupted and status == "unknown"
+                  else status, stats.get("success", False), stats, t_start, j0,
+                  alpha_out if alpha_out is not None else (best if best is not None else alpha0), interrupted,
+                  timings)
+    return res
