@@ -175,8 +175,7 @@ class ImplicitStep:
                     if err > self.refresh_rate * previous:
                         # K̂ lacks the pressure term λ∇²V and K(q⁺): under load the chord contracts
                         # slowly, so factorise the exact Jacobian at this iterate (a Newton step)
-                        solver = make_solver(self.linear_solver, n=disc.n)
-                        solver.factorize(self._jacobian(x, w, a, xn, tis, fib, ls.tissue.K)[0])
+                        solver = self._factorised(self._jacobian(x, w, a, xn, tis, fib, ls.tissue.K)[0])
                         self.newton_refreshes += 1
                     previous = err
                     w = w + solver.solve(-r, refine=solver is not ls)
@@ -188,6 +187,17 @@ class ImplicitStep:
                 raise SimulationError(f"implicit step at t = {t:.4f} s failed: {e}", 0, state) from e
         self.forward_steps += 1
         return ImplicitSolution(x, u, a, w, xn, ls, tis, fib, it, err, None if solver is ls else solver)
+
+    def _factorised(self, J):
+        """A factorisation of the exact J_w: the step's saddle-point solver, or LU where J_w's upper block
+        is not positive (pressure term, fibres on a falling limb)."""
+        solver = make_solver(self.linear_solver, n=self.disc.n)
+        try:
+            solver.factorize(J)
+        except np.linalg.LinAlgError:
+            solver = make_solver("superlu-kkt")
+            solver.factorize(J)
+        return solver
 
     # -- Jacobian and adjoint ------------------------------------------------------------
     def _curvature_blocks(self, x_next, tis, fib, w, a):

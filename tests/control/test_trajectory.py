@@ -1,0 +1,107 @@
+"""Whole-movement optimisation: the implicit step, its adjoint, the problem's checks."""
+import casadi as ca
+import numpy as np
+import pytest
+
+from hydrostat.control.controller import ControllerSettings
+from hydrostat.control.terms import Bounds, MotionTarget
+from hydrostat.control.trajectory import TrajectoryProblem, TrajectorySettings, grid_matrix
+from hydrostat.errors import HydrostatError
+from hydrostat.fe.implicit import ImplicitStep
+from hydrostat.fe.step import Simulator
+from hydrostat.fe.symbolic import step_residual
+from hydrostat.validate import ParameterError
+from problems.beam import beam
+from problems.tasks import get_task
+
+BEAM = ControllerSettings(w_a=1e-5)
+
+
+@pytest.fixture(scope="module")
+def small():
+    model = beam(divisions=(4, 2, 2), longitudinal_force=2.0, transverse_force=2.0, vertical_force=2.0)
+    return model, get_task("upward-bending", model)
+
+
+def test_implicit_step_solves_the_symbolic_residual_with_its_exact_jacobian_and_adjoint(small, rng):
+    model, _ = small
+    sim = Simulator(model)
+    a = rng.uniform(0, 1, sim.m)
+    for _ in range(3):
+        sim.step(a)
+    d = sim.disc
+    imp = ImplicitStep(d, sim.settings.h)
+    x, u = sim.state.x, d.reduce(sim.state.u.ravel())
+    sol = imp.solve(x, u, a)
+    n, nc = d.n, d.n_constraints
+    q = d.reduce(x.ravel())
+    R = step_residual(d, sim.settings.h)
+    un, lm, qq, uu, aa = (ca.MX.sym(s, k) for s, k in (("un", n), ("lm", nc), ("q", n), ("u", n), ("a", sim.m)))
+    r = ca.vertcat(*R(qq, uu, un, lm, aa, np.zeros(n)))
+    F = ca.Function("F", [qq, uu, un, lm, aa], [r] + [ca.jacobian(r, v) for v in (ca.vertcat(un, lm), qq, uu, aa)])
+    r0, Jw, Jq, Ju, Ja = F(q, u, sol.w[:n], -sol.w[n:], a)
+    r0 = np.asarray(r0).ravel()
+    assert np.abs(r0).max() <= 1e-10 * np.abs(sol.ls.rhs(a)).max()
+    Jw, Jq, Ju, Ja = (np.asarray(ca.densify(v)) for v in (Jw, Jq, Ju, Ja))
+    Jw[:, n:] *= -1  # unknowns (u⁺, ν = −λ)
+    J, _ = imp.jacobian(sol)
+    assert np.abs(J.toarray() - Jw).max() <= 1e-12 * np.abs(Jw).max()
+    b = rng.standard_normal(n)
+    mu = np.linalg.solve(Jw.T, -np.r_[b, np.zeros(nc)])
+    for got, ref in zip(imp.adjoint(sol, b), (Jq.T @ mu, Ju.T @ mu, Ja.T @ mu)):
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-9 * np.abs(ref).max())
+
+
+def test_adjoint_gradient_matches_central_differences_of_the_simulation(small, rng):
+    """10 steps on the beam. Central differences with step ε err by O(ε²) (truncation) plus
+    O(δ/ε) from the step's residual tolerance δ = 1e-11 relative; at ε = 1e-5 both are ≲ 1e-7."""
+    model = beam(divisions=(4, 2, 2))
+    pb = TrajectoryProblem(Simulator(model), get_task("upward-bending", model), controller=BEAM, steps=10)
+    alpha = rng.uniform(0.05, 0.4, pb.n_variables)
+    ev = pb.evaluate(alpha)
+    d = rng.standard_normal(pb.n_variables)
+    eps = 1e-5
+    fd = (pb.evaluate(alpha + eps * d, False).objective - pb.evaluate(alpha - eps * d, False).objective) / (2 * eps)
+    assert abs(fd - ev.gradient @ d) <= 1e-6 * abs(fd)
+    assert pb.forward_simulations == 3 and pb.adjoint_simulations == 1
+
+
+def test_control_grid_is_piecewise_linear_and_must_divide_the_movement():
+    B = grid_matrix(10, 0.01, 0.05)
+    assert B.shape == (10, 3)
+    np.testing.assert_allclose(B.sum(axis=1), 1.0)
+    np.testing.assert_allclose(B[:, 0], [1, 0.8, 0.6, 0.4, 0.2, 0, 0, 0, 0, 0])
+    assert np.array_equal(grid_matrix(4, 0.01, None), np.eye(4))
+    with pytest.raises(ParameterError, match="grid = 0.03"):
+        grid_matrix(10, 0.01, 0.03)
+    with pytest.raises(ParameterError, match="grid = 0.015"):
+        grid_matrix(10, 0.01, 0.015)
+
+
+def test_grid_not_dividing_the_movement_is_refused_by_the_problem(small):
+    model, task = small
+    with pytest.raises(HydrostatError, match="grid = 0.04"):
+        TrajectoryProblem(Simulator(model), task, settings=TrajectorySettings(grid=0.04), controller=BEAM, steps=10)
+
+
+@pytest.mark.parametrize("kw, name", [(dict(method="sqp"), "method"), (dict(tol=-1.0), "tol"),
+                                      (dict(max_iter=-3), "max_iter"), (dict(grid=0.0), "grid"),
+                                      (dict(hessian="exact"), "hessian"), (dict(warm_start="best"), "warm_start"),
+                                      (dict(hessian="bfgs", method="full"), "hessian")])
+def test_bad_settings_name_the_value(kw, name):
+    with pytest.raises(ParameterError, match=name):
+        TrajectorySettings(**kw)
+
+
+def test_infeasible_bounds_name_the_exciter_and_values(small):
+    model, task = small
+    terms = [MotionTarget(1.0, quantity="position"), Bounds(lower={"TRANS": 0.6}), Bounds(upper={"TRANS": 0.2})]
+    with pytest.raises(HydrostatError, match="TRANS"):
+        TrajectoryProblem(Simulator(model), task, terms=terms, controller=BEAM, steps=4)
+
+
+def test_reduced_method_refuses_constraint_terms(small):
+    model, task = small
+    terms = [MotionTarget(1.0, quantity="position", mode="constraint", stages="terminal")]
+    with pytest.raises(HydrostatError, match="method='full'"):
+        TrajectoryProblem(Simulator(model), task, terms=terms, controller=BEAM, steps=4)
