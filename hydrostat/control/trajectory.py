@@ -51,6 +51,7 @@ from .stages import StageTerms
 from .targets import Targets
 from .terms import Term
 
+OPTIMISERS = ("sqp", "lbfgsb", "ipopt")
 METHODS = ("reduced", "full")
 HESSIANS = ("limited-memory", "exact")
 
@@ -65,8 +66,12 @@ class TrajectorySettings:
     method: str = "reduced"
     """'reduced' (simulate, adjoint gradient; the method for the tongues) or 'full' (direct
     transcription of the implicit step; small meshes)."""
+    optimiser: str = "sqp"
+    """Optimiser of the reduced method: 'sqp' (sequential box QPs from the Gauss–Newton Hessian of the
+    frozen linearisation, damped BFGS updates, exact gradients; fastest measured), 'lbfgsb' (scipy's
+    L-BFGS-B) or 'ipopt' (limited-memory interior point). The full method always uses Ipopt."""
     max_iter: int = 200
-    """Ipopt iteration limit; reaching it ends with the best point saved and the status written."""
+    """Iteration limit; reaching it ends with the best point saved and the status written."""
     tol: float = 1e-6
     """Stationarity tolerance: ‖α − Π(α − ∇Ĵ(α))‖∞ with Ĵ = J / J(warm start) and Π the projection
     onto the bounds (the reported ``stationarity``); also Ipopt's ``tol``."""
@@ -83,6 +88,7 @@ class TrajectorySettings:
         if self.grid is not None:
             validate.positive("grid", self.grid, "control grid spacing in seconds")
         validate.choice("method", self.method, METHODS, "trajectory optimisation method")
+        validate.choice("optimiser", self.optimiser, OPTIMISERS, "optimiser of the reduced method")
         validate.integer("max_iter", self.max_iter, "Ipopt iteration limit", minimum=0)
         validate.positive("tol", self.tol, "stationarity tolerance", maximum=1.0)
         if self.hessian is not None:

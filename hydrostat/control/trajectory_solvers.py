@@ -367,3 +367,172 @@ def solve_full(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
                   alpha_out if alpha_out is not None else (best if best is not None else alpha0), interrupted,
                   timings)
     return res
+
+
+def solve_lbfgsb(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
+                 scale: float | None = None) -> OptimisationResult:
+    r"""L-BFGS-B (scipy) on the reduced problem from α₀: projected quasi-Newton with a line search.
+
+    Why beside Ipopt: the warm start has most activations exactly at their lower bound 0, where an
+    active-set method starts as it is, while an interior-point method must first move every idle
+    muscle inside the box; and a trial point whose simulation fails (an element inverts) is
+    rejected by the line search, which backtracks. Its stopping test is the same projected
+    gradient ‖α − Π(α − ∇Ĵ)‖∞ ≤ tol that is reported as ``stationarity``.
+    """
+    from scipy.optimize import minimize
+
+    t_start = time.perf_counter()
+    s = problem.settings
+    alpha0 = np.clip(np.asarray(alpha0, dtype=float), problem.lower, problem.upper)
+    ev = _Evaluator(problem, 1.0, monitor)
+    j0 = ev.value(alpha0)
+    if not np.isfinite(j0):
+        raise HydrostatError("the warm start's activations do not simulate (the implicit step failed)")
+    scale = scale if scale is not None else 1.0 / max(j0, 1e-300)
+    ev.scale = scale
+    failed = {"count": 0}
+
+    def fun(x):
+        f = ev.value(x)
+        if not np.isfinite(f):  # the simulation failed: a value the line search rejects, so it backtracks
+            failed["count"] += 1
+            return 1e6 * max(1.0, j0 * scale), np.zeros_like(x)
+        return f, ev.gradient(x)
+
+    def callback(xk):
+        if monitor.iteration(xk, ev.value(xk), ev.cached_stationarity(xk)):
+            raise StopIteration
+
+    t_opt = time.perf_counter()
+    interrupted = False
+    try:
+        res = minimize(fun, alpha0, jac=True, method="L-BFGS-B", bounds=list(zip(problem.lower, problem.upper)),
+                       callback=callback, options={"maxiter": int(s.max_iter), "pgtol": s.tol, "ftol": 1e-15,
+                                                   "maxcor": 20, "maxls": 30})
+        alpha, status, success, nit = res.x, str(res.message), bool(res.success), int(res.nit)
+    except KeyboardInterrupt:
+        interrupted, alpha, status, success, nit = True, None, "interrupted", False, len(monitor.history)
+    interrupted |= monitor.stop_requested
+    if monitor.stop_requested:
+        status = "User_Requested_Stop"
+    wall = time.perf_counter() - t_opt
+    timings = {"forward_s": ev.t_forward, "adjoint_s": ev.t_adjoint,
+               "optimiser_and_other_s": wall - ev.t_forward - ev.t_adjoint, "failed_trial_points": failed["count"]}
+    return _finish(problem, "reduced", ev, scale, monitor, status, success, {"iter_count": nit}, t_start, j0,
+                   alpha, interrupted, timings)
+
+
+def gauss_newton_hessian(problem: TrajectoryProblem) -> np.ndarray:
+    r"""∇²J in the knots α from the frozen linearisation at the initial state: Bᵀ Tᵀ ∇²ℓ T B.
+
+    The whole movement seen as one receding-horizon plan of N = K stages
+    (:func:`~hydrostat.control.prediction.horizon_response`, K(m + 1) back-solves at the
+    initial state) gives the stage quantities z_j = T_j A + t_j; with the terms' stage
+    Hessians (exact for quadratic terms) this is the Gauss–Newton Hessian of the
+    linearised movement, and B maps knots to steps.
+    """
+    from ..fe.linsolve import make_solver
+    from ..fe.step import LinearisedStep, State
+    from .horizon import CondensedQP
+    from .prediction import horizon_response
+    from .stages import StageTerms
+
+    sim, disc, K, m = problem.sim, problem.disc, problem.n_steps, problem.m
+    state = State(problem.t0, problem.x0, disc.expand(problem.u0).reshape(-1, 3), problem.a_init,
+                  np.zeros(disc.n_constraints))
+    ls = LinearisedStep(disc, state, problem.a_init, problem.h, make_solver(sim.settings.linear_solver, n=disc.n),
+                        None, sim.settings.fibre_stiffness)
+    R = horizon_response(ls, problem.J, problem.targets.measure(problem.x0), K)
+    max_force = np.asarray(disc.excitation.T @ disc.segments.max_force).ravel()
+    cqp = CondensedQP(StageTerms(problem.terms, sim.model.exciter_names, max_force, problem.targets, problem.h, K,
+                                 "horizon"))
+    T, t = cqp.stage_maps(R, problem.a_init)
+    Q = cqp.assemble(T, t, problem.stage_pi)[0]
+    Bk = np.kron(problem.B, np.eye(m))
+    return Bk.T @ Q @ Bk
+
+
+def solve_sqp(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
+              scale: float | None = None) -> OptimisationResult:
+    r"""Sequential QP on the reduced problem: Gauss–Newton start, damped BFGS, exact gradient, line search.
+
+    Each iteration solves the box QP  min_δ ∇Ĵᵀδ + ½ δᵀ(H + μI)δ,  lower ≤ α + δ ≤ upper  (qpOASES),
+    and backtracks on the true Ĵ (Armijo, c = 1e-4) along δ. H starts as the Gauss–Newton Hessian of
+    the frozen linearisation (:func:`gauss_newton_hessian`) and is corrected by Powell-damped BFGS
+    updates from the exact adjoint gradients, so it stays positive definite and tends to the true
+    Hessian; μ grows when a step fails and shrinks after full steps. It stops when the projected
+    gradient ‖α − Π(α − ∇Ĵ)‖∞ ≤ tol (the reported ``stationarity``) or at ``max_iter``.
+    """
+    t_start = time.perf_counter()
+    s = problem.settings
+    alpha = np.clip(np.asarray(alpha0, dtype=float), problem.lower, problem.upper)
+    ev = _Evaluator(problem, 1.0, monitor)
+    j0 = ev.value(alpha)
+    if not np.isfinite(j0):
+        raise HydrostatError("the warm start's activations do not simulate (the implicit step failed)")
+    scale = scale if scale is not None else 1.0 / max(j0, 1e-300)
+    ev.scale = scale
+    t_h = time.perf_counter()
+    H = scale * gauss_newton_hessian(problem)
+    H = 0.5 * (H + H.T)
+    t_h = time.perf_counter() - t_h
+    n = H.shape[0]
+    from .qp import _OPTIONS, _silenced_stdout
+
+    with _silenced_stdout():
+        qp = ca.conic("sqp_step", "qpoases", {"h": ca.Sparsity.dense(n, n)}, dict(_OPTIONS["qpoases"],
+                                                                                   error_on_fail=False))
+    f, g = ev.value(alpha), ev.gradient(alpha)
+    top = max(np.abs(np.diag(H)).max(initial=0.0), 1e-300)
+    mu_min = 1e-10 * top
+    mu = mu_min
+    status, success, interrupted, it = "Maximum_Iterations_Exceeded", False, False, 0
+    try:
+        for it in range(s.max_iter + 1):
+            stat = problem.stationarity(alpha, g)
+            if monitor.iteration(alpha, f, stat):
+                status, interrupted = "User_Requested_Stop", True
+                break
+            if stat <= s.tol:
+                status, success = "Solve_Succeeded", True
+                break
+            if it == s.max_iter:
+                break
+            with _silenced_stdout():
+                sol = qp(h=H + mu * np.eye(n), g=g, lbx=problem.lower - alpha, ubx=problem.upper - alpha)
+            d = np.clip(np.asarray(sol["x"]).ravel(), problem.lower - alpha, problem.upper - alpha)
+            slope = float(g @ d)
+            if not np.isfinite(slope) or slope >= 0:
+                mu = max(10 * mu, 1e-6 * top)
+                continue
+            step, accepted = 1.0, False
+            for _ in range(12):
+                f_new = ev.value(alpha + step * d)
+                if np.isfinite(f_new) and f_new <= f + 1e-4 * step * slope:
+                    accepted = True
+                    break
+                step *= 0.5
+            if not accepted:
+                mu = 10 * mu if mu > mu_min else 1e-4 * top
+                if mu > 1e6 * top:
+                    status = "Line_Search_Failed"
+                    break
+                continue
+            new = alpha + step * d
+            g_new = ev.gradient(new)
+            sk, yk = new - alpha, g_new - g
+            Hs = H @ sk
+            sHs = float(sk @ Hs)
+            if sHs > 0:  # Powell's damping keeps H positive definite when the curvature sᵀy is small
+                sy = float(sk @ yk)
+                theta = 1.0 if sy >= 0.2 * sHs else 0.8 * sHs / (sHs - sy)
+                r = theta * yk + (1 - theta) * Hs
+                H = H - np.outer(Hs, Hs) / sHs + np.outer(r, r) / float(sk @ r)
+            alpha, f, g = new, f_new, g_new
+            mu = max(mu / 10, mu_min) if step == 1.0 else mu
+    except KeyboardInterrupt:
+        status, interrupted = "User_Requested_Stop", True
+    interrupted |= monitor.stop_requested
+    timings = {"gauss_newton_hessian_s": t_h, "forward_s": ev.t_forward, "adjoint_s": ev.t_adjoint}
+    return _finish(problem, "reduced", ev, scale, monitor, status, success, {"iter_count": it}, t_start, j0,
+                   alpha, interrupted, timings)

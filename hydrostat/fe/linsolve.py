@@ -27,6 +27,8 @@ backends in one run.
 """
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
@@ -142,6 +144,9 @@ class PardisoCholesky(SPDSolver):
         import pypardiso
 
         self.ps = pypardiso.PyPardisoSolver(mtype=mtype)
+        # pypardiso finds MKL by a recursive search of the Python prefix on every new solver (0.5–1 s);
+        # its own variable names the library found, so every later solver of this process skips the search
+        os.environ.setdefault("PYPARDISO_MKL_RT", self.ps.libmkl._name)
         self.ps.msglvl = 0
         self.pattern = None
 

@@ -20,7 +20,8 @@ import numpy as np
 
 from ..control.controller import ControllerSettings
 from ..control.trajectory import TrajectoryProblem, TrajectorySettings
-from ..control.trajectory_solvers import Monitor, OptimisationResult, solve_full, solve_reduced
+from ..control.trajectory_solvers import (Monitor, OptimisationResult, solve_full, solve_lbfgsb,
+                                                 solve_reduced, solve_sqp)
 from ..errors import HydrostatError
 from ..fe.step import Simulator
 from .io import write_json, write_npz
@@ -140,7 +141,8 @@ def optimise(sim: Simulator, task, terms=None, settings: TrajectorySettings = Tr
 
         old = signal.signal(signal.SIGINT, stop)
     try:
-        solve = solve_reduced if settings.method == "reduced" else solve_full
+        reduced = {"sqp": solve_sqp, "lbfgsb": solve_lbfgsb, "ipopt": solve_reduced}[settings.optimiser]
+        solve = reduced if settings.method == "reduced" else solve_full
         result = solve(problem, alpha0, monitor, scale)
     finally:
         if old is not None:

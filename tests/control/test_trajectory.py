@@ -105,3 +105,78 @@ def test_reduced_method_refuses_constraint_terms(small):
     terms = [MotionTarget(1.0, quantity="position", mode="constraint", stages="terminal")]
     with pytest.raises(HydrostatError, match="method='full'"):
         TrajectoryProblem(Simulator(model), task, terms=terms, controller=BEAM, steps=4)
+
+
+# -- the optimisation itself ------------------------------------------------------------------
+from hydrostat.output.optimise import CHECKPOINT, optimise  # noqa: E402
+
+SMALL_W = ControllerSettings(w_a=1e-3)
+
+
+def _optimise(model, task, steps, **kw):
+    out = kw.pop("out", None)
+    settings = TrajectorySettings(**{"max_iter": 60, "tol": 1e-7, **kw})
+    return optimise(Simulator(model), task, settings=settings, controller=SMALL_W, steps=steps, progress=False,
+                    out=out, frames=False)
+
+
+@pytest.fixture(scope="module")
+def optimised(small, tmp_path_factory):
+    model, task = small
+    out = tmp_path_factory.mktemp("opt") / "run"
+    return (*_optimise(model, task, 5, out=out), out)
+
+
+def test_optimum_beats_its_local_warm_start_holds_bounds_and_is_stationary(optimised, small):
+    """The local controller lags its target (velocity tracking with feedback), so the whole-movement
+    optimum of the same objective is strictly lower than its warm start; the answer is inside the bounds
+    and its projected gradient ‖α − Π(α − ∇Ĵ)‖∞ is below the stated tolerance."""
+    record, result, _ = optimised
+    assert result.status == "Solve_Succeeded" and result.success
+    assert result.objective < 0.99 * result.objective_start
+    assert result.stationarity <= result.tol == 1e-7
+    A = np.asarray(record.activations)
+    assert (A >= 0).all() and (A <= 1).all() and A.max() > 1e-3
+    assert (A == 0).any()  # idle muscles stay exactly at their bound (an active-set step, no interior push)
+    h = np.asarray(result.objective_history)
+    assert h[0] == pytest.approx(1.0) and (np.diff(h) <= 1e-12).all()  # monotone: every step passed the line search
+
+
+def test_optimisation_json_and_resume(optimised, small):
+    import json
+
+    record, result, out = optimised
+    info = json.loads((out / "optimisation.json").read_text())
+    for key in ("status", "iterations", "objective", "objective_start", "objective_history", "stationarity", "tol",
+                "wall_time_s", "forward_simulations", "adjoint_simulations"):
+        assert key in info, key
+    assert info["iterations"] == result.iterations and info["forward_simulations"] >= 1
+    assert (out / CHECKPOINT).is_file() and (out / "activations.csv").is_file()
+    model, task = small
+    again, res2 = optimise(Simulator(model), task, settings=TrajectorySettings(max_iter=60, tol=1e-7),
+                           controller=SMALL_W, steps=5, progress=False, out=out, frames=False, resume=True)
+    # resumed from the optimum: converged at once, same point
+    assert res2.iterations - result.iterations <= 1
+    np.testing.assert_allclose(np.asarray(again.activations), np.asarray(record.activations), rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("optimiser", ["lbfgsb", "ipopt"])
+def test_other_reduced_optimisers_reach_the_same_point(optimised, small, optimiser):
+    model, task = small
+    _, ref, _ = optimised
+    _, res = _optimise(model, task, 5, optimiser=optimiser, max_iter=300, tol=1e-6)
+    assert res.objective <= ref.objective * (1 + 1e-4)
+    assert res.objective >= ref.objective * (1 - 1e-9)  # the SQP point is the minimum
+
+
+@pytest.mark.slow
+def test_full_space_transcription_agrees_with_the_reduced_method(small, optimised):
+    """Direct transcription of step_residual (Ipopt, exact Hessian) and the reduced method (simulation +
+    adjoint, SQP) solve the same problem: objective to 1e-6 relative and activations to 1e-4 (both solved to
+    a stationarity of 1e-7 or better)."""
+    model, task = small
+    _, red, _ = optimised
+    _, full = _optimise(model, task, 5, method="full", tol=1e-8, max_iter=100)
+    assert full.success
+    assert abs(full.objective - red.objective) <= 1e-6 * red.objective
+    np.testing.assert_allclose(full.alpha, red.alpha, rtol=0, atol=1e-4)
