@@ -52,6 +52,9 @@ from hydrostat.output.run import RunRecord, track
 
 TASKS = ("protrusion", "upward-bending", "left-lateral-bending")
 HORIZONS = (1, 2, 5, 10, 20)
+#: whole-movement optimisation: activation knots every 50 ms (piecewise linear), SQP iterations
+TRAJECTORY_GRID = 0.05
+TRAJECTORY_ITERATIONS = 30
 RESULTS = Path(__file__).resolve().parents[1] / "results" / "horizon"
 
 
@@ -94,18 +97,23 @@ def run_case(name, task_name, method, N, artisynth, runs: Path, steps=None):
                                              n_steps=n_steps)
             rec = track(sim, task, out=run, controller=ctl, steps=n_steps, frames=False, progress=True, resume=True)
         else:
-            from hydrostat.control.trajectory import optimise
+            from hydrostat.control.trajectory import TrajectorySettings
+            from hydrostat.output.optimise import optimise
 
             local, _ = run_case(name, task_name, "local", None, artisynth, runs, steps)
-            rec, result = optimise(sim, task, settings=None, out=run, warm_start=local,
-                                   terms=default_horizon_terms(settings, HorizonSettings(), sim.settings.h))
-            info["optimisation"] = {k: v for k, v in vars(result).items() if np.isscalar(v) or isinstance(v, str)}
+            rec, result = optimise(sim, task, terms=default_horizon_terms(settings, HorizonSettings(), sim.settings.h),
+                                   settings=TrajectorySettings(grid=TRAJECTORY_GRID, max_iter=TRAJECTORY_ITERATIONS,
+                                                               tol=1e-4),
+                                   controller=settings, out=run, warm_start=local, steps=n_steps, frames=False,
+                                   progress=True)
+            info["optimisation"] = {k: v for k, v in result.as_dict().items()
+                                    if isinstance(v, (int, float, str, bool)) or v is None}
     info["seconds"] = time.perf_counter() - t0
     write_json(run / "case.json", info)
     return rec, info
 
 
-def case_row(name, task_name, method, N, rec, info, local, artisynth) -> dict:
+def case_row(name, task_name, method, N, rec, info, local, artisynth, one_stage=None) -> dict:
     model, task, settings = _setup(name, task_name, artisynth)
     sim = Simulator(model)
     from hydrostat.control.targets import Targets
@@ -122,6 +130,9 @@ def case_row(name, task_name, method, N, rec, info, local, artisynth) -> dict:
         "correlation_with_local": compare.correlations(rec, local),
         "onset_lead_over_local_s": compare.onset_leads(rec, local),
     }
+    if one_stage is not None:  # the same objective solved one step at a time: the "static" solution
+        row["correlation_with_N1"] = compare.correlations(rec, one_stage)
+        row["onset_lead_over_N1_s"] = compare.onset_leads(rec, one_stage)
     if method == "trajectory":
         row["total_s"] = info.get("optimisation", {}).get("wall_time_s", info.get("seconds"))
         row["optimisation"] = info.get("optimisation", {})
@@ -237,15 +248,19 @@ def _save(fig: Figure, path: Path):
 
 def tables(rows) -> str:
     lines = ["| model | task | method | RMS error (mm) | max error (mm) | effort (s) | objective J | "
-             "compute | mean corr. with local | mean onset lead (ms) |", "|---|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+             "compute | mean corr. with local | mean onset lead (ms) | mean corr. with N = 1 | "
+             "mean onset lead over N = 1 (ms) |", "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         corr = [v for v in r["correlation_with_local"].values() if np.isfinite(v)]
         lead = [v for v in r["onset_lead_over_local_s"].values() if np.isfinite(v)]
+        c1 = [v for v in r.get("correlation_with_N1", {}).values() if np.isfinite(v)]
+        l1 = [v for v in r.get("onset_lead_over_N1_s", {}).values() if np.isfinite(v)]
         cost = f"{r['ms_per_step']:.0f} ms/step" if "ms_per_step" in r else f"{r['total_s']:.0f} s total"
         lines.append(f"| {r['model']} | {r['task']} | {_label(r)} | {1e3 * r['rms_tip_error_m']:.2f} | "
                      f"{1e3 * r['max_tip_error_m']:.2f} | {r['effort']:.4f} | {r['objective']:.4g} | {cost} | "
                      f"{np.mean(corr) if corr else float('nan'):.3f} | "
-                     f"{1e3 * np.mean(lead) if lead else float('nan'):.0f} |")
+                     f"{1e3 * np.mean(lead) if lead else float('nan'):.0f} | "
+                     f"{np.mean(c1) if c1 else float('nan'):.3f} | {1e3 * np.mean(l1) if l1 else float('nan'):.0f} |")
     return "\n".join(lines) + "\n"
 
 
@@ -272,7 +287,7 @@ def main():
             methods = [("local", None)] + [("horizon", N) for N in Ns]
             if not args.no_trajectory:
                 methods.append(("trajectory", None))
-            local = None
+            local = one = None
             task_rows, task_records = [], []
             for method, N in methods:
                 try:
@@ -282,7 +297,10 @@ def main():
                     continue
                 model_name = rec.model
                 local = rec if method == "local" else local
-                row = case_row(name, task_name, method, N, rec, info, local, args.artisynth)
+                if method == "horizon" and N == 1:
+                    one = rec
+                row = case_row(name, task_name, method, N, rec, info, local, args.artisynth,
+                               one if method != "local" and rec is not one else None)
                 print(f"{name:9s} {task_name:21s} {_label(row):10s} RMS {1e3 * row['rms_tip_error_m']:.2f} mm  "
                       f"J {row['objective']:.4g}  effort {row['effort']:.4f}", flush=True)
                 task_rows.append(row)

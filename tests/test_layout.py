@@ -32,7 +32,7 @@ def test_every_library_module_sits_in_a_subpackage():
     from pathlib import Path
 
     top = sorted(p.stem for p in Path(hydrostat.__file__).parent.glob("*.py"))
-    assert top == ["__init__", "cli", "errors", "validate"], top
+    assert top == ["__init__", "cli", "errors", "sweep", "validate"], top
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         for sub in ("fe", "control", "output"):

@@ -1,0 +1,78 @@
+"""Benchmark of whole-movement optimisation: protrusion, 100 steps, 11 bilateral activations.
+
+For each model (ArtiSynth tongue when its data are available, the built-in
+tongue) and control grid it runs the local controller (the warm start), then
+the reduced-space SQP (:func:`hydrostat.control.trajectory_solvers.solve_sqp`)
+on the whole movement's objective (stage-wise position tracking + L2, the
+local controller's weights) and reports wall time, iterations, forward and
+adjoint simulations, the final stationarity, and the objective against the
+local run's (the issue's targets: ≤ 15 min, aim ≤ 5 min on the ArtiSynth tongue).
+
+Writes results/bench_trajectory.json. Usage:
+python studies/bench_trajectory.py [--models artisynth tongue] [--grid 0.05] [--max-iter 30] [--tol 1e-4]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+import warnings
+from pathlib import Path
+
+from hydrostat.control.controller import ControllerSettings
+from hydrostat.control.trajectory import TrajectorySettings
+from hydrostat.fe.step import Simulator
+from hydrostat.output.io import write_json
+from hydrostat.output.optimise import optimise
+
+
+def run(name, artisynth, grid, max_iter, tol, out: Path | None) -> dict:
+    from problems import get_model_with_exciters, model_spec
+    from problems.tasks import controller_defaults, get_task
+
+    model = get_model_with_exciters(model_spec(name, artisynth), "bilateral")
+    task = get_task("protrusion", model, data_dir=artisynth if name == "artisynth" else None)
+    controller = ControllerSettings(**controller_defaults(model))
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        record, res = optimise(Simulator(model), task, controller=controller, out=out, frames=False,
+                               settings=TrajectorySettings(grid=grid, max_iter=max_iter, tol=tol))
+    return {"model": name, "model_name": model.name, "task": "protrusion", "steps": record.n_steps,
+            "grid_s": grid, "variables": len(res.alpha), "status": res.status, "iterations": res.iterations,
+            "wall_time_s": time.perf_counter() - t0, "optimisation_s": res.wall_time_s,
+            "objective": res.objective, "objective_local": res.objective_start,
+            "objective_over_local": res.objective / res.objective_start, "stationarity": res.stationarity,
+            "tol": res.tol, "forward_simulations": res.forward_simulations,
+            "adjoint_simulations": res.adjoint_simulations, "timings_s": res.timings_s,
+            "rms_tip_error_m": record.rms_tip_error}
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
+    p.add_argument("--models", nargs="*", default=["artisynth", "tongue"])
+    p.add_argument("--grid", type=float, default=0.05)
+    p.add_argument("--max-iter", type=int, default=30)
+    p.add_argument("--tol", type=float, default=1e-4)
+    p.add_argument("--runs", default="out/bench_trajectory")
+    p.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results" / "bench_trajectory.json"))
+    args = p.parse_args()
+    rows = []
+    for name in args.models:
+        if name == "artisynth" and not args.artisynth:
+            print("skipping the ArtiSynth tongue: pass --artisynth PATH or set HYDROSTAT_ARTISYNTH_DIR")
+            continue
+        r = run(name, args.artisynth, args.grid, args.max_iter, args.tol, Path(args.runs) / name)
+        rows.append(r)
+        print(f"{r['model_name']}: {r['status']} after {r['iterations']} iterations, {r['wall_time_s']:.0f} s, "
+              f"J/J_local {r['objective_over_local']:.3f}, stationarity {r['stationarity']:.1e}", flush=True)
+    write_json(Path(args.out), {"cases": rows, "targets": {"artisynth_protrusion_s": {"max": 900, "aim": 300}},
+                                "machine": {"cpu": platform.processor() or platform.machine(),
+                                            "cores": os.cpu_count(), "python": platform.python_version(),
+                                            "note": "shared machine; wall times include the local warm-start run"}})
+
+
+if __name__ == "__main__":
+    main()
