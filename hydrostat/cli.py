@@ -408,7 +408,8 @@ def cmd_optimise(args) -> int:
     chosen = {"w_m": args.wm, "w_a": args.wa}
     controller = ControllerSettings(**{**controller_defaults(model), **{k: v for k, v in chosen.items()
                                                                         if v is not None}})
-    settings = TrajectorySettings(grid=args.grid, method=args.method, max_iter=args.max_iter, tol=args.tol)
+    settings = TrajectorySettings(grid=args.grid, method=args.method, optimiser=args.optimiser,
+                                  max_iter=args.max_iter, tol=args.tol)
     out = Path(args.out) if args.out else Path("out") / f"optimise_{args.task}_{model.name}"
     record, result = optimise(sim, task, settings=settings, controller=controller, out=out, steps=args.steps,
                               progress=not args.quiet, resume=args.resume,
@@ -502,7 +503,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--grid", type=float, default=None, help="control grid spacing, s (default: every step)")
     s.add_argument("--method", choices=("reduced", "full"), default="reduced",
                    help="reduced (adjoint gradients; tongues) or full (direct transcription; small meshes)")
-    s.add_argument("--max-iter", type=int, default=200, help="Ipopt iteration limit")
+    s.add_argument("--optimiser", choices=("sqp", "lbfgsb", "ipopt"), default="sqp",
+                   help="optimiser of the reduced method (default sqp: Gauss–Newton start, BFGS, line search)")
+    s.add_argument("--max-iter", type=int, default=200, help="iteration limit")
     s.add_argument("--tol", type=float, default=1e-6, help="stationarity tolerance (relative objective)")
     s.add_argument("--wm", type=float, default=None, help="weight of the motion target (as for track)")
     s.add_argument("--wa", type=float, default=None, help="weight of the L2 regulariser (as for track)")

@@ -271,10 +271,15 @@ def main():
     p.add_argument("--tasks", nargs="*", default=list(TASKS))
     p.add_argument("--N", nargs="*", type=int, default=list(HORIZONS))
     p.add_argument("--no-trajectory", action="store_true", help="leave out whole-movement optimisation")
+    p.add_argument("--trajectory-cases", nargs="*", default=None, metavar="MODEL/TASK",
+                   help="whole-movement optimisation only for these cases, e.g. artisynth/protrusion (default all)")
+    p.add_argument("--trajectory-iterations", type=int, default=TRAJECTORY_ITERATIONS,
+                   help=f"SQP iteration limit of the whole-movement optimisation (default {TRAJECTORY_ITERATIONS})")
     p.add_argument("--quick", action="store_true", help="30 steps, N ∈ {1, 5}: a smoke run in minutes")
     p.add_argument("--runs", default="out/horizon")
     p.add_argument("--results", default=str(RESULTS))
     args = p.parse_args()
+    globals()["TRAJECTORY_ITERATIONS"] = args.trajectory_iterations  # read by run_case
     steps, Ns = (30, [1, 5]) if args.quick else (None, args.N)
     runs, results = Path(args.runs), Path(args.results)
     rows = []
@@ -285,7 +290,8 @@ def main():
         model_rows, model_name = [], name
         for task_name in args.tasks:
             methods = [("local", None)] + [("horizon", N) for N in Ns]
-            if not args.no_trajectory:
+            wanted = args.trajectory_cases is None or f"{name}/{task_name}" in args.trajectory_cases
+            if not args.no_trajectory and wanted:
                 methods.append(("trajectory", None))
             local = one = None
             task_rows, task_records = [], []

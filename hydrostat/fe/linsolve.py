@@ -214,7 +214,7 @@ class SaddlePoint(LinearSolver):
 
     def _factorize(self, A):
         if self._plan is None or not _same_pattern(self._plan["pattern"], A):
-            self._plan = _penalty_plan(A, self.n)
+            self._plan = _shared_plan(A, self.n)
         plan, n = self._plan, self.n
         data = A.data
         H_diag = data[plan["diag"]]
@@ -260,6 +260,23 @@ class SaddlePoint(LinearSolver):
                 f"the step system did not converge under refinement (backward error {err.max():.1e}): "
                 "the constraints are (nearly) dependent or H is not positive definite")
         return X
+
+
+_PLANS: dict = {}
+
+
+def _shared_plan(A: sp.csc_matrix, n: int) -> dict:
+    """:func:`_penalty_plan` shared by all solvers of a process: a trajectory keeps one factorisation per
+    step alive (for its adjoint), and each new solver would otherwise redo the 0.1–0.2 s analysis."""
+    import hashlib
+
+    key = (n, A.shape, A.nnz, hashlib.sha1(A.indptr.tobytes() + A.indices.tobytes()).hexdigest())
+    plan = _PLANS.get(key)
+    if plan is None:
+        plan = _PLANS[key] = _penalty_plan(A, n)
+        while len(_PLANS) > 8:  # a few patterns at most (step matrix, exact Jacobian) per model
+            _PLANS.pop(next(iter(_PLANS)))
+    return plan
 
 
 def _penalty_plan(A: sp.csc_matrix, n: int) -> dict:
