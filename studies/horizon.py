@@ -105,7 +105,7 @@ def run_case(name, task_name, method, N, artisynth, runs: Path, steps=None):
                                    settings=TrajectorySettings(grid=TRAJECTORY_GRID, max_iter=TRAJECTORY_ITERATIONS,
                                                                tol=1e-4),
                                    controller=settings, out=run, warm_start=local, steps=n_steps, frames=False,
-                                   progress=True)
+                                   progress=True, resume=True)
             info["optimisation"] = {k: v for k, v in result.as_dict().items()
                                     if isinstance(v, (int, float, str, bool)) or v is None}
     info["seconds"] = time.perf_counter() - t0

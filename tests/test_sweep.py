@@ -35,8 +35,12 @@ def test_four_beam_cases_on_two_workers_equal_the_serial_run(tmp_path, client):
                        progress=False)
     dist = run_sweep("problems.cases:tracking_case", BEAM_CASES, tmp_path / "dask", client=client, progress=False)
     assert [r["status"] for r in dist] == ["ok"] * 4
+    # the workers run single-threaded, this process with its kernel and MKL threads: the same cases to
+    # rounding (summation order), not necessarily to the last bit
     for a, b in zip(serial, dist):
-        assert a["key"] == b["key"] and a["result"] == b["result"]
+        assert a["key"] == b["key"] and a["result"].keys() == b["result"].keys()
+        for k, v in a["result"].items():
+            assert b["result"][k] == pytest.approx(v, rel=1e-9, abs=1e-15), k
     env = client.run(lambda: {k: os.environ.get(k) for k in WORKER_ENV})
     assert len(env) == 2 and all(e == WORKER_ENV for e in env.values())
     assert all(n == 1 for n in client.nthreads().values())
