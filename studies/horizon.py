@@ -55,6 +55,7 @@ HORIZONS = (1, 2, 5, 10, 20)
 #: whole-movement optimisation: activation knots every 50 ms (piecewise linear), SQP iterations
 TRAJECTORY_GRID = 0.05
 TRAJECTORY_ITERATIONS = 30
+TRAJECTORY_WARM_START = "local"
 RESULTS = Path(__file__).resolve().parents[1] / "results" / "horizon"
 
 
@@ -78,7 +79,10 @@ def _finished(run: Path, steps: int) -> RunRecord | None:
 def run_case(name, task_name, method, N, artisynth, runs: Path, steps=None):
     """One case, from the cache when it is complete; returns (record, case info)."""
     model, task, settings = _setup(name, task_name, artisynth)
+    warm = TRAJECTORY_WARM_START if method == "trajectory" else None
     label = method if N is None else f"{method}_N{N}"
+    if warm not in (None, "local"):
+        label = f"{method}_from_N{warm}"
     run = runs / name / task_name / label
     sim = Simulator(model)
     n_steps = steps or int(np.ceil(task.duration / sim.settings.h - 1e-9))
@@ -100,11 +104,14 @@ def run_case(name, task_name, method, N, artisynth, runs: Path, steps=None):
             from hydrostat.control.trajectory import TrajectorySettings
             from hydrostat.output.optimise import optimise
 
-            local, _ = run_case(name, task_name, "local", None, artisynth, runs, steps)
+            # the warm start: the local run (the default), or a horizon run of the same objective
+            start, _ = run_case(name, task_name, "local" if warm == "local" else "horizon",
+                                None if warm == "local" else int(warm), artisynth, runs, steps)
+            info["warm_start"] = "local" if warm == "local" else f"horizon N = {warm}"
             rec, result = optimise(sim, task, terms=default_horizon_terms(settings, HorizonSettings(), sim.settings.h),
                                    settings=TrajectorySettings(grid=TRAJECTORY_GRID, max_iter=TRAJECTORY_ITERATIONS,
                                                                tol=1e-4),
-                                   controller=settings, out=run, warm_start=local, steps=n_steps, frames=False,
+                                   controller=settings, out=run, warm_start=start, steps=n_steps, frames=False,
                                    progress=True, resume=True)
             info["optimisation"] = {k: v for k, v in result.as_dict().items()
                                     if isinstance(v, (int, float, str, bool)) or v is None}
@@ -134,6 +141,7 @@ def case_row(name, task_name, method, N, rec, info, local, artisynth, one_stage=
         row["correlation_with_N1"] = compare.correlations(rec, one_stage)
         row["onset_lead_over_N1_s"] = compare.onset_leads(rec, one_stage)
     if method == "trajectory":
+        row["warm_start"] = info.get("warm_start", "local")
         row["total_s"] = info.get("optimisation", {}).get("wall_time_s", info.get("seconds"))
         row["optimisation"] = info.get("optimisation", {})
     else:
@@ -145,6 +153,8 @@ def case_row(name, task_name, method, N, rec, info, local, artisynth, one_stage=
 
 # -- figures ------------------------------------------------------------------------------------------
 def _label(row) -> str:
+    if row["method"] == "trajectory" and row.get("warm_start", "local") != "local":
+        return f"whole (from {row['warm_start']})"
     return row["method"] if row["N"] is None else f"N = {row['N']}"
 
 
@@ -273,6 +283,8 @@ def main():
     p.add_argument("--no-trajectory", action="store_true", help="leave out whole-movement optimisation")
     p.add_argument("--trajectory-cases", nargs="*", default=None, metavar="MODEL/TASK",
                    help="whole-movement optimisation only for these cases, e.g. artisynth/protrusion (default all)")
+    p.add_argument("--trajectory-warm-start", default="local", metavar="local|N",
+                   help="start the whole-movement optimisation from the local run (default) or the horizon N run")
     p.add_argument("--trajectory-iterations", type=int, default=TRAJECTORY_ITERATIONS,
                    help=f"SQP iteration limit of the whole-movement optimisation (default {TRAJECTORY_ITERATIONS})")
     p.add_argument("--quick", action="store_true", help="30 steps, N ∈ {1, 5}: a smoke run in minutes")
@@ -280,6 +292,7 @@ def main():
     p.add_argument("--results", default=str(RESULTS))
     args = p.parse_args()
     globals()["TRAJECTORY_ITERATIONS"] = args.trajectory_iterations  # read by run_case
+    globals()["TRAJECTORY_WARM_START"] = args.trajectory_warm_start
     steps, Ns = (30, [1, 5]) if args.quick else (None, args.N)
     runs, results = Path(args.runs), Path(args.results)
     rows = []

@@ -100,6 +100,8 @@ class _Evaluator:
                 self._ev.gradient = pb.gradient(G, self._ev.steps)
                 self.t_adjoint += time.perf_counter() - t
                 return self._ev
+            # one movement's steps (each with its factorisations, tens of MB on a tongue) in memory at a time
+            self._key, self._ev = None, None
             ev = pb.evaluate(x, gradient=gradient)
         except SimulationError:
             self._key, self._ev = key, None
@@ -226,17 +228,22 @@ def _finish(problem, method, evaluator_or_none, scale, monitor, status, success,
             alpha_final, interrupted, timings) -> OptimisationResult:
     # the best point evaluated (never worse than the final iterate), clipped to the bounds
     alpha = alpha_final
-    if monitor.best_alpha is not None and (alpha is None or monitor.best_f <= problem.evaluate(alpha, False).objective):
+    if monitor.best_alpha is not None and (alpha is None or np.array_equal(alpha, monitor.best_alpha)
+                                           or monitor.best_f <= problem.evaluate(alpha, False).objective):
         alpha = monitor.best_alpha
     alpha = np.clip(alpha, problem.lower, problem.upper)
+    if evaluator_or_none is not None:
+        evaluator_or_none._key = evaluator_or_none._ev = None  # free the cached movement first
     ev = problem.evaluate(alpha, gradient=True)
     stat = problem.stationarity(alpha, ev.gradient * scale)
+    objective = float(ev.objective)
+    del ev
     inf_du = None
     it = stats.get("iterations", {}) if stats else {}
     if it and it.get("inf_du"):
         inf_du = float(it["inf_du"][-1])
     return OptimisationResult(method, status, bool(success), int(stats.get("iter_count", len(monitor.history)))
-                              if stats else len(monitor.history), float(ev.objective), float(j_start),
+                              if stats else len(monitor.history), objective, float(j_start),
                               list(monitor.history), stat, problem.settings.tol, float(1.0 / scale),
                               time.perf_counter() - t_start, problem.forward_simulations,
                               problem.adjoint_simulations, alpha, timings, inf_du, interrupted)
