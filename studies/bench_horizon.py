@@ -175,13 +175,18 @@ def main():
             print(f"{r['model_name']:28s} {r['case']:6s} total {r['total_ms']:7.1f} ms/step "
                   f"(×{r['over_local']:.2f} local)  H {r['phase_ms']['h']:6.1f}  QP {r['phase_ms']['qp']:5.2f}")
         for N in (10, 20):
+            _write(args.out, rows, forms)  # what has finished so far survives an interrupted run
             f = formulations(name, args.artisynth, N)
             f["model"] = name
             forms.append(f)
             for c in f["cases"]:
                 print(f"{name} N={N} {c['formulation']:9s} {c['solver']:8s} {c['ms']:8.2f} ms  "
                       f"|Δa| {c['max_da']:.1e}")
-    write_json(Path(args.out), {
+    _write(args.out, rows, forms)
+
+
+def _write(path, rows, forms):
+    write_json(Path(path), {
         "per_step": rows, "formulations": forms,
         "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
                     "python": platform.python_version(), "note": "shared machine: compare rows of one run"},
