@@ -248,6 +248,17 @@ def compute_figure(rows, model_name) -> Figure:
     return fig
 
 
+def _undefined_as_null(obj):
+    """NaN (a correlation or onset of an idle muscle: undefined) as JSON null."""
+    if isinstance(obj, dict):
+        return {k: _undefined_as_null(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_undefined_as_null(v) for v in obj]
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
+
+
 def _save(fig: Figure, path: Path):
     import io
 
@@ -337,7 +348,7 @@ def main():
             text, fig = peak_activation_table([(f"{r['task']} / {_label(r)}", r["peak_activation"]) for r in chosen])
             write_atomic(results / f"fig2_{name}.md", text.encode())
             _save(fig, results / f"fig2_{name}.png")
-    write_json(results / "summary.json", {"cases": rows})
+    write_json(results / "summary.json", {"cases": _undefined_as_null(rows)})
     write_atomic(results / "tables.md", tables(rows).encode())
     print(f"wrote {results}")
 
