@@ -22,7 +22,7 @@ import casadi as ca
 import numpy as np
 
 from ..errors import HydrostatError
-from .terms import StageContext, Term
+from .terms import StageContext, Term, checked_terms
 
 #: QP plugins that ship with casadi and solve this dense box-constrained QP,
 #: fastest first as measured (22 activations, 42 targets: daqp 0.14 ms,
@@ -89,12 +89,7 @@ class ActivationProblem:
     """
 
     def __init__(self, terms: list[Term], exciter_names, max_force, targets, h: float):
-        if not terms:
-            raise HydrostatError("an activation problem needs at least one term, e.g. MotionTarget()")
-        for t in terms:
-            if not isinstance(t, Term):
-                raise HydrostatError(f"{t!r} is not a Term (hydrostat.control.terms): terms must subclass Term")
-        self.terms = list(terms)
+        self.terms = checked_terms(terms)
         m, k = len(exciter_names), len(targets)
         self.m, self.k, self.h = m, k, h
         a = ca.SX.sym("a", m)

@@ -24,7 +24,7 @@ import casadi as ca
 import numpy as np
 
 from ..errors import HydrostatError
-from .terms import StageContext, Term
+from .terms import StageContext, Term, checked_terms
 
 
 @dataclass
@@ -91,12 +91,7 @@ class StageTerms:
 
     def __init__(self, terms: list[Term], exciter_names, max_force, targets, h: float, n_stages: int,
                  problem: str):
-        if not terms:
-            raise HydrostatError("an activation problem needs at least one term, e.g. MotionTarget()")
-        for t in terms:
-            if not isinstance(t, Term):
-                raise HydrostatError(f"{t!r} is not a Term (hydrostat.control.terms): terms must subclass Term")
-        self.terms = list(terms)
+        self.terms = checked_terms(terms)
         self.layout = StageLayout(len(exciter_names), len(targets))
         self.n_stages, self.h, self.problem = int(n_stages), float(h), problem
         self._static = dict(exciter_names=tuple(exciter_names), max_force=np.asarray(max_force, dtype=float),

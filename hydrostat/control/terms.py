@@ -204,6 +204,17 @@ class Contribution:
     upper: np.ndarray | None = None
 
 
+def checked_terms(terms) -> list["Term"]:
+    """``terms`` as a list, refused when empty or when an entry is not a :class:`Term`."""
+    terms = list(terms)
+    if not terms:
+        raise HydrostatError("an activation problem needs at least one term, e.g. MotionTarget()")
+    for t in terms:
+        if not isinstance(t, Term):
+            raise HydrostatError(f"{t!r} is not a Term (hydrostat.control.terms): terms must subclass Term")
+    return terms
+
+
 MODES = ("cost", "constraint")
 STAGES = ("all", "terminal")
 

@@ -249,18 +249,23 @@ def _finish(problem, method, evaluator_or_none, scale, monitor, status, success,
                               problem.adjoint_simulations, alpha, timings, inf_du, interrupted)
 
 
-def solve_reduced(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
-                  scale: float | None = None) -> OptimisationResult:
-    """Ipopt on the reduced problem from α₀ (module doc)."""
-    t_start = time.perf_counter()
-    s = problem.settings
+def _start(problem: TrajectoryProblem, alpha0, monitor: Monitor, scale: float | None):
+    """The reduced solvers' start: α₀ clipped to the bounds, its evaluator, J(α₀) and the scale 1/J(α₀)."""
     alpha0 = np.clip(np.asarray(alpha0, dtype=float), problem.lower, problem.upper)
     ev = _Evaluator(problem, 1.0, monitor)
     j0 = ev.value(alpha0)
     if not np.isfinite(j0):
         raise HydrostatError("the warm start's activations do not simulate (the implicit step failed)")
-    scale = scale if scale is not None else 1.0 / max(j0, 1e-300)
-    ev.scale = scale
+    ev.scale = scale if scale is not None else 1.0 / max(j0, 1e-300)
+    return alpha0, ev, j0, ev.scale
+
+
+def solve_reduced(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
+                  scale: float | None = None) -> OptimisationResult:
+    """Ipopt on the reduced problem from α₀ (module doc)."""
+    t_start = time.perf_counter()
+    s = problem.settings
+    alpha0, ev, j0, scale = _start(problem, alpha0, monitor, scale)
     nx = problem.n_variables
     f = _Objective(ev, nx)
     x = ca.MX.sym("alpha", nx)
@@ -390,13 +395,7 @@ def solve_lbfgsb(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monito
 
     t_start = time.perf_counter()
     s = problem.settings
-    alpha0 = np.clip(np.asarray(alpha0, dtype=float), problem.lower, problem.upper)
-    ev = _Evaluator(problem, 1.0, monitor)
-    j0 = ev.value(alpha0)
-    if not np.isfinite(j0):
-        raise HydrostatError("the warm start's activations do not simulate (the implicit step failed)")
-    scale = scale if scale is not None else 1.0 / max(j0, 1e-300)
-    ev.scale = scale
+    alpha0, ev, j0, scale = _start(problem, alpha0, monitor, scale)
     failed = {"count": 0}
 
     def fun(x):
@@ -472,13 +471,7 @@ def solve_sqp(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
     """
     t_start = time.perf_counter()
     s = problem.settings
-    alpha = np.clip(np.asarray(alpha0, dtype=float), problem.lower, problem.upper)
-    ev = _Evaluator(problem, 1.0, monitor)
-    j0 = ev.value(alpha)
-    if not np.isfinite(j0):
-        raise HydrostatError("the warm start's activations do not simulate (the implicit step failed)")
-    scale = scale if scale is not None else 1.0 / max(j0, 1e-300)
-    ev.scale = scale
+    alpha, ev, j0, scale = _start(problem, alpha0, monitor, scale)
     t_h = time.perf_counter()
     H = scale * gauss_newton_hessian(problem)
     H = 0.5 * (H + H.T)
