@@ -229,8 +229,11 @@ class TrajectoryProblem:
         """The implicit map from the initial state with activations A (K, m)."""
         x, u, t = self.x0, self.u0, self.t0
         out = []
+        self.step.reset()
         for j in range(self.n_steps):
-            sol = self.step.solve(x, u, A[j], t)
+            # predictor: the last two steps' (u⁺, ν) extrapolated linearly
+            guess = None if j == 0 else out[-1].w if j == 1 else 2 * out[-1].w - out[-2].w
+            sol = self.step.solve(x, u, A[j], t, guess)
             out.append(sol)
             x, u, t = sol.x_next, sol.w[: self.disc.n], t + self.h
         self.forward_simulations += 1
@@ -287,7 +290,8 @@ class TrajectoryProblem:
         dA[:-1] += g_ap[1:]
         Q, U = Jt @ g_p[K - 1], Jt @ g_v[K - 1]
         for j in range(K - 1, -1, -1):
-            gq, gu, ga = self.step.adjoint(steps[j], U + h * Q)
+            K_next = steps[j + 1].K_q if j + 1 < K else None  # K_t(q_{j+1}), computed by the forward pass
+            gq, gu, ga = self.step.adjoint(steps[j], U + h * Q, K_next)
             dA[j] += ga
             Q, U = Q + gq, gu
             if j:

@@ -85,8 +85,8 @@ class TissueState:
 
     f: np.ndarray
     """Internal elastic force on every node dof (3N,)."""
-    K: np.ndarray
-    """Element stiffness blocks (E, 576)."""
+    K: np.ndarray | None
+    """Element stiffness blocks (E, 576); None from :meth:`Discretisation.tissue_forces`."""
     V: np.ndarray
     """Element volumes (E,)."""
     dV: np.ndarray
@@ -151,6 +151,10 @@ class Discretisation:
         self.element_kernel.set_arg(1, self.dNdX)
         self.element_kernel.set_arg(2, self.wdet)
         self.element_kernel.set_arg(3, self.V0[:, None])
+        # forces only (no K_e): the implicit step's residual needs f, V, ∂V/∂x at every chord iterate
+        self._force_kernel_args = (partial(kernels.element_force_function, mat, inc), ("hex_force", mat.key(),
+                                                                                      inc.key(mat)), E, jit)
+        self._force_kernel = None
         self.segment_kernel = _Kernel(partial(kernels.segment_kernel_function, pas), ("segment", pas.key()), S, jit)
         if S:
             self.segment_kernel.set_arg(2, self.segments.rest_length[:, None])
@@ -243,6 +247,18 @@ class Discretisation:
         f = np.bincount(self.el_dofs_full.ravel(), weights=f_e.ravel(), minlength=3 * self.n_nodes)
         # copies: the kernel's output buffers are overwritten by the next call
         return TissueState(f, K_e.copy(), V[:, 0].copy(), dV.copy(), float(W.sum()))
+
+    def tissue_forces(self, x: np.ndarray) -> TissueState:
+        """As :meth:`tissue` without the element stiffness (``K`` is None): a fraction of the cost."""
+        if self._force_kernel is None:  # compiled on first use: only the implicit step needs it
+            self._force_kernel = k = _Kernel(*self._force_kernel_args)
+            k.set_arg(1, self.dNdX)
+            k.set_arg(2, self.wdet)
+            k.set_arg(3, self.V0[:, None])
+        xe = x[self.mesh.elements].reshape(self.n_elements, 24)
+        f_e, V, dV, W = self._force_kernel(xe)
+        f = np.bincount(self.el_dofs_full.ravel(), weights=f_e.ravel(), minlength=3 * self.n_nodes)
+        return TissueState(f, None, V[:, 0].copy(), dV.copy(), float(W.sum()))
 
     def fibres(self, x: np.ndarray) -> FibreState:
         if self.n_segments == 0:

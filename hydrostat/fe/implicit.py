@@ -9,22 +9,31 @@ q⁺ = q + h u⁺):
     R_λ = (V(q⁺) − V₀) / h = 0.
 
 The full-space method transcribes R symbolically; here R is evaluated with
-the numeric kernels (compiled, all cores) and solved by chord iterations
+the numeric kernels (compiled, all cores; the residual needs forces only, a
+tenth of the cost of forces and stiffness) and solved by chord iterations
 
-    (u⁺, ν) ← (u⁺, ν) + K̂⁻¹(−R),      ν = −λ,
+    (u⁺, ν) ← (u⁺, ν) − Ĵ⁻¹ R,      ν = −λ,
 
-with the factorised step matrix K̂ of :class:`~hydrostat.fe.step.LinearisedStep`
-(its first iterate is the numeric step itself), until ‖R‖∞ ≤ tol · ‖rhs‖∞.
-
-The exact Jacobian in the unknowns (u⁺, ν) is the symmetric saddle point
+until ‖R‖∞ ≤ tol · ‖rhs‖∞ (rhs: the linearised step's right-hand side). Ĵ is
+the most recent factorisation of the exact Jacobian in the unknowns (u⁺, ν),
+the symmetric saddle point
 
     J_w = [ (1 + hα)M + hβK_t(q) + h C   G(q⁺)ᵀ ]     C = h K_t(q⁺) + h K_f(q⁺, a) − Σ_e λ_e ∇²V_e(q⁺),
           [ G(q⁺)                          0     ]
 
-which differs from K̂ by the pressure term, K(q⁺) against K(q) and (with
-``fibre_stiffness='nonnegative'``) the dropped negative fibre stiffness. The
-adjoint of one step solves J_wᵀ μ = −(b, 0) by GMRES with K̂ as preconditioner
-(J_w is applied as a sparse product) and gives
+carried from step to step and factorised afresh at the iterate only when the
+iterations contract too slowly. (The linearised step's matrix K̂ lacks the
+pressure term λ∇²V, K(q⁺) against K(q) and, with ``fibre_stiffness=
+'nonnegative'``, the negative fibre stiffness; under load it contracts by
+only ~0.3 per iteration, against ~10⁻² for a J_w a few steps old. Measured
+on the ArtiSynth tongue's protrusion, 30 steps, interleaved in one run: 203
+against 671 ms per step (medians of 3) for chord iterations on K̂ with Newton
+refreshes, positions equal to 1e-14 m.) The start is the predictor a
+movement passes (its last two steps' solutions extrapolated), or the
+linearised step's solution where a fresh Newton step does not reduce R.
+
+The adjoint of one step solves J_wᵀ μ = −(b, 0) with a factorisation of J_w
+at the solution (refined; GMRES preconditioned by it if needed) and gives
 
     (∂R/∂a)ᵀμ = −h A(q⁺)ᵀ μ_u,   (∂R/∂u)ᵀμ = −M μ_u,
     (∂R/∂q)ᵀμ = C μ_u + G(q⁺)ᵀ μ_λ / h + hβ ∇_q(μ_uᵀ K_t(q) u⁺).
@@ -35,6 +44,7 @@ mapped over all hexes like the others.
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from functools import partial
 
@@ -79,15 +89,17 @@ class ImplicitSolution:
     """(u⁺, ν = −λ) (n + c,)."""
     x_next: np.ndarray
     """q⁺ as all nodal positions (N, 3)."""
-    ls: LinearisedStep
-    """The factorised step matrix K̂ (chord matrix and preconditioner)."""
+    t: float
+    """Time at the start of the step."""
+    K_q: np.ndarray
+    """Element stiffness blocks K_t(q) (E, 576) at the start (the damping term's matrix)."""
     tissue_next: TissueState
     fibres_next: FibreState
     iterations: int
     residual: float
     """‖R‖∞ / ‖rhs‖∞ at the returned point."""
-    exact_solver: object = None
-    """A factorisation of J_w near the solution, where the chord iterations made one (a better preconditioner)."""
+    scale: float
+    """‖rhs‖∞ of the linearised step at the start: M u + h f(q, a), (V₀ − V(q))/h."""
 
 
 class ImplicitStep:
@@ -122,23 +134,50 @@ class ImplicitStep:
         self.forward_steps = 0
         self.adjoint_steps = 0
         self.gmres_iterations = 0
+        self.chord_iterations = 0
         self.newton_refreshes = 0
+        """Factorisations of J_w in the forward steps."""
+        self.robust_starts = 0
+        """Steps that fell back to the linearised step's solution as their start."""
+        self._chord = None
+        self.seconds = {"residual": 0.0, "chord_solve": 0.0, "factorisation": 0.0, "adjoint": 0.0}
+        """Wall time by phase, summed over the steps (forward: residual, chord_solve, factorisation)."""
         self.refresh_rate = 0.1
-        """Chord contraction per iteration above which the exact Jacobian is factorised."""
+        """Chord contraction per iteration above which the exact Jacobian is factorised again."""
 
     # -- residual --------------------------------------------------------------------
-    def residual(self, x: np.ndarray, u: np.ndarray, w: np.ndarray, a: np.ndarray, K_q,
+    def _Ku(self, K_blocks: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """K v (n,) from element blocks: Σ_e K_e v_e scattered, without assembling K."""
+        disc = self.disc
+        ve = disc.expand(v)[disc.el_dofs_full]
+        Kv = np.einsum("eij,ej->ei", K_blocks.reshape(-1, 24, 24), ve)
+        return disc.reduce(np.bincount(disc.el_dofs_full.ravel(), weights=Kv.ravel(), minlength=3 * disc.n_nodes))
+
+    def _segment_product(self, seg_blocks: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Σ_s K_s v_s (n,) from segment blocks (S, 36)."""
+        disc = self.disc
+        if not disc.n_segments:
+            return np.zeros(disc.n)
+        vs = disc.expand(v)[disc.seg_dofs_full]
+        Kv = np.einsum("sij,sj->si", seg_blocks.reshape(-1, 6, 6), vs)
+        return disc.reduce(disc.scatter_full(Kv))
+
+    def residual(self, x: np.ndarray, u: np.ndarray, w: np.ndarray, a: np.ndarray, K_q: np.ndarray,
                  ) -> tuple[np.ndarray, np.ndarray, TissueState, FibreState]:
-        """R(q, u, u⁺, λ, a) stacked (n + c,), with the tissue and fibre states at q⁺."""
+        """R(q, u, u⁺, λ, a) stacked (n + c,), with the tissue (forces only) and fibre states at q⁺.
+
+        ``K_q`` is K_t(q), as element blocks (E, 576) or as a sparse matrix (n × n).
+        """
         disc, h = self.disc, self.h
         n = disc.n
         un, nu = w[:n], w[n:]
         xn = x + h * disc.expand(un).reshape(-1, 3)
-        tis = disc.tissue(xn)
+        tis = disc.tissue_forces(xn)
         fib = disc.fibres(xn)
         f = disc.reduce(tis.f + disc.fibre_force(fib, a)) + self.f_ext
         Mun = disc.M @ un
-        Ru = disc.M @ (un - u) - h * (f - self.alpha * Mun - self.beta * (K_q @ un))
+        Kun = self._Ku(K_q, un) if isinstance(K_q, np.ndarray) else K_q @ un
+        Ru = disc.M @ (un - u) - h * (f - self.alpha * Mun - self.beta * Kun)
         if disc.n_constraints:
             # −G(q⁺)ᵀλ = +G(q⁺)ᵀν
             Gt = np.bincount(disc.el_dofs_full.ravel(), weights=(tis.dV * nu[:, None]).ravel(),
@@ -149,44 +188,91 @@ class ImplicitStep:
             Rl = np.zeros(0)
         return np.concatenate([Ru, Rl]), xn, tis, fib
 
+    def _scale(self, u, a, tis_q, fib_q) -> float:
+        """‖rhs‖∞ of the linearised step at the start (the residual's natural size)."""
+        disc, h = self.disc, self.h
+        f = disc.reduce(tis_q.f + disc.fibre_force(fib_q, a)) + self.f_ext
+        r = np.abs(disc.M @ u + h * f).max(initial=0.0)
+        if disc.n_constraints:
+            r = max(r, np.abs(disc.V0 - tis_q.V).max() / h)
+        return max(r, 1e-300)
+
     # -- forward ---------------------------------------------------------------------
-    def solve(self, x: np.ndarray, u: np.ndarray, a: np.ndarray, t: float = 0.0) -> ImplicitSolution:
-        """Solve the step from positions x (N, 3), free velocities u (n,) with activations a."""
+    def reset(self):
+        """Forget the chord matrix (a movement starts afresh, so its result depends on its inputs only)."""
+        self._chord = None
+
+    def solve(self, x: np.ndarray, u: np.ndarray, a: np.ndarray, t: float = 0.0,
+              guess: np.ndarray | None = None) -> ImplicitSolution:
+        r"""Solve the step from positions x (N, 3), free velocities u (n,) with activations a.
+
+        Chord iterations from the predictor ``guess`` = (u⁺, ν) (a movement passes its last
+        steps' solutions, extrapolated; default (u, 0)) on the most recent factorisation of J_w,
+        carried from step to step: J_w changes little over one step, so one factorisation serves
+        many. J_w is factorised afresh at the iterate (a Newton step) when the iterations contract
+        by less than ``refresh_rate`` per iteration. If even a fresh Newton step does not reduce
+        the residual, the robust start: the linearised step's solution, then the same iterations
+        from there. Each iterate costs one force-only residual and one back-solve.
+        """
         disc = self.disc
         a = np.asarray(a, dtype=float)
-        state = State(t, x, disc.expand(u).reshape(-1, 3), a, np.zeros(disc.n_constraints))
-        # the linearised step adds gravity itself (as M g, the same force as self.f_ext)
-        ls = LinearisedStep(disc, state, a, self.h, make_solver(self.linear_solver, n=disc.n), None,
-                            self.fibre_stiffness)
-        K_q = disc.stiffness_matrix(ls.tissue.K)
-        ls.K_tissue = K_q
-        rhs = ls.rhs(a)
-        scale = max(np.abs(rhs).max(), 1e-300)
-        solver = ls  # the chord matrix: K̂ first, the exact J_w once K̂ contracts too slowly
         with np.errstate(divide="raise", over="raise", invalid="raise"):
             try:
-                w = ls.solve(rhs)
-                previous = np.inf
-                for it in range(1, self.max_iterations + 1):
-                    r, xn, tis, fib = self.residual(x, u, w, a, K_q)
-                    err = np.abs(r).max() / scale
-                    if err <= self.tol:
-                        break
-                    if err > self.refresh_rate * previous:
-                        # K̂ lacks the pressure term λ∇²V and K(q⁺): under load the chord contracts
-                        # slowly, so factorise the exact Jacobian at this iterate (a Newton step)
-                        solver = self._factorised(self._jacobian(x, w, a, xn, tis, fib, ls.tissue.K)[0])
-                        self.newton_refreshes += 1
-                    previous = err
-                    w = w + solver.solve(-r, refine=solver is not ls)
-                else:
-                    raise SimulationError(f"implicit step at t = {t:.4f} s: chord iterations reached "
-                                          f"{self.max_iterations} with relative residual {err:.2e} > {self.tol:g}",
-                                          0, state)
+                tis_q = disc.tissue(x)
+                scale = self._scale(u, a, tis_q, disc.fibres(x))
+                w0 = np.concatenate([u, np.zeros(disc.n_constraints)]) if guess is None else \
+                    np.array(guess, dtype=float)
+                out = self._iterate(x, u, a, t, w0, tis_q.K, scale, robust=False)
+                if out is None:
+                    ls = LinearisedStep(disc, self._state(x, u, a, t), a, self.h,
+                                        make_solver(self.linear_solver, n=disc.n), None, self.fibre_stiffness)
+                    self._chord = ls
+                    self.robust_starts += 1
+                    out = self._iterate(x, u, a, t, ls.solve(ls.rhs(a)), tis_q.K, scale, robust=True)
             except (FloatingPointError, ArithmeticError, np.linalg.LinAlgError, ValueError) as e:
-                raise SimulationError(f"implicit step at t = {t:.4f} s failed: {e}", 0, state) from e
+                raise SimulationError(f"implicit step at t = {t:.4f} s failed: {e}", 0,
+                                      self._state(x, u, a, t)) from e
+        w, xn, tis, fib, it, err = out
         self.forward_steps += 1
-        return ImplicitSolution(x, u, a, w, xn, ls, tis, fib, it, err, None if solver is ls else solver)
+        self.chord_iterations += it
+        return ImplicitSolution(x, u, a, w, xn, t, tis_q.K, tis, fib, it, err, scale)
+
+    def _iterate(self, x, u, a, t, w, K_q, scale, robust: bool):
+        """Chord iterations from w; None where a fresh Newton step fails to reduce the residual
+        (never with ``robust``)."""
+        disc = self.disc
+        r, xn, tis, fib = self.residual(x, u, w, a, K_q)
+        err = np.abs(r).max() / scale
+        previous, it, fresh = np.inf, 0, False
+        while not err <= self.tol:  # a NaN residual iterates (and fails), not returns
+            if fresh and not err < previous and not robust:
+                return None
+            if it == self.max_iterations:
+                raise SimulationError(f"implicit step at t = {t:.4f} s: chord iterations reached "
+                                      f"{self.max_iterations} with relative residual {err:.2e} > {self.tol:g}",
+                                      0, self._state(x, u, a, t))
+            fresh = self._chord is None or err > self.refresh_rate * previous
+            t0 = time.perf_counter()
+            if fresh:
+                J = self._jacobian(x, w, a, xn, tis, fib, K_q, disc.tissue(xn).K)[0]
+                self._chord = self._factorised(J)
+                self.newton_refreshes += 1
+            t1 = time.perf_counter()
+            previous = err
+            w = w + self._chord.solve(-r, refine=False)
+            t2 = time.perf_counter()
+            r, xn, tis, fib = self.residual(x, u, w, a, K_q)
+            err = np.abs(r).max() / scale
+            sec = self.seconds
+            sec["factorisation"] += t1 - t0
+            sec["chord_solve"] += t2 - t1
+            sec["residual"] += time.perf_counter() - t2
+            it += 1
+        return w, xn, tis, fib, it, err
+
+    def _state(self, x, u, a, t) -> State:
+        disc = self.disc
+        return State(t, x, disc.expand(u).reshape(-1, 3), a, np.zeros(disc.n_constraints))
 
     def _factorised(self, J):
         """A factorisation of the exact J_w: the step's saddle-point solver, or LU where J_w's upper block
@@ -200,10 +286,10 @@ class ImplicitStep:
         return solver
 
     # -- Jacobian and adjoint ------------------------------------------------------------
-    def _curvature_blocks(self, x_next, tis, fib, w, a):
-        """Element and segment blocks of C = h K_t(q⁺) + h K_f(q⁺, a) − Σ λ_e ∇²V_e(q⁺)."""
+    def _curvature_blocks(self, x_next, K_next, fib, w, a):
+        """Element and segment blocks of C = h K_t(q⁺) + h K_f(q⁺, a) − Σ λ_e ∇²V_e(q⁺) (K_next: K_t(q⁺))."""
         disc, h = self.disc, self.h
-        el = h * tis.K
+        el = h * K_next
         if disc.n_constraints:
             xe = x_next[disc.mesh.elements].reshape(disc.n_elements, 24)
             (H,) = self._vol_hess(xe)
@@ -212,9 +298,9 @@ class ImplicitStep:
         seg = h * disc.fibre_stiffness_blocks(fib, a, nonnegative=False)
         return el, seg
 
-    def _jacobian(self, x, w, a, x_next, tis, fib, K_q_blocks):
+    def _jacobian(self, x, w, a, x_next, tis, fib, K_q_blocks, K_next_blocks):
         disc, h = self.disc, self.h
-        el, seg = self._curvature_blocks(x_next, tis, fib, w, a)
+        el, seg = self._curvature_blocks(x_next, K_next_blocks, fib, w, a)
         cM = 1.0 + h * self.alpha
         el_all = h * el + h * self.beta * K_q_blocks
         if disc.mass_blocks is not None:
@@ -222,51 +308,61 @@ class ImplicitStep:
         dV = tis.dV if disc.n_constraints else np.zeros((disc.n_elements, 24))
         return disc.kkt_matrix(cM * disc.mass_diag, el_all, h * seg, dV), el, seg
 
-    def jacobian(self, sol: ImplicitSolution):
+    def jacobian(self, sol: ImplicitSolution, K_next: np.ndarray | None = None):
         """(J_w, C): the exact ∂R/∂(u⁺, ν) (module doc) and C (n × n) at a solved step."""
+        K_next = self.disc.tissue(sol.x_next).K if K_next is None else K_next
         J, el, seg = self._jacobian(sol.x, sol.w, sol.a, sol.x_next, sol.tissue_next, sol.fibres_next,
-                                    sol.ls.tissue.K)
+                                    sol.K_q, K_next)
         return J.tocsr(), self.disc.stiffness_matrix(el, seg).tocsr()
 
-    def adjoint(self, sol: ImplicitSolution, b: np.ndarray):
+    def adjoint(self, sol: ImplicitSolution, b: np.ndarray, K_next: np.ndarray | None = None):
         """For the sensitivity b = ∂J/∂u⁺ (n,) of the step's output: (∂J/∂q, ∂J/∂u, ∂J/∂a) through the step.
 
-        Solves J_wᵀ μ = −(b, 0) (J_w symmetric) by GMRES preconditioned with the
-        step's factorisation, then applies the products of the module doc.
+        Solves J_wᵀ μ = −(b, 0) (J_w is symmetric) with a factorisation of J_w at the solution
+        (refined; GMRES preconditioned by it if refinement stops short of ``adjoint_tol``), then
+        applies the products of the module doc element by element. ``K_next``: K_t(q⁺) as element
+        blocks if known (in a movement, the next step's K_q).
         """
         disc, h = self.disc, self.h
         n = disc.n
-        J, C = self.jacobian(sol)
         rhs = np.concatenate([-b, np.zeros(disc.n_constraints)])
         norm = np.abs(rhs).max()
         if norm == 0.0:
             return np.zeros(n), np.zeros(n), np.zeros(disc.m)
-        pre = sol.exact_solver if sol.exact_solver is not None else sol.ls
-        # J_w (u⁺, ν) is symmetric, so a factorisation near it preconditions J_wᵀ = J_w directly
-        A = spla.LinearOperator(J.shape, matvec=lambda v: J @ v, dtype=float)
-        P = spla.LinearOperator(J.shape, matvec=lambda v: pre.solve(v, refine=False), dtype=float)
-        count = [0]
+        K_next = disc.tissue(sol.x_next).K if K_next is None else K_next
+        J, el, seg = self._jacobian(sol.x, sol.w, sol.a, sol.x_next, sol.tissue_next, sol.fibres_next,
+                                    sol.K_q, K_next)
+        pre = self._factorised(J)
+        mu = pre.solve(rhs, refine=True)
+        res = np.abs(J @ mu - rhs).max() / norm
+        if res > self.adjoint_tol:
+            A = spla.LinearOperator(J.shape, matvec=lambda v: J @ v, dtype=float)
+            P = spla.LinearOperator(J.shape, matvec=lambda v: pre.solve(v, refine=False), dtype=float)
+            count = [0]
 
-        def cb(_):
-            count[0] += 1
+            def cb(_):
+                count[0] += 1
 
-        mu0 = pre.solve(rhs)
-        mu, info = spla.gmres(A, rhs, x0=mu0, M=P, rtol=self.adjoint_tol, atol=0.0, restart=50, maxiter=200,
-                              callback=cb, callback_type="pr_norm")
-        if info != 0:
-            res = np.abs(J @ mu - rhs).max() / norm
-            raise SimulationError(f"adjoint of the step at t = {sol.ls.state.t:.4f} s: GMRES stopped "
-                                  f"(info {info}) at relative residual {res:.2e}", 0, sol.ls.state)
-        self.gmres_iterations += count[0]
+            mu, info = spla.gmres(A, rhs, x0=mu, M=P, rtol=self.adjoint_tol, atol=0.0, restart=50, maxiter=200,
+                                  callback=cb, callback_type="pr_norm")
+            self.gmres_iterations += count[0]
+            if info != 0:
+                res = np.abs(J @ mu - rhs).max() / norm
+                raise SimulationError(f"adjoint of the step at t = {sol.t:.4f} s: GMRES stopped "
+                                      f"(info {info}) at relative residual {res:.2e}", 0,
+                                      self._state(sol.x, sol.u, sol.a, sol.t))
         self.adjoint_steps += 1
         mu_u = mu[:n]
         mu_l = mu[n:]  # multiplier of the ν column, i.e. of R_λ with the symmetric sign convention
         A_next = disc.activation_force_matrix(sol.fibres_next)[disc.free_dofs_full]
         grad_a = -h * (A_next.T @ mu_u)
         grad_u = -(disc.M @ mu_u)
-        grad_q = C @ mu_u
+        grad_q = self._Ku(el, mu_u) + self._segment_product(seg, mu_u)
         if disc.n_constraints:
-            grad_q = grad_q + (J[:n, n:] @ mu_l) / h
+            # G(q⁺)ᵀ μ_λ: row e of G is ∂V_e/∂x
+            Gt = np.bincount(disc.el_dofs_full.ravel(), weights=(sol.tissue_next.dV * mu_l[:, None]).ravel(),
+                             minlength=3 * disc.n_nodes)
+            grad_q = grad_q + disc.reduce(Gt) / h
         if self.beta:
             E = disc.n_elements
             xe = sol.x[disc.mesh.elements].reshape(E, 24)

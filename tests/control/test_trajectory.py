@@ -41,7 +41,7 @@ def test_implicit_step_solves_the_symbolic_residual_with_its_exact_jacobian_and_
     F = ca.Function("F", [qq, uu, un, lm, aa], [r] + [ca.jacobian(r, v) for v in (ca.vertcat(un, lm), qq, uu, aa)])
     r0, Jw, Jq, Ju, Ja = F(q, u, sol.w[:n], -sol.w[n:], a)
     r0 = np.asarray(r0).ravel()
-    assert np.abs(r0).max() <= 1e-10 * np.abs(sol.ls.rhs(a)).max()
+    assert np.abs(r0).max() <= 1e-10 * sol.scale
     Jw, Jq, Ju, Ja = (np.asarray(ca.densify(v)) for v in (Jw, Jq, Ju, Ja))
     Jw[:, n:] *= -1  # unknowns (u⁺, ν = −λ)
     J, _ = imp.jacobian(sol)
