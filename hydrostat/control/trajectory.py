@@ -39,6 +39,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+import casadi as ca
 import numpy as np
 
 from .. import validate
@@ -53,7 +54,9 @@ from .terms import Term
 
 OPTIMISERS = ("sqp", "lbfgsb", "ipopt")
 METHODS = ("reduced", "full")
-HESSIANS = ("limited-memory", "exact")
+GAUSS_NEWTON_MAX_VARIABLES = 400
+"""Above this many knot values the SQP's default Hessian is the frozen one with BFGS updates."""
+HESSIANS = ("limited-memory", "exact", "gauss-newton")
 
 
 @dataclass(frozen=True)
@@ -76,8 +79,11 @@ class TrajectorySettings:
     """Stationarity tolerance: ‖α − Π(α − ∇Ĵ(α))‖∞ with Ĵ = J / J(warm start) and Π the projection
     onto the bounds (the reported ``stationarity``); also Ipopt's ``tol``."""
     hessian: str | None = None
-    """'limited-memory' (L-BFGS) or 'exact' (full method only). None: L-BFGS for 'reduced',
-    exact for 'full'."""
+    """'gauss-newton' (SQP only: Σ_j T_jᵀ∇²ℓ_j T_j from the tangents of the movement simulated at
+    each iterate, :meth:`TrajectoryProblem.gauss_newton`), 'limited-memory' (SQP: the frozen
+    linearisation at the start corrected by BFGS; L-BFGS for 'lbfgsb'/'ipopt') or 'exact' (full
+    method only). None: 'gauss-newton' for SQP on a control grid of ≤ 400 knot values (its cost
+    grows with their number), 'limited-memory' for other reduced runs, 'exact' for 'full'."""
     warm_start: object = "local"
     """'local' (a local-tracking run first, the default), 'zero', or a RunRecord whose activations
     start the optimisation."""
@@ -94,8 +100,12 @@ class TrajectorySettings:
         if self.hessian is not None:
             validate.choice("hessian", self.hessian, HESSIANS, "Hessian approximation")
             if self.method == "reduced" and self.hessian == "exact":
-                raise validate.ParameterError("hessian", self.hessian, "'limited-memory' with method='reduced'",
-                                              "the reduced method has exact gradients, not Hessians")
+                raise validate.ParameterError("hessian", self.hessian, "'limited-memory' or 'gauss-newton' with "
+                                              "method='reduced'", "the reduced method has exact gradients, "
+                                              "not Hessians")
+            if self.hessian == "gauss-newton" and (self.method, self.optimiser) != ("reduced", "sqp"):
+                raise validate.ParameterError("hessian", self.hessian, "'gauss-newton' with method='reduced', "
+                                              "optimiser='sqp' only", "Hessian approximation")
         if isinstance(self.warm_start, str):
             validate.choice("warm_start", self.warm_start, ("local", "zero"), "starting activations")
         elif not hasattr(self.warm_start, "activations"):
@@ -106,6 +116,12 @@ class TrajectorySettings:
     @property
     def hessian_approximation(self) -> str:
         return self.hessian or ("limited-memory" if self.method == "reduced" else "exact")
+
+    def sqp_hessian(self, n_variables: int) -> str:
+        """The SQP's Hessian for a problem with ``n_variables`` knot values."""
+        if self.hessian is not None:
+            return self.hessian
+        return "gauss-newton" if n_variables <= GAUSS_NEWTON_MAX_VARIABLES else "limited-memory"
 
 
 def grid_matrix(n_steps: int, h: float, grid: float | None) -> np.ndarray:
@@ -298,6 +314,77 @@ class TrajectoryProblem:
                 Q, U = Q + Jt @ g_p[j - 1], U + Jt @ g_v[j - 1]
         self.adjoint_simulations += 1
         return (self.B.T @ dA).ravel()
+
+    # -- Gauss–Newton Hessian along the movement -----------------------------------------------
+    def sensitivities(self, steps: list[ImplicitSolution]) -> tuple[np.ndarray, np.ndarray]:
+        r"""(T_v, T_p) (K, k, n_variables): ∂v_j/∂α and ∂p_{j+1}/∂α along the simulated movement.
+
+        Forward (tangent) mode through every step, one block of columns per knot:
+
+            J_w δw_j = −(R_q δq_j + R_u δu_j + R_a δa_j),   δq_{j+1} = δq_j + h δu_{j+1},
+            R_q = [C; G(q⁺)/h],  R_u = [−M; 0],  R_a = [−h A(q⁺); 0],  δa_j = (B_j ⊗ I_m) δα,
+
+        with J_w factorised at each solution. R_q omits the damping's third-derivative term
+        hβ ∂(K_t(q)u⁺)/∂q (it would cost one element kernel per column; the Hessian is a model,
+        the gradient stays exact). A knot's columns start at the first step it acts on, so a grid
+        of n_knots costs Σ_j (active knots)·m back-solves, about half of K·n_knots·m.
+        """
+        disc, step, h, m, K = self.disc, self.step, self.h, self.m, self.n_steps
+        n, nv, k = disc.n, self.n_variables, len(self.targets)
+        Tv, Tp = np.zeros((K, k, nv)), np.zeros((K, k, nv))
+        dq, du = np.zeros((n, nv)), np.zeros((n, nv))
+        first = np.argmax(self.B != 0, axis=0)  # first step each knot acts on (nondecreasing)
+        for j, sol in enumerate(steps):
+            c = m * int(np.count_nonzero(first <= j))  # the active columns are a prefix (knot-major)
+            K_next = steps[j + 1].K_q if j + 1 < K else None
+            J, el, seg = step.jacobian_blocks(sol, K_next)
+            A_next = disc.activation_force_matrix(sol.fibres_next)[disc.free_dofs_full]
+            da = np.kron(self.B[j], np.eye(m))[:, :c]
+            Dq, Du = dq[:, :c], du[:, :c]
+            ru = step.curvature_product(el, seg, Dq) - disc.M @ Du - h * (A_next @ da)
+            rhs = np.vstack([ru, step.constraint_product(sol, Dq) / h]) if disc.n_constraints else ru
+            dw = step.factorised(J).solve(-rhs, refine=False)
+            du[:, :c] = dw[:n]
+            dq[:, :c] += h * dw[:n]
+            Tv[j, :, :c] = self.J @ du[:, :c]
+            Tp[j, :, :c] = self.J @ dq[:, :c]
+        return Tv, Tp
+
+    def gauss_newton(self, alpha: np.ndarray, steps: list[ImplicitSolution]) -> np.ndarray:
+        r"""∇²J ≈ Σ_j T_jᵀ ∇²ℓ_j T_j (n_variables²) along the movement simulated at α.
+
+        T_j = ∂z_j/∂α stacks (B_j ⊗ I), (B_{j−1} ⊗ I) and the tangents of :meth:`sensitivities`;
+        ∇²ℓ_j are the stage functions' Hessians at the movement's z_j (exact for quadratic terms),
+        plus the whole-trajectory term's. Exact in the limit of linear dynamics; unlike the frozen
+        linearisation at the start it follows the tongue's deformation.
+        """
+        K, m, nv = self.n_steps, self.m, self.n_variables
+        A = self.activations(alpha)
+        Z = self.stage_quantities(A, steps)
+        Tv, Tp = self.sensitivities(steps)
+        Bk = np.kron(self.B, np.eye(m)).reshape(K, m, nv)
+        Bprev = np.concatenate([np.zeros((1, m, nv)), Bk[:-1]])
+        T = np.concatenate([Bk, Bprev, Tv, Tp], axis=1)  # (K, nz, nv)
+        Hs = self.stage_hessians(Z)  # (K, nz, nz)
+        Hq = np.einsum("jab,jbv->jav", Hs, T)
+        H = np.einsum("jau,jav->uv", T, Hq)
+        if self.stages.trajectory is not None:
+            _, _, Ht = self.stages.trajectory(Z.T.ravel(order="F"), self.stage_pi.T.ravel(order="F"))
+            Tall = T.reshape(-1, nv)
+            H += Tall.T @ (np.asarray(ca.densify(Ht)) @ Tall)
+        return 0.5 * (H + H.T)
+
+    def stage_hessians(self, Z: np.ndarray) -> np.ndarray:
+        """∇²ℓ_j (K, nz, nz) at the stage quantities Z."""
+        K, nz = Z.shape
+        out = np.zeros((K, nz, nz))
+        if "interior" in self._objective_functions:
+            _, _, H = self._objective_functions["interior"](Z.T, self.stage_pi.T)
+            H = np.asarray(ca.densify(H)).reshape(nz, K, nz)
+            out[: K - 1] = H.transpose(1, 0, 2)[: K - 1]
+        _, _, H = self._objective_functions["terminal"](Z[-1], self.stage_pi[-1])
+        out[-1] = np.asarray(ca.densify(H))
+        return out
 
     def stationarity(self, alpha: np.ndarray, gradient: np.ndarray) -> float:
         """‖α − Π(α − ∇J)‖∞: zero exactly at a stationary point of the bound-constrained problem."""

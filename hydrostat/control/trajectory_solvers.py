@@ -121,6 +121,13 @@ class _Evaluator:
         ev = self._eval(x, True)
         return np.full(x.size, np.nan) if ev is None else ev.gradient * self.scale
 
+    def steps(self, x) -> list:
+        """The simulated steps at x (from the cache when x was the last point evaluated)."""
+        ev = self._eval(x, False)
+        if ev is None:
+            raise HydrostatError("the movement at the current iterate does not simulate")
+        return ev.steps
+
     def cached_stationarity(self, x) -> float | None:
         if self._key == x.tobytes() and self._ev is not None and self._ev.gradient is not None:
             return self.problem.stationarity(x, self._ev.gradient * self.scale)
@@ -458,24 +465,53 @@ def gauss_newton_hessian(problem: TrajectoryProblem) -> np.ndarray:
     return Bk.T @ Q @ Bk
 
 
+GN_REFRESH_DECREASE = 1e-3
+"""Relative decrease per iteration above which the SQP recomputes its Gauss–Newton Hessian."""
+
+
+def _bfgs_update(H: np.ndarray, sk: np.ndarray, yk: np.ndarray) -> np.ndarray:
+    """Powell-damped BFGS: H stays positive definite when the curvature sᵀy is small or negative."""
+    Hs = H @ sk
+    sHs = float(sk @ Hs)
+    if sHs <= 0:
+        return H
+    sy = float(sk @ yk)
+    theta = 1.0 if sy >= 0.2 * sHs else 0.8 * sHs / (sHs - sy)
+    r = theta * yk + (1 - theta) * Hs
+    return H - np.outer(Hs, Hs) / sHs + np.outer(r, r) / float(sk @ r)
+
+
 def solve_sqp(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
               scale: float | None = None) -> OptimisationResult:
-    r"""Sequential QP on the reduced problem: Gauss–Newton start, damped BFGS, exact gradient, line search.
+    r"""Sequential QP on the reduced problem: Gauss–Newton Hessian, exact gradient, line search.
 
     Each iteration solves the box QP  min_δ ∇Ĵᵀδ + ½ δᵀ(H + μI)δ,  lower ≤ α + δ ≤ upper  (qpOASES),
-    and backtracks on the true Ĵ (Armijo, c = 1e-4) along δ. H starts as the Gauss–Newton Hessian of
-    the frozen linearisation (:func:`gauss_newton_hessian`) and is corrected by Powell-damped BFGS
-    updates from the exact adjoint gradients, so it stays positive definite and tends to the true
-    Hessian; μ grows when a step fails and shrinks after full steps. It stops when the projected
-    gradient ‖α − Π(α − ∇Ĵ)‖∞ ≤ tol (the reported ``stationarity``) or at ``max_iter``.
+    and backtracks on the true Ĵ (Armijo, c = 1e-4) along δ; μ (Levenberg–Marquardt) grows when a
+    step fails and shrinks after full steps. H is, by ``settings.sqp_hessian``:
+
+    - 'gauss-newton': from the tangents of the movement just simulated
+      (:meth:`~hydrostat.control.trajectory.TrajectoryProblem.gauss_newton`), recomputed at each
+      accepted point while the objective still falls by more than ``GN_REFRESH_DECREASE`` of itself
+      per iteration (the model follows the deformation), then corrected by BFGS updates (which
+      learn what Gauss–Newton leaves out: the residual curvature and the damping's third-derivative
+      term, and so reach tight tolerances);
+    - 'limited-memory': the Gauss–Newton Hessian of the frozen linearisation at the start
+      (:func:`gauss_newton_hessian`), corrected by Powell-damped BFGS updates from the exact
+      adjoint gradients (positive definite, tends to the true Hessian; cheap per iteration).
+
+    It stops when the projected gradient ‖α − Π(α − ∇Ĵ)‖∞ ≤ tol (the reported ``stationarity``) or
+    at ``max_iter``.
     """
     t_start = time.perf_counter()
     s = problem.settings
     alpha, ev, j0, scale = _start(problem, alpha0, monitor, scale)
+    kind = s.sqp_hessian(problem.n_variables)
     t_h = time.perf_counter()
-    H = scale * gauss_newton_hessian(problem)
+    H = scale * (problem.gauss_newton(alpha, ev.steps(alpha)) if kind == "gauss-newton"
+                 else gauss_newton_hessian(problem))
     H = 0.5 * (H + H.T)
     t_h = time.perf_counter() - t_h
+    n_hessians = 1
     n = H.shape[0]
     from .qp import _OPTIONS, _silenced_stdout
 
@@ -520,19 +556,19 @@ def solve_sqp(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
                 continue
             new = alpha + step * d
             g_new = ev.gradient(new)
-            sk, yk = new - alpha, g_new - g
-            Hs = H @ sk
-            sHs = float(sk @ Hs)
-            if sHs > 0:  # Powell's damping keeps H positive definite when the curvature sᵀy is small
-                sy = float(sk @ yk)
-                theta = 1.0 if sy >= 0.2 * sHs else 0.8 * sHs / (sHs - sy)
-                r = theta * yk + (1 - theta) * Hs
-                H = H - np.outer(Hs, Hs) / sHs + np.outer(r, r) / float(sk @ r)
+            if kind == "gauss-newton" and f - f_new > GN_REFRESH_DECREASE * abs(f):
+                t = time.perf_counter()
+                H = scale * problem.gauss_newton(new, ev.steps(new))
+                t_h += time.perf_counter() - t
+                n_hessians += 1
+            else:
+                H = _bfgs_update(H, new - alpha, g_new - g)
             alpha, f, g = new, f_new, g_new
             mu = max(mu / 10, mu_min) if step == 1.0 else mu
     except KeyboardInterrupt:
         status, interrupted = "User_Requested_Stop", True
     interrupted |= monitor.stop_requested
-    timings = {"gauss_newton_hessian_s": t_h, "forward_s": ev.t_forward, "adjoint_s": ev.t_adjoint}
+    timings = {"hessian": kind, "hessians": n_hessians, "gauss_newton_hessian_s": t_h, "forward_s": ev.t_forward,
+               "adjoint_s": ev.t_adjoint}
     return _finish(problem, "reduced", ev, scale, monitor, status, success, {"iter_count": it}, t_start, j0,
                    alpha, interrupted, timings)

@@ -50,6 +50,7 @@ from functools import partial
 
 import casadi as ca
 import numpy as np
+import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from . import kernels
@@ -140,8 +141,11 @@ class ImplicitStep:
         self.robust_starts = 0
         """Steps that fell back to the linearised step's solution as their start."""
         self._chord = None
+        self._solvers: dict[str, object] = {}
         self.seconds = {"residual": 0.0, "chord_solve": 0.0, "factorisation": 0.0, "adjoint": 0.0}
         """Wall time by phase, summed over the steps (forward: residual, chord_solve, factorisation)."""
+        self.max_halvings = 4
+        """Halvings of a chord step that does not reduce the residual before the matrix is refreshed."""
         self.refresh_rate = 0.1
         """Chord contraction per iteration above which the exact Jacobian is factorised again."""
 
@@ -224,8 +228,10 @@ class ImplicitStep:
                     np.array(guess, dtype=float)
                 out = self._iterate(x, u, a, t, w0, tis_q.K, scale, robust=False)
                 if out is None:
-                    ls = LinearisedStep(disc, self._state(x, u, a, t), a, self.h,
-                                        make_solver(self.linear_solver, n=disc.n), None, self.fibre_stiffness)
+                    if "linearised" not in self._solvers:
+                        self._solvers["linearised"] = make_solver(self.linear_solver, n=disc.n)
+                    ls = LinearisedStep(disc, self._state(x, u, a, t), a, self.h, self._solvers["linearised"],
+                                        None, self.fibre_stiffness)
                     self._chord = ls
                     self.robust_starts += 1
                     out = self._iterate(x, u, a, t, ls.solve(ls.rhs(a)), tis_q.K, scale, robust=True)
@@ -238,46 +244,68 @@ class ImplicitStep:
         return ImplicitSolution(x, u, a, w, xn, t, tis_q.K, tis, fib, it, err, scale)
 
     def _iterate(self, x, u, a, t, w, K_q, scale, robust: bool):
-        """Chord iterations from w; None where a fresh Newton step fails to reduce the residual
-        (never with ``robust``)."""
+        """Chord iterations from w, each step halved (up to ``max_halvings`` times) until it reduces
+        ‖R‖∞ (from the robust start: until it keeps ‖R‖∞ below 10× its value). Where a step on a
+        fresh J_w cannot: None from a predictor (the caller starts again from the linearised
+        step), a SimulationError from the robust start."""
         disc = self.disc
         r, xn, tis, fib = self.residual(x, u, w, a, K_q)
         err = np.abs(r).max() / scale
-        previous, it, fresh = np.inf, 0, False
-        while not err <= self.tol:  # a NaN residual iterates (and fails), not returns
-            if fresh and not err < previous and not robust:
-                return None
+        previous, it = np.inf, 0
+        while not err <= self.tol:
             if it == self.max_iterations:
                 raise SimulationError(f"implicit step at t = {t:.4f} s: chord iterations reached "
                                       f"{self.max_iterations} with relative residual {err:.2e} > {self.tol:g}",
                                       0, self._state(x, u, a, t))
-            fresh = self._chord is None or err > self.refresh_rate * previous
             t0 = time.perf_counter()
+            fresh = self._chord is None or err > self.refresh_rate * previous
             if fresh:
                 J = self._jacobian(x, w, a, xn, tis, fib, K_q, disc.tissue(xn).K)[0]
                 self._chord = self._factorised(J)
                 self.newton_refreshes += 1
             t1 = time.perf_counter()
-            previous = err
-            w = w + self._chord.solve(-r, refine=False)
+            delta = self._chord.solve(-r, refine=False)
             t2 = time.perf_counter()
-            r, xn, tis, fib = self.residual(x, u, w, a, K_q)
-            err = np.abs(r).max() / scale
+            # from a predictor a step must reduce ‖R‖∞; from the robust start Newton may raise it for a
+            # while on the way (a saddle point has no monotone merit), but not explode
+            bound = 10.0 * err if robust else err
+            step = 1.0
+            for _ in range(self.max_halvings + 1):
+                trial = self.residual(x, u, w + step * delta, a, K_q)
+                e = np.abs(trial[0]).max() / scale
+                if e < bound:  # False for NaN
+                    break
+                step *= 0.5
             sec = self.seconds
             sec["factorisation"] += t1 - t0
             sec["chord_solve"] += t2 - t1
             sec["residual"] += time.perf_counter() - t2
             it += 1
+            if not e < bound:
+                if not fresh:  # an old chord matrix: factorise at this iterate and try again
+                    self._chord, previous = None, np.inf
+                    continue
+                if not robust:
+                    return None
+                raise SimulationError(f"implicit step at t = {t:.4f} s: no Newton step reduces the residual "
+                                      f"{err:.2e} (the step is too large for this h, or the state diverges)",
+                                      0, self._state(x, u, a, t))
+            previous, w = err, w + step * delta
+            r, xn, tis, fib = trial
+            err = e
         return w, xn, tis, fib, it, err
 
     def _state(self, x, u, a, t) -> State:
         disc = self.disc
         return State(t, x, disc.expand(u).reshape(-1, 3), a, np.zeros(disc.n_constraints))
 
-    def _factorised(self, J):
-        """A factorisation of the exact J_w: the step's saddle-point solver, or LU where J_w's upper block
-        is not positive (pressure term, fibres on a falling limb)."""
-        solver = make_solver(self.linear_solver, n=self.disc.n)
+    def _factorised(self, J, slot: str = "chord"):
+        """J_w factorised by the step's saddle-point solver kept in ``slot`` (one per use: a refactorisation
+        of the same pattern skips the symbolic analysis and frees nothing), or by LU where J_w's upper
+        block is not positive (pressure term, fibres on a falling limb)."""
+        solver = self._solvers.get(slot)
+        if solver is None:
+            solver = self._solvers[slot] = make_solver(self.linear_solver, n=self.disc.n)
         try:
             solver.factorize(J)
         except np.linalg.LinAlgError:
@@ -308,6 +336,31 @@ class ImplicitStep:
         dV = tis.dV if disc.n_constraints else np.zeros((disc.n_elements, 24))
         return disc.kkt_matrix(cM * disc.mass_diag, el_all, h * seg, dV), el, seg
 
+    def jacobian_blocks(self, sol: ImplicitSolution, K_next: np.ndarray | None = None):
+        """(J_w as CSC, element blocks of C, segment blocks of C) at a solved step (K_next: K_t(q⁺) if known)."""
+        K_next = self.disc.tissue(sol.x_next).K if K_next is None else K_next
+        return self._jacobian(sol.x, sol.w, sol.a, sol.x_next, sol.tissue_next, sol.fibres_next, sol.K_q, K_next)
+
+    def factorised(self, J):
+        """A factorisation of J_w for tangents (valid until the next call; see :meth:`_factorised`)."""
+        return self._factorised(J, "tangent")
+
+    def curvature_product(self, el: np.ndarray, seg: np.ndarray, V: np.ndarray) -> np.ndarray:
+        """C V for V (n,) or (n, p) from C's element and segment blocks: element by element for one
+        column; for many, through the assembled sparse C (measured on the ArtiSynth tongue, 231
+        columns: 50 ms against 60–150 ms for batched element products)."""
+        if V.ndim == 2:
+            return self.disc.stiffness_matrix(el, seg).tocsr() @ V
+        return self._Ku(el, V) + self._segment_product(seg, V)
+
+    def constraint_product(self, sol: ImplicitSolution, V: np.ndarray) -> np.ndarray:
+        """G(q⁺) V (c,) or (c, p): row e of G is ∂V_e/∂x at q⁺."""
+        disc = self.disc
+        keep = disc.el_dofs >= 0
+        rows = np.broadcast_to(np.arange(disc.n_elements)[:, None], keep.shape)[keep]
+        G = sp.csr_matrix((sol.tissue_next.dV[keep], (rows, disc.el_dofs[keep])), shape=(disc.n_elements, disc.n))
+        return G @ V
+
     def jacobian(self, sol: ImplicitSolution, K_next: np.ndarray | None = None):
         """(J_w, C): the exact ∂R/∂(u⁺, ν) (module doc) and C (n × n) at a solved step."""
         K_next = self.disc.tissue(sol.x_next).K if K_next is None else K_next
@@ -332,7 +385,7 @@ class ImplicitStep:
         K_next = disc.tissue(sol.x_next).K if K_next is None else K_next
         J, el, seg = self._jacobian(sol.x, sol.w, sol.a, sol.x_next, sol.tissue_next, sol.fibres_next,
                                     sol.K_q, K_next)
-        pre = self._factorised(J)
+        pre = self._factorised(J, "adjoint")
         mu = pre.solve(rhs, refine=True)
         res = np.abs(J @ mu - rhs).max() / norm
         if res > self.adjoint_tol:

@@ -150,6 +150,14 @@ class PardisoCholesky(SPDSolver):
         self.ps.msglvl = 0
         self.pattern = None
 
+    def __del__(self):
+        # pypardiso keeps MKL's factor and analysis until told otherwise: a solver dropped without this
+        # leaks them (tens of MB per tongue factorisation)
+        try:
+            self.ps.free_memory(everything=True)
+        except Exception:  # interpreter shutdown, a half-built solver
+            pass
+
     def _phase(self, phase: int, A, B) -> np.ndarray:
         self.ps.set_phase(phase)
         return self.ps._call_pardiso(A, np.asfortranarray(B))

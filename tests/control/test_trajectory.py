@@ -66,6 +66,56 @@ def test_adjoint_gradient_matches_central_differences_of_the_simulation(small, r
     assert pb.forward_simulations == 3 and pb.adjoint_simulations == 1
 
 
+def test_tangents_match_central_differences_without_stiffness_damping(rng):
+    """With β = 0 the tangents of the implicit map are exact (R_q has no omitted term): central
+    differences (ε = 1e-6: truncation O(ε²), residual noise O(1e-11/ε)) agree to 1e-6. With the
+    beam's β they omit hβ ∂(K_t u⁺)/∂q, a bounded model error the Hessian tolerates (< 20 % here)."""
+    import dataclasses
+
+    from hydrostat.fe.model import RayleighDamping
+
+    for beta, tol in ((0.0, 1e-6), (0.03, 0.2)):
+        model = dataclasses.replace(beam(divisions=(4, 2, 2)), damping=RayleighDamping(40.0, beta))
+        pb = TrajectoryProblem(Simulator(model), get_task("upward-bending", model), controller=BEAM,
+                               settings=TrajectorySettings(grid=0.02), steps=10)
+        alpha = rng.uniform(0.05, 0.4, pb.n_variables)
+        Tv, Tp = pb.sensitivities(pb.simulate(pb.activations(alpha)))
+        d, eps = rng.standard_normal(pb.n_variables), 1e-6
+
+        def run(al):
+            steps = pb.simulate(pb.activations(al))
+            return (np.array([pb.J @ s.w[:pb.disc.n] for s in steps]),
+                    np.array([pb.targets.measure(s.x_next) for s in steps]))
+
+        (vp, pp), (vm, pm) = run(alpha + eps * d), run(alpha - eps * d)
+        for fd, T in (((vp - vm) / (2 * eps), Tv), ((pp - pm) / (2 * eps), Tp)):
+            assert np.abs(fd - T @ d).max() <= tol * np.abs(fd).max()
+
+
+def test_gauss_newton_hessian_is_the_stage_hessians_through_the_tangents(small, rng):
+    """Gauss–Newton equals Σ_j T_jᵀ ∇²ℓ_j T_j assembled independently (dense T from the tangents and
+    the a-selectors), to rounding; it is symmetric positive semi-definite."""
+    model, task = small
+    pb = TrajectoryProblem(Simulator(model), task, controller=BEAM, settings=TrajectorySettings(grid=0.02),
+                           steps=6)
+    alpha = rng.uniform(0.05, 0.4, pb.n_variables)
+    steps = pb.simulate(pb.activations(alpha))
+    H = pb.gauss_newton(alpha, steps)
+    Tv, Tp = pb.sensitivities(steps)
+    Z = pb.stage_quantities(pb.activations(alpha), steps)
+    m, K = pb.m, pb.n_steps
+    ref = np.zeros_like(H)
+    for j in range(K):
+        Ta = np.kron(pb.B[j], np.eye(m))
+        Tap = np.kron(pb.B[j - 1], np.eye(m)) if j else np.zeros_like(Ta)
+        T = np.vstack([Ta, Tap, Tv[j], Tp[j]])
+        fn = pb.stages.stage(j).objective
+        Hj = np.asarray(ca.densify(fn(Z[j], pb.stage_pi[j])[2]))
+        ref += T.T @ Hj @ T
+    np.testing.assert_allclose(H, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+    assert np.linalg.eigvalsh(H).min() >= -1e-12 * np.abs(H).max()
+
+
 def test_control_grid_is_piecewise_linear_and_must_divide_the_movement():
     B = grid_matrix(10, 0.01, 0.05)
     assert B.shape == (10, 3)
@@ -87,7 +137,8 @@ def test_grid_not_dividing_the_movement_is_refused_by_the_problem(small):
 @pytest.mark.parametrize("kw, name", [(dict(method="sqp"), "method"), (dict(tol=-1.0), "tol"),
                                       (dict(max_iter=-3), "max_iter"), (dict(grid=0.0), "grid"),
                                       (dict(hessian="exact"), "hessian"), (dict(warm_start="best"), "warm_start"),
-                                      (dict(hessian="bfgs", method="full"), "hessian")])
+                                      (dict(hessian="bfgs", method="full"), "hessian"),
+                                      (dict(hessian="gauss-newton", optimiser="lbfgsb"), "hessian")])
 def test_bad_settings_name_the_value(kw, name):
     with pytest.raises(ParameterError, match=name):
         TrajectorySettings(**kw)
@@ -164,7 +215,9 @@ def test_optimisation_json_and_resume(optimised, small):
 def test_other_reduced_optimisers_reach_the_same_point(optimised, small, optimiser):
     model, task = small
     _, ref, _ = optimised
-    _, res = _optimise(model, task, 5, optimiser=optimiser, max_iter=300, tol=1e-6)
+    # Ipopt's interior point, started on the bounds (bound_push 1e-8), reaches the SQP's objective to
+    # ~1e-9 within ~120 iterations but then crawls towards its own tol: the objective is what is compared
+    _, res = _optimise(model, task, 5, optimiser=optimiser, max_iter=150 if optimiser == "ipopt" else 300, tol=1e-6)
     assert res.objective <= ref.objective * (1 + 1e-4)
     assert res.objective >= ref.objective * (1 - 1e-9)  # the SQP point is the minimum
 
