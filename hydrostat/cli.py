@@ -400,18 +400,31 @@ def cmd_optimise(args) -> int:
     from .fe.step import Simulator, StepSettings
     from .output.optimise import optimise
 
+    # every option checked before the model is built (hydrostat.validate names the option and its range)
+    chosen = {"w_m": _opt_real("--wm", args.wm, "weight of the motion-target term (0 would track nothing)",
+                               minimum=0.0, strict_minimum=True, maximum=1e12),
+              "w_a": _opt_real("--wa", args.wa, "weight of the L2 activation regulariser", minimum=0.0, maximum=1e12)}
+    grid = _opt_real("--grid", args.grid, "control grid spacing, s", minimum=0.0, strict_minimum=True, maximum=1e3)
+    max_iter = _opt_int("--max-iter", args.max_iter, "iteration limit of the optimiser", minimum=0)
+    tol = _opt_real("--tol", args.tol, "stationarity tolerance (relative objective)", minimum=0.0,
+                    strict_minimum=True, maximum=1.0)
+    steps = _opt_steps(args.steps)
+    _opt_h(args.h)
+    if args.out:
+        _out_dir(args.out)
     if args.task not in TASK_NAMES:
         raise HydrostatError(f"unknown task {args.task!r}; choose one of: {', '.join(TASK_NAMES)}")
     model = get_model_with_exciters(args.model, TASK_EXCITERS[args.task])
     task = get_task(args.task, model)
-    sim = Simulator(model, StepSettings(h=args.h))
-    chosen = {"w_m": args.wm, "w_a": args.wa}
+    h = _opt_h(args.h, task.duration)
+    _require_plausible(model, task)
+    sim = Simulator(model, StepSettings(h=h))
     controller = ControllerSettings(**{**controller_defaults(model), **{k: v for k, v in chosen.items()
                                                                         if v is not None}})
-    settings = TrajectorySettings(grid=args.grid, method=args.method, optimiser=args.optimiser,
-                                  max_iter=args.max_iter, tol=args.tol)
-    out = Path(args.out) if args.out else Path("out") / f"optimise_{args.task}_{model.name}"
-    record, result = optimise(sim, task, settings=settings, controller=controller, out=out, steps=args.steps,
+    settings = TrajectorySettings(grid=grid, method=args.method, optimiser=args.optimiser, max_iter=max_iter,
+                                  tol=tol, hessian=args.hessian)
+    out = _out_dir(args.out if args.out else Path("out") / f"optimise_{args.task}_{model.name}")
+    record, result = optimise(sim, task, settings=settings, controller=controller, out=out, steps=steps,
                               progress=not args.quiet, resume=args.resume,
                               meta={"model_spec": args.model.partition(":")[0]})
     if not args.no_figures:
@@ -500,17 +513,22 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("optimise", help="optimise the whole movement's activations (trajectory optimisation)")
     s.add_argument("task", help="protrusion, upward-bending, left-lateral-bending or right-lateral-bending")
     s.add_argument("--model", default="tongue", help="tongue (built-in), artisynth[:PATH] or beam")
-    s.add_argument("--grid", type=float, default=None, help="control grid spacing, s (default: every step)")
+    s.add_argument("--grid", default=None, help="control grid spacing, s: piecewise-linear knots (a multiple of "
+                   "h that divides the movement, e.g. 0.05; default: every step)")
     s.add_argument("--method", choices=("reduced", "full"), default="reduced",
                    help="reduced (adjoint gradients; tongues) or full (direct transcription; small meshes)")
     s.add_argument("--optimiser", choices=("sqp", "lbfgsb", "ipopt"), default="sqp",
-                   help="optimiser of the reduced method (default sqp: Gauss–Newton start, BFGS, line search)")
-    s.add_argument("--max-iter", type=int, default=200, help="iteration limit")
-    s.add_argument("--tol", type=float, default=1e-6, help="stationarity tolerance (relative objective)")
-    s.add_argument("--wm", type=float, default=None, help="weight of the motion target (as for track)")
-    s.add_argument("--wa", type=float, default=None, help="weight of the L2 regulariser (as for track)")
-    s.add_argument("--h", type=float, default=0.01, help="time step, s")
-    s.add_argument("--steps", type=int, default=None, help="number of steps (default: the task's duration)")
+                   help="optimiser of the reduced method (default sqp: Gauss–Newton Hessian along the movement, "
+                        "BFGS near the optimum, line search)")
+    s.add_argument("--hessian", choices=("gauss-newton", "limited-memory", "exact"), default=None,
+                   help="Hessian model (default: gauss-newton for sqp on ≤ 400 knot values, limited-memory "
+                        "otherwise, exact for --method full)")
+    s.add_argument("--max-iter", default=200, help="iteration limit (≥ 0)")
+    s.add_argument("--tol", default=1e-6, help="stationarity tolerance (relative objective, > 0)")
+    s.add_argument("--wm", default=None, help="weight of the motion target (as for track)")
+    s.add_argument("--wa", default=None, help="weight of the L2 regulariser (as for track)")
+    s.add_argument("--h", default=0.01, help="time step, s")
+    s.add_argument("--steps", default=None, help="number of steps (default: the task's duration)")
     s.add_argument("--out", default=None, help="run directory (default out/optimise_TASK_MODEL)")
     s.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
     s.add_argument("--no-figures", action="store_true", help="do not draw the run's figures")

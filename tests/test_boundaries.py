@@ -90,6 +90,19 @@ def test_cli_junk_is_refused_with_the_option_named(value, tmp_path_factory, caps
             assert rc in (0, 1)
 
 
+@pytest.mark.parametrize("option, value", [("--grid", "0"), ("--grid", "-0.05"), ("--grid", "nan"),
+                                           ("--tol", "0"), ("--tol", "inf"), ("--max-iter", "-1"),
+                                           ("--max-iter", "2.5"), ("--steps", "0"), ("--wa", "-1"), ("--wm", "0"),
+                                           ("--h", "1e-9"), ("--grid", "0.03")])
+def test_cli_optimise_refuses_bad_numbers_naming_the_option(option, value, tmp_path, capsys):
+    """Every numeric option of ``hydrostat optimise`` is checked before any simulation: exit 2, the option
+    (or, for a grid that does not divide the movement, the parameter 'grid') named, no traceback."""
+    rc, cap = _run(["optimise", "protrusion", "--model", "beam", "--quiet", "--no-figures", "--steps", "4",
+                    "--out", str(tmp_path / "run"), f"{option}={value}"], capsys)
+    assert rc == 2 and "Traceback" not in cap.err
+    assert option in cap.err or (option == "--grid" and "grid" in cap.err)
+
+
 def test_feedback_off_is_explicit(tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["track", "protrusion", "--model", "beam", "--steps", "1", "--quiet", "--no-figures", "--no-frames",

@@ -465,6 +465,8 @@ def gauss_newton_hessian(problem: TrajectoryProblem) -> np.ndarray:
     return Bk.T @ Q @ Bk
 
 
+LINE_SEARCH_TRIALS = 4
+"""Trial points (step 1, ½, ¼, ⅛) before the SQP raises μ and solves its QP again."""
 GN_REFRESH_DECREASE = 1e-3
 """Relative decrease per iteration above which the SQP recomputes its Gauss–Newton Hessian."""
 
@@ -486,8 +488,10 @@ def solve_sqp(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
     r"""Sequential QP on the reduced problem: Gauss–Newton Hessian, exact gradient, line search.
 
     Each iteration solves the box QP  min_δ ∇Ĵᵀδ + ½ δᵀ(H + μI)δ,  lower ≤ α + δ ≤ upper  (qpOASES),
-    and backtracks on the true Ĵ (Armijo, c = 1e-4) along δ; μ (Levenberg–Marquardt) grows when a
-    step fails and shrinks after full steps. H is, by ``settings.sqp_hessian``:
+    and backtracks on the true Ĵ (Armijo, c = 1e-4; at most ``LINE_SEARCH_TRIALS`` points) along δ.
+    μ (Levenberg–Marquardt) grows tenfold when no trial passes, when only a shortened step does, or
+    when a full step achieves < ¼ of the decrease the QP predicted, and shrinks tenfold when it
+    achieves > ¾. H is, by ``settings.sqp_hessian``:
 
     - 'gauss-newton': from the tangents of the movement just simulated
       (:meth:`~hydrostat.control.trajectory.TrajectoryProblem.gauss_newton`), recomputed at each
@@ -541,13 +545,21 @@ def solve_sqp(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
             if not np.isfinite(slope) or slope >= 0:
                 mu = max(10 * mu, 1e-6 * top)
                 continue
+            # a few halvings only: each trial is a whole-movement simulation, and a step that needs many
+            # says the model is poor here, which the Levenberg–Marquardt μ mends at the cost of one QP
             step, accepted = 1.0, False
-            for _ in range(12):
+            for _ in range(LINE_SEARCH_TRIALS):
                 f_new = ev.value(alpha + step * d)
                 if np.isfinite(f_new) and f_new <= f + 1e-4 * step * slope:
                     accepted = True
                     break
                 step *= 0.5
+            predicted = -(slope + 0.5 * float(d @ (H @ d)))  # the QP model's decrease for the full step
+            if accepted and step == 1.0 and predicted > 0:
+                ratio = (f - f_new) / predicted
+                mu = max(mu / 10, mu_min) if ratio > 0.75 else 10 * mu if ratio < 0.25 else mu
+            elif accepted:
+                mu = max(10 * mu, 1e-6 * top)
             if not accepted:
                 mu = 10 * mu if mu > mu_min else 1e-4 * top
                 if mu > 1e6 * top:
@@ -564,7 +576,6 @@ def solve_sqp(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
             else:
                 H = _bfgs_update(H, new - alpha, g_new - g)
             alpha, f, g = new, f_new, g_new
-            mu = max(mu / 10, mu_min) if step == 1.0 else mu
     except KeyboardInterrupt:
         status, interrupted = "User_Requested_Stop", True
     interrupted |= monitor.stop_requested
