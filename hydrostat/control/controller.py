@@ -14,10 +14,25 @@ the activation problem of the terms (default: the paper's
 (w_m/2)‖v̄ − H_m a‖² + (w_a/2)‖a‖², 0 ≤ a ≤ 1) gives a, and the step is
 taken with the solution u₀ + H_u a — no second factorisation.
 
-Target velocity: v* = (p*(t_{k+1}) − p*(t_k)) / h, the central difference
-about the step's midpoint, which is what makes q_{k+1} = q_k + h u⁺ land on
-the target when tracking is exact; plus optional position feedback
-(p*(t_k) − p_k)/τ so that errors do not accumulate.
+Target velocity over the step [t_k, t_k + h] (:meth:`TrackingController.step_velocity`):
+
+* by default the mean velocity v̂* = (p*(t_k + h) − p*(t_k)) / h, the central
+  difference about the step's midpoint, which is what makes
+  q_{k+1} = q_k + h u⁺ land on the target when tracking is exact;
+* for a task that knows its velocity (``reference_velocity``, e.g. the
+  derivative of a marker task's spline) its value at the midpoint,
+  v̂* = ṗ*(t_k + h/2). For any C³ reference the two agree to second order,
+
+      (p*(t_k + h) − p*(t_k)) / h = ṗ*(t_k + h/2) + (h²/24) p⃛*(ξ),
+
+  whereas the derivative at the step's end, ṗ*(t_k + h) = mean + (h/2) p̈* +
+  O(h²), is only first order (it leads the movement by half a step). The
+  midpoint derivative is the spline's own velocity, not a difference of two
+  positions, and the O(h²) gap it leaves per step sums to at most
+  (h²/24)·|p̈*(T) − p̈*(0)| of position over a movement (micrometres at
+  h = 10 ms), which the position feedback removes.
+
+Plus optional position feedback (p*(t_k) − p_k)/τ so that errors do not accumulate.
 """
 from __future__ import annotations
 
@@ -96,12 +111,17 @@ class TrackingController:
     """Chooses each step's activations so that the targets follow a reference.
 
     ``reference(t)`` returns the target positions p*(t) (k,) in the rows of
-    ``targets``; ``terms`` default to the paper's objective from ``settings``.
+    ``targets``; ``terms`` default to the paper's objective from ``settings``;
+    ``reference_velocity(t)``, if given, the exact ṗ*(t) (k,) that the velocity
+    targets are taken from (module doc).
     """
 
     def __init__(self, sim: Simulator, targets: Targets, reference: Callable[[float], np.ndarray],
-                 terms: list[Term] | None = None, settings: ControllerSettings = ControllerSettings()):
+                 terms: list[Term] | None = None, settings: ControllerSettings = ControllerSettings(),
+                 reference_velocity: Callable[[float], np.ndarray] | None = None):
         self.sim, self.targets, self.reference, self.settings = sim, targets, reference, settings
+        self.reference_velocity = reference_velocity
+        """ṗ*(t) (k,) in the rows of ``targets``, or None: velocity targets by differences (module doc)."""
         disc = sim.disc
         J = targets.matrix(disc.n_nodes)
         self.J = J[:, disc.free_dofs_full].tocsr()  # target map on the free dofs
@@ -124,12 +144,9 @@ class TrackingController:
 
     @classmethod
     def for_task(cls, sim: Simulator, task, **kw) -> "TrackingController":
-        """Track a task's nodes in x, y and z (``task.nodes``, ``task.position(t)`` (n, 3)); a task with its
-        own target rows (``task.targets()`` and ``task.reference(t)``, e.g. markers) is tracked on those."""
-        if callable(getattr(task, "targets", None)) and callable(getattr(task, "reference", None)):
-            return cls(sim, task.targets(), task.reference, **kw)
-        targets = Targets.of_nodes(task.nodes)
-        return cls(sim, targets, lambda t: np.asarray(task.position(t)).ravel(), **kw)
+        """The controller on a task's target rows and references (:func:`task_reference`)."""
+        targets, reference, velocity = task_reference(task)
+        return cls(sim, targets, reference, reference_velocity=velocity, **kw)
 
     def exciter_max_force(self) -> np.ndarray:
         """Σ over an exciter's segments of F_max,seg, N (for effort terms)."""
@@ -138,13 +155,20 @@ class TrackingController:
             return np.zeros(0)
         return np.asarray(disc.excitation.T @ disc.segments.max_force).ravel()
 
-    def target_velocity(self, t: float, x: np.ndarray) -> np.ndarray:
+    def step_velocity(self, t: float) -> np.ndarray:
+        """v̂* (k,) over the step [t, t + h]: the mean velocity, or ṗ*(t + h/2) when the reference's
+        velocity is known (module doc)."""
         h = self.sim.settings.h
-        p_now, p_next = self.reference(t), self.reference(t + h)
-        v = (p_next - p_now) / h
+        if self.reference_velocity is None:
+            return (self.reference(t + h) - self.reference(t)) / h
+        return np.asarray(self.reference_velocity(t + 0.5 * h), dtype=float)
+
+    def target_velocity(self, t: float, x: np.ndarray) -> np.ndarray:
+        """v* = v̂* + (p*(t) − p)/τ (without the feedback term when τ is None)."""
+        v = self.step_velocity(t)
         tau = self.settings.feedback_time
         if tau is not None:
-            v = v + (p_now - self.targets.measure(x)) / tau
+            v = v + (self.reference(t) - self.targets.measure(x)) / tau
         return v
 
     def step(self, step_index: int | None = None) -> ControlStep:
@@ -188,3 +212,21 @@ class TrackingController:
         qp = self.solver.solve(H_m, v_bar, a_prev, step_index, v0=v0, p0=self.targets.measure(s0.x),
                                p_star=self.reference(s0.t + sim.settings.h), t=s0.t, **extra)
         return qp, x0 + H @ qp.a, v0 + H_m @ qp.a, t_response
+
+
+def task_reference(task) -> tuple[Targets, Callable[[float], np.ndarray], Callable[[float], np.ndarray] | None]:
+    """A task's target rows, p*(t) and ṗ*(t) (or None) in those rows.
+
+    A task with its own rows (``task.targets()`` and ``task.reference(t)``,
+    e.g. markers) is tracked on those; any other on its nodes in x, y and z
+    (``task.nodes``, ``task.position(t)`` (n, 3)). ``task.reference_velocity(t)``,
+    where a task has it, is the exact derivative of ``reference`` (a marker
+    task's spline); the built-in tasks have none and get differences.
+    """
+    if callable(getattr(task, "targets", None)) and callable(getattr(task, "reference", None)):
+        targets, reference = task.targets(), task.reference
+    else:
+        targets = Targets.of_nodes(task.nodes)
+        reference = lambda t: np.asarray(task.position(t)).ravel()  # noqa: E731
+    velocity = getattr(task, "reference_velocity", None)
+    return targets, reference, velocity if callable(velocity) else None

@@ -214,11 +214,11 @@ class HorizonController(TrackingController):
 
     def __init__(self, sim: Simulator, targets, reference, terms: list[Term] | None = None,
                  settings: ControllerSettings = ControllerSettings(), horizon: HorizonSettings = HorizonSettings(),
-                 n_steps: int | None = None):
+                 n_steps: int | None = None, reference_velocity=None):
         self.horizon = horizon
         h = sim.settings.h
         terms = list(terms) if terms is not None else default_horizon_terms(settings, horizon, h)
-        super().__init__(sim, targets, reference, terms, settings)
+        super().__init__(sim, targets, reference, terms, settings, reference_velocity)
         self.n_steps = n_steps
         """Steps of the movement (needed by end='shrink')."""
         self._problems: dict[int, tuple[CondensedQP, HorizonSolver]] = {}
@@ -249,10 +249,17 @@ class HorizonController(TrackingController):
         return N
 
     def stage_targets(self, t: float, x: np.ndarray, N: int) -> tuple[np.ndarray, np.ndarray]:
-        """v*_j and p*(t_{j+1}) for j < N (N, k); feedback on the first stage's velocity, as locally."""
+        """v*_j and p*(t_{j+1}) for j < N (N, k); feedback on the first stage's velocity, as locally.
+
+        v*_j is the velocity over stage j's step as in the local controller: (p*(t_{j+1}) − p*(t_j))/h,
+        or ṗ*(t_j + h/2) for a reference with a known velocity (:mod:`~hydrostat.control.controller`).
+        """
         h = self.sim.settings.h
         P = np.array([self.reference(t + j * h) for j in range(N + 1)])
-        V = (P[1:] - P[:-1]) / h
+        if self.reference_velocity is None:
+            V = (P[1:] - P[:-1]) / h
+        else:
+            V = np.array([self.reference_velocity(t + (j + 0.5) * h) for j in range(N)], dtype=float)
         V[0] = self.target_velocity(t, x)
         return V, P[1:]
 

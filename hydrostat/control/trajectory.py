@@ -17,8 +17,11 @@ this map: the reduced method simulates it, the full-space method transcribes
 R as constraints. (The tracking controller's step is its first Newton
 iterate, so a local run replayed under this map moves by O(h² ‖u‖/L) less.)
 
-Targets: p*(t_{j+1}) from the task, and v*_j = (p*(t_{j+1}) − p*(t_j))/h;
-no position feedback (the whole movement is planned).
+Targets: p*(t_{j+1}) from the task, and v*_j = (p*(t_{j+1}) − p*(t_j))/h, or
+ṗ*(t_j + h/2) for a task that knows its velocity (a marker task's spline
+derivative; :mod:`hydrostat.control.controller` compares the two); the
+task's own target rows where it has them (markers), else its nodes in x, y
+and z. No position feedback (the whole movement is planned).
 
 Control grid: with ``grid = None`` every step's activations are variables;
 with ``grid = Δ`` (a multiple of h that divides the movement) they are
@@ -45,10 +48,9 @@ from .. import validate
 from ..errors import HydrostatError
 from ..fe.implicit import ImplicitSolution, ImplicitStep
 from ..fe.step import Simulator
-from .controller import ControllerSettings
+from .controller import ControllerSettings, task_reference
 from .horizon import HorizonSettings, default_horizon_terms
 from .stages import StageTerms
-from .targets import Targets
 from .terms import Term
 
 OPTIMISERS = ("sqp", "lbfgsb", "ipopt")
@@ -167,7 +169,7 @@ class TrajectoryProblem:
         self.n_steps = K
         self.B = grid_matrix(K, h, settings.grid)
         self.n_knots = self.B.shape[1]
-        self.targets = Targets.of_nodes(task.nodes)
+        self.targets, ref, velocity = task_reference(task)
         self.terms = list(terms) if terms is not None else default_horizon_terms(controller, HorizonSettings(), h)
         names = list(sim.model.exciter_names)
         max_force = np.asarray(disc.excitation.T @ disc.segments.max_force).ravel() if disc.m else np.zeros(0)
@@ -184,11 +186,16 @@ class TrajectoryProblem:
         self.x0, self.u0 = x0, disc.reduce(sim.state.u.ravel())
         self.t0 = sim.state.t
         self.a_init = sim.state.a.copy() if len(sim.state.a) == self.m else np.zeros(self.m)
-        ref = lambda t: np.asarray(task.position(t)).ravel()  # noqa: E731
         self.reference = ref
         P = np.array([ref(self.t0 + (j + 1) * h) for j in range(K)])
-        P_prev = np.vstack([ref(self.t0)[None], P[:-1]])
-        self.stage_pi = self.stages.stage_data((P - P_prev) / h, P, self.t0)
+        if velocity is None:
+            P_prev = np.vstack([ref(self.t0)[None], P[:-1]])
+            V = (P - P_prev) / h
+        else:
+            V = np.array([velocity(self.t0 + (j + 0.5) * h) for j in range(K)], dtype=float)
+        self.stage_velocity = V
+        """v*_j (K, k), the stage velocity targets (module doc)."""
+        self.stage_pi = self.stages.stage_data(V, P, self.t0)
         lo, up = self.stages.bounds()
         lo, up = lo.reshape(K, self.m), up.reshape(K, self.m)
         # knot bounds: the tightest stage bounds (the terms' Bounds are the same at every stage)

@@ -41,8 +41,10 @@ by scipy's not-a-knot :class:`~scipy.interpolate.CubicSpline` (``smoothing
 minimising Σ (y_i − s(t_i))² + λ ∫ s''² dt; ``"auto"`` chooses λ by
 generalised cross-validation). The controller evaluates it at its own steps
 (any step, slower or faster sampling alike); :meth:`MarkerTask.velocity` is
-the spline's derivative. Before the first and after the last sample the
-position is held.
+the spline's derivative, and the controllers take each step's velocity
+target from it at the step's midpoint, ṗ*(t_k + h/2)
+(:mod:`hydrostat.control.controller` states why). Before the first and after
+the last sample the position is held (velocity zero).
 
 A marker's target rows are the trilinear interpolation of its element's
 nodes (:mod:`hydrostat.data.markers`); the point id of marker i is
@@ -146,7 +148,15 @@ class MarkerTask:
 
     def reference(self, t: float) -> np.ndarray:
         """p*(t) in the rows of :meth:`targets` (marker-major, the marker's axes)."""
-        p = self.position(t)
+        return self._rows(self.position(t))
+
+    def reference_velocity(self, t: float) -> np.ndarray:
+        """ṗ*(t), the spline's derivative, in the rows of :meth:`targets`; the controllers take their
+        velocity targets from it at each step's midpoint (:mod:`hydrostat.control.controller`)."""
+        return self._rows(self.velocity(t))
+
+    def _rows(self, p: np.ndarray) -> np.ndarray:
+        """(n, 3) per-marker values → the target rows (each marker's axes)."""
         return np.concatenate([p[i, ["xyz".index(c) for c in a]] for i, a in enumerate(self.axes)])
 
     def controller(self, sim, terms=None, settings=None):
@@ -158,7 +168,7 @@ class MarkerTask:
         if terms is None:
             terms = [MotionTarget(settings.w_m, node_weights={int(i): float(w) for i, w in zip(self.ids, self.weights)}),
                      L2(settings.w_a)]
-        return TrackingController(sim, self.targets(), self.reference, terms=terms, settings=settings)
+        return TrackingController.for_task(sim, self, terms=terms, settings=settings)
 
 
 def _fit(times: np.ndarray, y: np.ndarray, smoothing):

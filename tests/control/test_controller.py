@@ -4,7 +4,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from hydrostat.control.controller import ControllerSettings
+from hydrostat.control.controller import ControllerSettings, TrackingController
 from hydrostat.errors import HydrostatError
 from hydrostat.control.qp import QP_SOLVERS, ActivationProblem, ActivationSolver
 from hydrostat.output.run import TrackingWarning, replay, track
@@ -328,3 +328,70 @@ def test_direction_targets_are_projections_of_node_targets(moving):
     assert along.measure(sim.state.x)[0] == pytest.approx(sim.state.x[node] @ d / np.linalg.norm(d), abs=1e-15)
     with pytest.raises(HydrostatError, match="not in the mesh"):
         Targets.of_nodes([10 ** 6]).matrix(sim.disc.n_nodes)
+
+
+# -- velocity targets from a reference's own derivative --------------------------------------
+#: the sine marker path: amplitude (m), angular frequency (rad/s), sampling interval (s)
+_SINE = (5e-3, 2 * np.pi * 2.0, 0.005)
+_SINE_DIRECTION = np.array([0.6, 0.0, 0.8])
+
+
+def _sine_task(model):
+    """A marker task sampled at 200 Hz from p(t) = X + A sin(ωt) d, whose velocity Aω cos(ωt) d is known."""
+    from hydrostat.data.markers import locate
+    from hydrostat.data.taskfile import MarkerTask
+
+    A, w, dt = _SINE
+    mesh = model.mesh
+    X = mesh.nodes[mesh.elements[-1]].mean(axis=0)
+    mk = locate(mesh, X, "m")
+    times = np.arange(0.0, 0.6 + 1e-9, dt)
+    samples = X + A * np.sin(w * times)[:, None, None] * _SINE_DIRECTION
+    task = MarkerTask("sine", (mk,), mesh.elements[[mk.element]], mk.weights()[None], np.array([mesh.n_nodes]),
+                      times, samples, 0.6, ("xyz",), np.ones(1))
+    return task, lambda t: A * w * np.cos(w * np.asarray(t))[..., None] * _SINE_DIRECTION
+
+
+def test_velocity_targets_are_the_spline_derivative_at_each_step_midpoint():
+    """Local, horizon and whole-movement targets all take ṗ*(t + h/2) from the spline.
+
+    Tolerance: the interpolating cubic spline's derivative error is about
+    (1/24) Δ³ max|p⁗| = (1/24) Δ³ A ω⁴ (6.5e-7 m/s here; ×3 for the not-a-knot
+    end conditions). Differencing the positions instead would be off by
+    (h²/24) A ω³ ≈ 4e-5 m/s, so the check tells the two apart.
+    """
+    from hydrostat.control.horizon import HorizonController, HorizonSettings
+    from hydrostat.control.trajectory import TrajectoryProblem
+
+    model = beam(divisions=(6, 2, 2))
+    task, v_exact = _sine_task(model)
+    A, w, dt = _SINE
+    tol = 3 * dt ** 3 * A * w ** 4 / 24
+    settings = ControllerSettings(w_a=1e-5, feedback_time=None)
+    sim = Simulator(model)
+    h = sim.settings.h
+    ctl = task.controller(sim, settings=settings)
+    for t in (0.1, 0.245, 0.37, 0.495):
+        v = ctl.target_velocity(t, sim.state.x)
+        assert np.abs(v - v_exact(t + h / 2)).max() < tol
+    for t in (0.245, 0.495):  # midpoints where |p⃛| = Aω³ is largest
+        mean = (task.reference(t + h) - task.reference(t)) / h
+        assert np.abs(mean - v_exact(t + h / 2)).max() > 10 * tol  # what differencing would give
+    hz = HorizonController.for_task(sim, task, settings=settings, horizon=HorizonSettings(n_stages=4))
+    V, _ = hz.stage_targets(0.1, sim.state.x, 4)
+    assert np.abs(V - v_exact(0.1 + h * (np.arange(4) + 0.5))).max() < tol
+    pb = TrajectoryProblem(Simulator(model), task, controller=settings, steps=50)
+    assert pb.targets.labels == ctl.targets.labels  # the markers' rows, not node rows
+    assert np.abs(pb.stage_velocity[5:45] - v_exact(h * (np.arange(5, 45) + 0.5))).max() < tol
+
+
+def test_built_in_tasks_keep_differenced_velocity_targets():
+    """A task without a velocity gets exactly (p*(t + h) − p*(t))/h, bit for bit."""
+    model = beam(divisions=(6, 2, 2))
+    sim = Simulator(model)
+    ctl = TrackingController.for_task(sim, get_task("upward-bending", model),
+                                      settings=ControllerSettings(feedback_time=None))
+    assert ctl.reference_velocity is None
+    h = sim.settings.h
+    for t in (0.0, 0.13, 0.5, 0.99):
+        assert np.array_equal(ctl.target_velocity(t, sim.state.x), (ctl.reference(t + h) - ctl.reference(t)) / h)
