@@ -76,6 +76,36 @@ class MeshFile:
     point_data: dict[str, np.ndarray] = field(default_factory=dict)
     turned: int = 0
     """Number of elements that were numbered with the opposite orientation and turned."""
+    node_map: np.ndarray | None = None
+    """After :meth:`drop_orphans`: the new index of each node of the file (−1: dropped); else None."""
+
+    @property
+    def n_file_nodes(self) -> int:
+        """Nodes in the file's own numbering (the one a model file's index lists use)."""
+        return self.mesh.n_nodes if self.node_map is None else len(self.node_map)
+
+    @property
+    def dropped(self) -> np.ndarray:
+        """File indices of the nodes :meth:`drop_orphans` removed (empty if none or not called)."""
+        return np.zeros(0, np.int64) if self.node_map is None else np.flatnonzero(self.node_map < 0)
+
+    def drop_orphans(self) -> "MeshFile":
+        """This mesh without the nodes that belong to no element (e.g. Gmsh geometry points).
+
+        The kept nodes stay in file order, numbered 0 … n'−1: new = cumsum(kept) − 1, so
+        elements are ``node_map[elements]``; node sets keep their kept members (renumbered), point
+        data and node labels their kept rows. Element numbering, element sets and cell data do
+        not change.
+        """
+        keep = self.mesh.nodes_in_elements()
+        new = np.where(keep, np.cumsum(keep) - 1, -1).astype(np.int64)
+        labels = self.mesh.node_labels
+        mesh = HexMesh(self.mesh.nodes[keep], new[self.mesh.elements],
+                       node_labels=None if labels is None else np.asarray(labels)[keep],
+                       element_labels=self.mesh.element_labels)
+        sets = {k: new[v][new[v] >= 0] for k, v in self.node_sets.items()}
+        pdata = {k: np.asarray(v)[keep] for k, v in self.point_data.items()}
+        return MeshFile(self.path, mesh, sets, self.element_sets, self.cell_data, pdata, self.turned, new)
 
 
 def read_mesh(path: str | Path) -> MeshFile:

@@ -4,6 +4,7 @@ A complete example (every key but ``mesh`` is optional; units SI)::
 
     name = "arm"
     mesh = "arm.msh"                 # any hexahedral mesh meshio reads, relative to this file
+    drop_orphan_nodes = false        # true: drop mesh nodes in no element (see below)
     density = 1040.0                 # kg/m³
     mass = "lumped"                  # or "consistent"
     gravity = [0.0, 0.0, 0.0]        # m/s²
@@ -72,6 +73,19 @@ Several exciter sets (e.g. a tongue's bilateral and unilateral sets) go in
 model's name with that set) and their own ``[[exciter_set.exciter]]``;
 ``default_exciters`` names the one used when none is asked for.
 
+Node indices in the file (``[node_sets]`` lists, ``[fixed].nodes``,
+``fascicles``) are the mesh file's point indices. A node that belongs to no
+element (Gmsh writes its geometry points, e.g. arc centres, as such nodes)
+would have no mass: unless it is fixed (an attachment point outside the
+body, as the tongue's styloid), the file is refused, naming the option
+``drop_orphan_nodes = true``. With it such nodes are removed and the others
+renumbered in file order (:meth:`~hydrostat.data.meshfile.MeshFile.drop_orphans`):
+index lists are mapped to the new numbering, the mesh file's node sets keep
+their kept members, selectors see only the kept nodes; an index list (fixed
+nodes, a node set, a fascicle) naming a dropped node is refused, naming key
+and node. The count dropped is warned (:class:`OrphanNodesWarning`) and
+shown by ``hydrostat show`` (``model.source["dropped_nodes"]``).
+
 Fibres given as cell data or a field are turned into fascicles along mesh
 lines as :mod:`hydrostat.data.fibres` documents. Errors name the file, the
 key (``muscle[2].tag``) and, where the key is found in the text, its line.
@@ -82,6 +96,7 @@ import json
 import math
 import re
 import tomllib
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -97,11 +112,15 @@ from .fibres import fascicles_from_directions, field_directions
 from .meshfile import MeshFile, read_mesh, write_mesh
 
 MATERIALS = {"mooney-rivlin": MooneyRivlin, "neo-hookean": NeoHookean}
-_TOP = {"name", "mesh", "density", "mass", "gravity", "material", "incompressibility", "damping", "passive_fibres",
+_TOP = {"name", "mesh", "drop_orphan_nodes", "density", "mass", "gravity", "material", "incompressibility", "damping", "passive_fibres",
         "node_sets", "fixed", "muscle", "exciter", "exciter_set", "default_exciters", "format"}
 _MUSCLE = {"name", "max_force", "elements", "element_set", "tag", "value", "fascicles", "fibres"}
 _SELECTOR = re.compile(r"\s*([xyz])\s*(<=|>=|<|>)\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*")
 FORMAT = "hydrostat-model 1"
+
+
+class OrphanNodesWarning(UserWarning):
+    """Nodes in no element were dropped from a model file's mesh (``drop_orphan_nodes = true``)."""
 
 
 # -- reading --------------------------------------------------------------------------------
@@ -127,7 +146,7 @@ class _Doc:
         ``[[muscle]]`` header or ``[fixed]`` table, then the first ``tag =`` line after it."""
         start, end = 0, len(self.lines)
         for part in key.split("."):
-            m = re.fullmatch(r"(\w+)(?:\[(\d+)\])?", part)
+            m = re.fullmatch(r"(\w+)(?:\[(\d+)\])?(?:\[\d+\])*", part)  # fascicles[0][1]: the fascicles line
             if not m:
                 return None
             name, n = m.group(1), m.group(2)
@@ -198,6 +217,29 @@ def _indices(doc: _Doc, value, key: str, n: int, what: str) -> np.ndarray:
     return arr
 
 
+def _node_indices(doc: _Doc, mf: MeshFile, value, key: str) -> np.ndarray:
+    """Node indices of the file's numbering → the model's (after dropped orphans, if any)."""
+    arr = _indices(doc, value, key, mf.n_file_nodes, "node")
+    if mf.node_map is None:
+        return arr
+    new = mf.node_map[arr]
+    bad = np.flatnonzero(new < 0)
+    if len(bad):
+        raise doc.error(f"{key}[{int(bad[0])}]", f"node {int(arr[bad[0]])} belongs to no element, and "
+                        "drop_orphan_nodes = true drops it; a fixed attachment point outside the body (and the "
+                        "fascicles ending there) needs drop_orphan_nodes = false, anything else a node of an element")
+    return new
+
+
+def _orphans(doc: _Doc, mf: MeshFile, drop: bool, fixed: np.ndarray) -> None:
+    """Refuse nodes in no element that are not fixed (they would have no mass) unless dropped."""
+    loose = np.setdiff1d(np.flatnonzero(~mf.mesh.nodes_in_elements()), fixed)
+    if len(loose) and not drop:
+        raise doc.error("mesh", f"{len(loose)} node(s) of the mesh belong to no element and are not fixed "
+                                f"(first: node {mf.mesh.node_name(int(loose[0]))}), so they would have no mass; "
+                                "set drop_orphan_nodes = true to drop them (e.g. Gmsh geometry points) or fix them")
+
+
 def select(doc: _Doc, nodes: np.ndarray, selector, key: str) -> np.ndarray:
     """Nodes whose coordinates satisfy ``"x < 0.002 and z >= 0"``; nothing selected is an error."""
     text = _str(doc, selector, key)
@@ -218,9 +260,8 @@ def select(doc: _Doc, nodes: np.ndarray, selector, key: str) -> np.ndarray:
 
 
 def _node_set(doc: _Doc, mf: MeshFile, value, key: str, named: dict) -> np.ndarray:
-    n = mf.mesh.n_nodes
     if isinstance(value, list):
-        return _indices(doc, value, key, n, "node")
+        return _node_indices(doc, mf, value, key)
     if isinstance(value, dict):
         _known(doc, value, {"set", "where"}, key)
         if len(value) != 1:
@@ -291,7 +332,7 @@ def _fascicles(doc: _Doc, mf: MeshFile, m: dict, key: str, name: str, els) -> li
             raise doc.error(f"{key}.fascicles", "must be a non-empty list of node chains")
         out = []
         for j, f in enumerate(fas):
-            chain = _indices(doc, f, f"{key}.fascicles[{j}]", mf.mesh.n_nodes, "node")
+            chain = _node_indices(doc, mf, f, f"{key}.fascicles[{j}]")
             if len(chain) < 2:
                 raise doc.error(f"{key}.fascicles[{j}]", f"a fascicle needs at least two nodes, got {f!r}")
             out.append(chain)
@@ -385,6 +426,15 @@ def read_model(path: str | Path, exciters: str | None = None) -> Model:
         mf = read_mesh(mesh_path)
     except DataFileError as exc:
         raise doc.error("mesh", str(exc)) from exc
+    drop = d.get("drop_orphan_nodes", False)
+    if not isinstance(drop, bool):
+        raise doc.error("drop_orphan_nodes", f"must be true or false, got {drop!r}")
+    if drop:
+        mf = mf.drop_orphans()
+        if len(mf.dropped):
+            warnings.warn(f"{path.name}: dropped {len(mf.dropped)} node(s) of {mesh_path.name} that belong to no "
+                          f"element (drop_orphan_nodes = true; first: node {int(mf.dropped[0])} of the file)",
+                          OrphanNodesWarning, stacklevel=2)
     mesh = mf.mesh
     kw: dict = {"name": _str(doc, d.get("name", path.stem), "name")}
     if "density" in d:
@@ -427,7 +477,7 @@ def read_model(path: str | Path, exciters: str | None = None) -> Model:
     _known(doc, fixed_t, {"nodes", "sets", "where"}, "fixed")
     parts = [np.zeros(0, dtype=np.int64)]
     if "nodes" in fixed_t:
-        parts.append(_indices(doc, fixed_t["nodes"], "fixed.nodes", mesh.n_nodes, "node"))
+        parts.append(_node_indices(doc, mf, fixed_t["nodes"], "fixed.nodes"))
     for key in ("sets", "where"):
         vals = fixed_t.get(key, [])
         vals = vals if isinstance(vals, list) else [vals]
@@ -435,6 +485,7 @@ def read_model(path: str | Path, exciters: str | None = None) -> Model:
             k = f"fixed.{key}[{i}]"
             parts.append(_named_nodes(doc, mf, v, k, named) if key == "sets" else select(doc, mesh.nodes, v, k))
     kw["fixed_nodes"] = np.unique(np.concatenate(parts))
+    _orphans(doc, mf, drop, kw["fixed_nodes"])
     kw["node_sets"] = named
     groups = []
     muscles = d.get("muscle", [])
@@ -490,6 +541,8 @@ def read_model(path: str | Path, exciters: str | None = None) -> Model:
 
     # what a run records of where the model came from: replay and resume refuse changed files
     model.source = {"spec": str(path), "files": {path.name: file_hash(path), mesh_path.name: file_hash(mesh_path)}}
+    if mf.node_map is not None:
+        model.source["dropped_nodes"] = int(len(mf.dropped))
     return model
 
 

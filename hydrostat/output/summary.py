@@ -32,7 +32,9 @@ def model_summary(model: Model) -> dict[str, Any]:
     Keys: ``model``, ``nodes``, ``elements``, ``dof``, ``constraints``,
     ``fixed_nodes``, ``fascicles``, ``segments``, ``max_force`` (sum of the
     group forces, N), ``volume`` (rest, m³), ``node_sets`` (name → size),
-    ``exciters`` (names) and ``groups``: one dict per group with ``name``,
+    ``exciters`` (names), ``dropped_nodes`` (mesh nodes in no element that a
+    model file's ``drop_orphan_nodes = true`` removed; 0 otherwise) and
+    ``groups``: one dict per group with ``name``,
     ``base``, ``fascicles``, ``segments``, ``max_force`` (the group's F_max,
     N) and ``elements`` (its element count, or None when it has none).
     """
@@ -59,6 +61,7 @@ def model_summary(model: Model) -> dict[str, Any]:
         "volume": float(np.sum(model.mesh.element_volumes())),
         "node_sets": {k: int(len(v)) for k, v in model.node_sets.items()},
         "exciters": list(model.exciter_names),
+        "dropped_nodes": int((model.source or {}).get("dropped_nodes", 0)),
         "groups": groups,
     }
 
@@ -81,6 +84,8 @@ def summary_markdown(model: Model | dict[str, Any]) -> str:
         f"| fascicles | {s['fascicles']} |",
         f"| fibre segments | {s['segments']} |",
     ]
+    if s.get("dropped_nodes"):
+        lines.append(f"| orphan nodes dropped (in no element) | {s['dropped_nodes']} |")
     for name, n in s["node_sets"].items():
         lines.append(f"| node set `{name}` | {n} |")
     lines += [

@@ -201,3 +201,89 @@ def test_model_file_fuzz_raises_only_named_errors(tmp_path_factory, line, value,
         assert "toml" in str(e) or "vtu" in str(e)
     except HydrostatError as e:  # pragma: no cover - every error should come out named by the reader
         pytest.fail(f"unnamed error: {e}")
+
+
+# -- meshes with nodes in no element (Gmsh geometry points) ----------------------------------
+def _orphan_mesh(tmp_path):
+    """A 3×1×1 block written as Gmsh 2.2 with three points in no element (first, among and after the
+    body's nodes); returns the block and the file index of each of its nodes."""
+    m = box((0.03, 0.01, 0.01), (3, 1, 1))
+    orphans = {0: [0.015, 0.005, 0.02], 9: [-0.01, 0.0, 0.0], m.n_nodes + 2: [0.05, 0.0, 0.0]}
+    n_file = m.n_nodes + len(orphans)
+    file_index = np.array([i for i in range(n_file) if i not in orphans])
+    points = np.zeros((n_file, 3))
+    points[file_index] = m.nodes
+    for i, p in orphans.items():
+        points[i] = p
+    cells = [("hexahedron", file_index[m.elements])]
+    data = {"gmsh:physical": [np.ones(m.n_elements, int)], "gmsh:geometrical": [np.ones(m.n_elements, int)]}
+    meshio.Mesh(points, cells, cell_data=data).write(tmp_path / "block.msh", file_format="gmsh22", binary=False)
+    return m, file_index, sorted(orphans)
+
+
+def _orphan_file(tmp_path, file_index, drop: bool | None, fixed: str, chain: str) -> os.PathLike:
+    head = "" if drop is None else f"drop_orphan_nodes = {'true' if drop else 'false'}\n"
+    return _write(tmp_path, head + f'''
+[node_sets]
+end = {[int(i) for i in file_index[[3, 7]]]}
+
+[fixed]
+{fixed}
+
+[[muscle]]
+name = "LONG"
+max_force = 1.0
+fascicles = [{chain}]
+''', mesh="block.msh")
+
+
+def test_orphan_nodes_are_refused_by_default_naming_the_option(tmp_path):
+    m, fi, orphans = _orphan_mesh(tmp_path)
+    x0 = [int(i) for i in fi[np.flatnonzero(m.nodes[:, 0] < 1e-9)]]
+    for drop in (None, False):
+        path = _orphan_file(tmp_path, fi, drop, f"nodes = {x0}", str([int(i) for i in fi[[1, 2, 3]]]))
+        with pytest.raises(DataFileError, match=r"m\.toml, mesh \(line 1\): 3 node\(s\) of the mesh belong to no "
+                                                r"element.*first: node 0\).*set drop_orphan_nodes = true"):
+            read_model(path)
+    # fixed, a point outside the body stays (like the tongue's styloid), as before the option existed
+    path = _orphan_file(tmp_path, fi, False, f"nodes = {x0 + orphans}", str([int(i) for i in fi[[1, 2, 3]]]))
+    assert read_model(path).mesh.n_nodes == len(fi) + 3
+
+
+def test_dropped_orphan_nodes_renumber_everything_consistently(tmp_path):
+    from hydrostat.data.modelfile import OrphanNodesWarning
+    from hydrostat.output.summary import model_summary, summary_markdown
+
+    m, fi, orphans = _orphan_mesh(tmp_path)
+    x0 = np.flatnonzero(m.nodes[:, 0] < 1e-9)
+    chain = [1, 2, 3]  # along x at y = 0, z = 0 in the block's numbering (skips file point 9 between them)
+    path = _orphan_file(tmp_path, fi, True, f'nodes = {[int(i) for i in fi[x0[:2]]]}\nwhere = ["x < 1e-9"]',
+                        str([int(i) for i in fi[chain]]))
+    with pytest.warns(OrphanNodesWarning, match=r"m\.toml: dropped 3 node\(s\) of block\.msh .*first: node 0 "):
+        model = read_model(path)
+    assert np.array_equal(model.mesh.nodes, m.nodes) and np.array_equal(model.mesh.elements, m.elements)
+    # the selector sees only kept nodes: the dropped point at x = −0.01 would have matched it
+    assert np.array_equal(model.fixed_nodes, x0)
+    assert np.array_equal(model.node_sets["end"], [3, 7])
+    assert np.array_equal(model.muscles.groups[0].fascicles[0], chain)
+    assert model_summary(model)["dropped_nodes"] == 3
+    assert "| orphan nodes dropped (in no element) | 3 |" in summary_markdown(model)
+
+
+@pytest.mark.parametrize("where, text", [
+    ("fixed", r"fixed\.nodes\[1\] \(line \d+\): node 9 belongs to no element, and drop_orphan_nodes = true drops"),
+    ("fascicle", r"muscle\[0\]\.fascicles\[0\]\[1\] \(line \d+\): node 9 belongs to no element"),
+])
+def test_a_reference_to_a_dropped_node_is_refused(tmp_path, where, text):
+    m, fi, orphans = _orphan_mesh(tmp_path)
+    fixed = [int(fi[0]), 9] if where == "fixed" else [int(fi[0])]
+    chain = [int(fi[1]), 9, int(fi[2])] if where == "fascicle" else [int(fi[1]), int(fi[2])]
+    with pytest.raises(DataFileError, match=text), pytest.warns(Warning):
+        read_model(_orphan_file(tmp_path, fi, True, f"nodes = {fixed}", str(chain)))
+
+
+def test_drop_orphan_nodes_must_be_a_boolean(tmp_path):
+    _, fi, _ = _orphan_mesh(tmp_path)
+    path = _write(tmp_path, 'drop_orphan_nodes = "yes"\n', mesh="block.msh")
+    with pytest.raises(DataFileError, match=r"drop_orphan_nodes \(line 2\): must be true or false"):
+        read_model(path)
