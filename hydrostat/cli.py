@@ -256,6 +256,8 @@ def cmd_track(args) -> int:
         print(f"\nhydrostat: interrupted; {saved} step(s) saved in {out}. Continue with:\n"
               f"  hydrostat {shlex.join(argv)}", file=sys.stderr)
         return 130
+    if args.sto:
+        record.save_sto(out)
     if not args.no_figures:
         status = _figures(model, record, out, animation=not args.no_animation)
     _print_run(record, out)
@@ -480,6 +482,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "(recorded in the run; never for h, model or task)")
     s.add_argument("--allow-free", action="store_true", help="accept a model without fixed nodes (a free body)")
     s.add_argument("--no-frames", action="store_true", help="do not write the ParaView time series")
+    s.add_argument("--sto", action="store_true", help="also write activations.sto (OpenSim storage format)")
     s.add_argument("--no-figures", action="store_true", help="do not draw the run's figures")
     s.add_argument("--no-animation", action="store_true", help="draw the figures but not the animation")
     s.add_argument("--quiet", action="store_true")

@@ -53,3 +53,18 @@ def test_show_prints_the_summary_and_writes_picture_and_vtu(tmp_path, capsys):
 
     mesh = meshio.read(vtu)
     assert {c.type for c in mesh.cells} == {"hexahedron", "line"}
+
+
+def test_track_sto_writes_the_activations_in_opensim_storage_format(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["track", "upward-bending", "--model", "beam", "--steps", "3", "--quiet", "--out", str(out),
+                 "--no-figures", "--no-frames", "--sto"]) == 0
+    lines = (out / "activations.sto").read_text().splitlines()
+    end = lines.index("endheader")
+    header = dict(line.split("=") for line in lines[1:end])
+    assert header == {"version": "1", "nRows": "3", "nColumns": str(len(lines[end + 1].split("\t"))),
+                      "inDegrees": "no"}
+    sto = np.array([[float(v) for v in row.split("\t")] for row in lines[end + 2:]])
+    csv = np.genfromtxt(out / "activations.csv", delimiter=",", names=True)
+    assert lines[end + 1].split("\t") == list(csv.dtype.names)
+    assert np.array_equal(sto, np.column_stack([csv[n] for n in csv.dtype.names]))

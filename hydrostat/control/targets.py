@@ -112,8 +112,23 @@ class Targets:
     @property
     def target_nodes(self) -> np.ndarray:
         """The distinct point ids (nodes for node targets), in first-appearance order."""
+        return self.nodes[self._first_rows()]
+
+    @property
+    def point_names(self) -> list[str]:
+        """A name per distinct point (its rows' label without the axis, e.g. ``"338"`` or ``"tip"``)."""
+        return [self.labels[r].rpartition(".")[0] or self.labels[r] for r in self._first_rows()]
+
+    def points(self, x: np.ndarray) -> np.ndarray:
+        """Positions (P, 3) of the distinct points, in :attr:`target_nodes` order, for nodal positions x (N, 3):
+        p = Σ_j c_j x_{n_j} over the point's support (all three axes, whichever its rows measure)."""
+        first = self._first_rows()
+        support, coef = self._rows()
+        return np.einsum("kp,kpi->ki", coef[first], x[support[first]])
+
+    def _first_rows(self) -> np.ndarray:
         _, first = np.unique(self.nodes, return_index=True)
-        return self.nodes[np.sort(first)]
+        return np.sort(first)
 
     def _rows(self) -> tuple[np.ndarray, np.ndarray]:
         if self.support is None:

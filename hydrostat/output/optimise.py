@@ -25,7 +25,7 @@ from ..control.trajectory_solvers import (Monitor, OptimisationResult, solve_ful
 from ..errors import HydrostatError
 from ..fe.step import Simulator
 from .io import write_json, write_npz
-from .run import RunRecord, track
+from .run import RunRecord, _Frames, track
 
 CHECKPOINT = "optimisation_checkpoint.npz"
 
@@ -165,11 +165,9 @@ def optimise(sim: Simulator, task, terms=None, settings: TrajectorySettings = Tr
                   objective_start=np.array(j_start))
         record.save(out)
         if frames:
-            from .vtk import TimeSeriesWriter
-
-            writer = TimeSeriesWriter(out / "frames.pvd", sim.model)
-            for k, (t, x) in enumerate(zip(record.times, record.positions)):
-                writer.append(t, x, record.activations[k - 1] if k else None)
+            writer = _Frames(out, sim.model, problem.targets, task, record)  # writes the first state
+            for k in range(1, len(record.times)):
+                writer.append(record.times[k], record.positions[k], record.activations[k - 1])
         write_json(out / "optimisation.json", {**result.as_dict(), "objective_warm_start_source": source,
                                                "n_variables": problem.n_variables, "n_steps": problem.n_steps,
                                                "grid_s": settings.grid})

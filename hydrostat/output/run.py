@@ -16,6 +16,9 @@ removes outputs that no longer match the record):
 
 - ``activations.csv``: ``time`` (start of the step in which the activation
   acts), then one column per exciter, named as the exciter.
+- ``activations.sto`` (only with ``hydrostat track --sto`` or
+  :meth:`RunRecord.save_sto`): the same columns, tab-separated, as an
+  OpenSim storage file (a header ending in ``endheader``, ``inDegrees=no``).
 - ``tracking.csv``: ``time``, ``error_m`` (RMS over target nodes of the
   position error), ``solver``, then ``target_<row>`` and ``actual_<row>``
   for every target row (e.g. ``target_338.x``).
@@ -26,6 +29,9 @@ removes outputs that no longer match the record):
 - ``trajectory.npz``: times, all nodal positions, the last velocities,
   activations, targets (the whole record in one file, for users).
 - ``frames.pvd`` + ``frames/``: the mesh and fibres per step for ParaView.
+- ``points.pvd`` + ``points/``: beside them, the tracked points (target nodes
+  or markers) and their targets per step as a point set
+  (:func:`hydrostat.output.vtk.points_mesh`: ``kind`` 0 actual, 1 target).
 """
 from __future__ import annotations
 
@@ -249,6 +255,20 @@ class RunRecord:
         for t, a in zip(self.times, self.activations):
             w.writerow([f"{t:.6f}"] + [f"{v:.9g}" for v in a])
         return buf.getvalue().encode()
+
+    def save_sto(self, out: str | Path) -> Path:
+        """Write ``activations.sto`` in run directory ``out``: the activations as an OpenSim storage file
+        (module docstring), for OpenSim's tools and plots; returns its path."""
+        path = Path(out) / "activations.sto"
+        write_atomic(path, self._activations_sto())
+        return path
+
+    def _activations_sto(self) -> bytes:
+        rows = [[f"{t:.6f}"] + [f"{v:.9g}" for v in a] for t, a in zip(self.times, self.activations)]
+        head = [f"{self.task} activations", "version=1", f"nRows={len(rows)}",
+                f"nColumns={len(self.exciter_names) + 1}", "inDegrees=no", "endheader"]
+        lines = head + ["\t".join(["time"] + self.exciter_names)] + ["\t".join(r) for r in rows]
+        return ("\n".join(lines) + "\n").encode()
 
     def _tracking_csv(self) -> bytes:
         buf = io.StringIO()
@@ -482,7 +502,7 @@ def track(sim: Simulator, task, out: str | Path | None = None, settings: Control
         record.targets.append(ctl.reference(sim.state.t))
         record.actual.append(ctl.targets.measure(sim.state.x))
         record.velocity = sim.state.u.copy()
-    writer = _frames(out, sim.model, record) if (frames and out is not None) else None
+    writer = _Frames(out, sim.model, ctl.targets, task, record) if (frames and out is not None) else None
     todo = range(record.n_steps, n_steps)
     bar = None
     if progress:
@@ -517,13 +537,29 @@ def track(sim: Simulator, task, out: str | Path | None = None, settings: Control
     return record
 
 
-def _frames(out, model, record):
-    from .vtk import TimeSeriesWriter
+class _Frames:
+    """A run's ParaView series: ``frames.pvd`` (mesh and fibres) and ``points.pvd`` (the tracked points and their
+    targets, in 3-D, when the task gives a position per point of the controller's targets)."""
 
-    writer = TimeSeriesWriter(Path(out) / "frames.pvd", model)
-    if not writer.times:
-        writer.append(record.times[0], record.positions[0], None)
-    return writer
+    def __init__(self, out, model, targets, task, record):
+        from .vtk import PointSeriesWriter, TimeSeriesWriter
+
+        self.mesh = TimeSeriesWriter(Path(out) / "frames.pvd", model)
+        self.targets, self.task = targets, task
+        fits = np.shape(task.position(record.times[0])) == (len(targets.target_nodes), 3)
+        self.points = PointSeriesWriter(Path(out) / "points.pvd", targets.point_names) if fits else None
+        if not self.mesh.times:
+            self.mesh.append(record.times[0], record.positions[0], None)
+        if self.points is not None and not self.points.times:
+            self._points(record.times[0], record.positions[0])
+
+    def _points(self, t, x):
+        self.points.append(t, self.targets.points(np.asarray(x)), np.asarray(self.task.position(t), dtype=float))
+
+    def append(self, t, x, a):
+        self.mesh.append(t, x, a)
+        if self.points is not None:
+            self._points(t, x)
 
 
 def _diff(a, b, prefix: str = "") -> list[tuple[str, object, object]]:

@@ -30,6 +30,10 @@ name                   on      meaning
 
 Group names travel as field data: one array ``group:NAME`` and one
 ``base_group:NAME`` per group, each holding its index.
+
+Beside the mesh, :class:`PointSeriesWriter` writes the tracked points (target
+nodes or markers) and their targets as a point set per frame
+(:func:`points_mesh`); a tracking run's ``points.pvd`` is one.
 """
 from __future__ import annotations
 
@@ -209,21 +213,20 @@ def read_pvd(path: str | Path) -> list[tuple[float, str]]:
     return out
 
 
-class TimeSeriesWriter:
-    """Stream frames of a run to ParaView: ``<name>.pvd`` plus ``<name>/<name>_NNNNNN.vtu``.
+class _Series:
+    """Stream frames to ParaView: ``<name>.pvd`` plus ``<name>/<name>_NNNNNN.vtu``.
 
-    Each :meth:`append` writes one .vtu and then rewrites the .pvd
-    atomically, so the collection always lists complete frames only and a
-    run can be watched (or killed) while it writes. Opening a writer on an
-    existing .pvd resumes it: earlier frames are kept, new frames get new
-    numbers; a frame at time t replaces the frames at or after t (a run
-    restarted from an earlier state supersedes what followed it).
+    Each frame writes one .vtu and then rewrites the .pvd atomically, so the
+    collection always lists complete frames only and a run can be watched (or
+    killed) while it writes. Opening a series on an existing .pvd resumes it:
+    earlier frames are kept, new frames get new numbers; a frame at time t
+    replaces the frames at or after t (a run restarted from an earlier state
+    supersedes what followed it).
     """
 
-    def __init__(self, path: str | Path, model: Model):
+    def __init__(self, path: str | Path):
         path = Path(path)
         self.path = path if path.suffix == ".pvd" else path.with_suffix(".pvd")
-        self.model = model
         self.frame_dir = self.path.with_suffix("")
         self.entries: list[tuple[float, str]] = read_pvd(self.path) if self.path.exists() else []
         self._next = 1 + max((self._index(f) for _, f in self.entries), default=-1)
@@ -236,16 +239,70 @@ class TimeSeriesWriter:
     def times(self) -> list[float]:
         return [t for t, _ in self.entries]
 
-    def append(self, t: float, x: np.ndarray | None = None, activations: np.ndarray | None = None,
-               point_data: Mapping[str, np.ndarray] | None = None,
-               cell_data: Mapping[str, np.ndarray] | None = None) -> Path:
-        """Write the frame at time ``t`` (arguments as :func:`write_vtu`); returns its .vtu path."""
+    def _add(self, t: float, write) -> Path:
+        """The frame at time ``t``, written by ``write(path)``; returns its .vtu path."""
         t = float(t)
         if not np.isfinite(t):
             raise HydrostatError(f"frame time must be finite, got {t}")
         name = f"{self.frame_dir.name}/{self.frame_dir.name}_{self._next:06d}.vtu"
-        out = write_vtu(self.path.parent / name, self.model, x, activations, point_data, cell_data)
+        out = write(self.path.parent / name)
         self._next += 1
         self.entries = [e for e in self.entries if e[0] < t] + [(t, name)]
         write_pvd(self.path, self.entries)
         return out
+
+
+class TimeSeriesWriter(_Series):
+    """The model's mesh and fibres per frame (:func:`write_vtu`), as a resumable series (:class:`_Series`)."""
+
+    def __init__(self, path: str | Path, model: Model):
+        super().__init__(path)
+        self.model = model
+
+    def append(self, t: float, x: np.ndarray | None = None, activations: np.ndarray | None = None,
+               point_data: Mapping[str, np.ndarray] | None = None,
+               cell_data: Mapping[str, np.ndarray] | None = None) -> Path:
+        """Write the frame at time ``t`` (arguments as :func:`write_vtu`); returns its .vtu path."""
+        return self._add(t, lambda p: write_vtu(p, self.model, x, activations, point_data, cell_data))
+
+
+# -- target points -------------------------------------------------------------------------
+def points_mesh(actual: np.ndarray, target: np.ndarray, names: list[str]) -> meshio.Mesh:
+    """The tracked points and their targets as one point set (a vertex cell per point).
+
+    Points 0 … P−1 are where the body's target points are (nodes or markers,
+    ``actual`` (P, 3)), points P … 2P−1 their targets (``target`` (P, 3)).
+    Point data: ``kind`` (0 actual, 1 target), ``point`` (index into
+    ``names``; field data ``point:NAME`` holds it), ``error`` (|target − actual|,
+    m, on both). In ParaView, *Threshold* on ``kind`` splits the two; *Glyph*
+    shows them as spheres beside the mesh of ``frames.pvd``.
+    """
+    actual, target = np.asarray(actual, dtype=float), np.asarray(target, dtype=float)
+    P = len(names)
+    if actual.shape != (P, 3) or target.shape != (P, 3):
+        raise ModelError(f"points must have shape ({P}, 3) for {P} names, got {actual.shape} and {target.shape}")
+    err = np.linalg.norm(target - actual, axis=1)
+    pdata = {"kind": np.repeat(np.array([0, 1], dtype=np.uint8), P), "point": np.tile(np.arange(P, dtype=np.int32), 2),
+             "error": np.concatenate([err, err])}
+    field = {f"point:{n}": np.array([i], dtype=np.int32) for i, n in enumerate(names)}
+    cells = [("vertex", np.arange(2 * P, dtype=np.int64)[:, None])]
+    return meshio.Mesh(np.vstack([actual, target]), cells, point_data=pdata, field_data=field)
+
+
+class PointSeriesWriter(_Series):
+    """The target points and their targets per frame (:func:`points_mesh`), as a resumable series."""
+
+    def __init__(self, path: str | Path, names: list[str]):
+        super().__init__(path)
+        self.names = list(names)
+
+    def append(self, t: float, actual: np.ndarray, target: np.ndarray) -> Path:
+        """Write the frame at time ``t``: positions (P, 3) of the points and of their targets, m."""
+        return self._add(t, lambda p: write_points_vtu(p, actual, target, self.names))
+
+
+def write_points_vtu(path: str | Path, actual: np.ndarray, target: np.ndarray, names: list[str]) -> Path:
+    """Write :func:`points_mesh` as one .vtu, atomically."""
+    path = Path(path)
+    _write_atomic_mesh(path, points_mesh(actual, target, names))
+    return path

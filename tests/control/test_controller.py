@@ -371,6 +371,8 @@ def test_velocity_targets_are_the_spline_derivative_at_each_step_midpoint():
     sim = Simulator(model)
     h = sim.settings.h
     ctl = task.controller(sim, settings=settings)
+    assert ctl.targets.point_names == ["m"]  # the marker as one 3-D point (ParaView's points.pvd)
+    assert np.allclose(ctl.targets.points(model.mesh.nodes), task.rest_positions(model), rtol=0, atol=1e-15)
     for t in (0.1, 0.245, 0.37, 0.495):
         v = ctl.target_velocity(t, sim.state.x)
         assert np.abs(v - v_exact(t + h / 2)).max() < tol

@@ -180,3 +180,35 @@ def test_artisynth_export(data_dir, tmp_path):
     both = (seg.group == sl) & np.isin(seg.fascicle, [10, 11])
     assert (a_seg[both] == 2).all() and (a_seg[~both] == 1).all()
     assert m.point_data["fixed"].sum() == 117
+
+
+def test_a_run_writes_its_points_and_targets_beside_the_mesh(tmp_path):
+    """points.pvd: per frame, the tracked points (kind 0) and their targets (kind 1) at the frames' times."""
+    from hydrostat.control.controller import ControllerSettings
+    from hydrostat.fe.step import Simulator
+    from hydrostat.output.run import track
+    from problems.tasks import get_task
+
+    model = beam(divisions=(4, 2, 2))
+    task = get_task("upward-bending", model)
+    rec = track(Simulator(model), task, out=tmp_path, settings=ControllerSettings(w_a=1e-5), steps=3, progress=False,
+                warn_ratio=np.inf)
+    frames, points = read_pvd(tmp_path / "frames.pvd"), read_pvd(tmp_path / "points.pvd")
+    assert [t for t, _ in points] == [t for t, _ in frames] == pytest.approx(rec.times)
+    P = len(task.nodes)
+    for k, (t, f) in enumerate(points):
+        m = meshio.read(tmp_path / f)
+        assert [b.type for b in m.cells] == ["vertex"] and len(m.points) == 2 * P
+        kind, idx = m.point_data["kind"], m.point_data["point"]
+        assert (kind[:P] == 0).all() and (kind[P:] == 1).all() and np.array_equal(idx, np.tile(np.arange(P), 2))
+        np.testing.assert_allclose(m.points[:P], np.asarray(rec.actual[k]).reshape(P, 3), rtol=0, atol=1e-15)
+        np.testing.assert_allclose(m.points[P:], task.position(t), rtol=0, atol=1e-15)
+        np.testing.assert_allclose(m.point_data["error"][:P], np.linalg.norm(m.points[P:] - m.points[:P], axis=1))
+    assert m.field_data[f"point:{task.nodes[1]}"].tolist() == [1]
+
+
+def test_points_need_a_position_per_name():
+    from hydrostat.output.vtk import points_mesh
+
+    with pytest.raises(ModelError, match=r"points must have shape \(2, 3\) for 2 names"):
+        points_mesh(np.zeros((2, 3)), np.zeros((3, 3)), ["a", "b"])
