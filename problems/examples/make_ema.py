@@ -78,7 +78,8 @@ RATE = 200.0
 MODEL, EXCITERS = "tongue", "bilateral"
 #: length of the recording, s
 DURATION = 0.8
-#: sensors: name → (rays i, i + 1 of the tongue's surface fan between which it sits, depth under the surface, m)
+#: sensors: name → (i, depth): it sits between rays i and i + 1 of the tongue's surface fan (ray 0 is the apex),
+#: ``depth`` m under the surface
 SENSORS = {"tip": (1, 1.5e-3), "blade": (4, 1.5e-3), "dorsum": (7, 1.5e-3)}
 #: keyframe times, s, and each sensor's displacement from rest there, m (x posterior, z up)
 KEY_TIMES = (0.0, 0.2, 0.4, 0.6, 0.8)
@@ -140,7 +141,7 @@ def replay_markers(model, targets, A: np.ndarray) -> np.ndarray:
     from hydrostat.fe.step import Simulator
 
     sim = Simulator(model)
-    sim = sim.with_settings(h=sim.settings.h / 2)
+    sim = sim.with_settings(h=sim.settings.h / 2)  # each a_k held over two half steps
     out = [targets.measure(sim.state.x)]
     for a in A:
         for _ in range(2):
@@ -157,6 +158,7 @@ def _write_csv(path: Path, header: list[str], times: np.ndarray, values: np.ndar
 
 
 def task_toml(tables: list[dict]) -> str:
+    """The task file (:mod:`hydrostat.data.taskfile`) of the noisy recording with these [[marker]] tables."""
     from hydrostat.data.modelfile import _toml
 
     head = {"name": "ema-ta-ka", "model": MODEL, "exciters": EXCITERS, "trajectories": CSV_FILE, "unit": "mm",
