@@ -40,7 +40,7 @@ def test_four_beam_cases_on_two_workers_equal_the_serial_run(tmp_path, client):
     for a, b in zip(serial, dist):
         assert a["key"] == b["key"] and a["result"].keys() == b["result"].keys()
         for k, v in a["result"].items():
-            if isinstance(v, (int, float, list)):  # m, N/m: far below any physics
+            if isinstance(v, (int, float, list, dict)):  # m, N/m (dicts: per exciter): far below any physics
                 assert b["result"][k] == pytest.approx(v, rel=1e-9, abs=1e-12), k
             else:  # labels (status, model names) must agree exactly
                 assert b["result"][k] == v, k
