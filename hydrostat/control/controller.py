@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Mapping
 
 import numpy as np
 
@@ -118,14 +118,17 @@ class TrackingController:
 
     def __init__(self, sim: Simulator, targets: Targets, reference: Callable[[float], np.ndarray],
                  terms: list[Term] | None = None, settings: ControllerSettings = ControllerSettings(),
-                 reference_velocity: Callable[[float], np.ndarray] | None = None):
+                 reference_velocity: Callable[[float], np.ndarray] | None = None,
+                 point_weights: Mapping[int, float] | None = None):
         self.sim, self.targets, self.reference, self.settings = sim, targets, reference, settings
         self.reference_velocity = reference_velocity
         """ṗ*(t) (k,) in the rows of ``targets``, or None: velocity targets by differences (module doc)."""
         disc = sim.disc
         J = targets.matrix(disc.n_nodes)
         self.J = J[:, disc.free_dofs_full].tocsr()  # target map on the free dofs
-        self.terms = list(terms) if terms is not None else [MotionTarget(settings.w_m), L2(settings.w_a)]
+        # point_weights (target point id → weight, e.g. a marker task's) shape the default terms only
+        self.terms = list(terms) if terms is not None else [MotionTarget(settings.w_m, node_weights=point_weights),
+                                                            L2(settings.w_a)]
         self.problem, self.solver = self._build_local(self.terms)
 
     def _build_local(self, terms):
@@ -144,8 +147,10 @@ class TrackingController:
 
     @classmethod
     def for_task(cls, sim: Simulator, task, **kw) -> "TrackingController":
-        """The controller on a task's target rows and references (:func:`task_reference`)."""
+        """The controller on a task's target rows, references and point weights (:func:`task_reference`,
+        :func:`task_point_weights`)."""
         targets, reference, velocity = task_reference(task)
+        kw.setdefault("point_weights", task_point_weights(task))
         return cls(sim, targets, reference, reference_velocity=velocity, **kw)
 
     def exciter_max_force(self) -> np.ndarray:
@@ -212,6 +217,13 @@ class TrackingController:
         qp = self.solver.solve(H_m, v_bar, a_prev, step_index, v0=v0, p0=self.targets.measure(s0.x),
                                p_star=self.reference(s0.t + sim.settings.h), t=s0.t, **extra)
         return qp, x0 + H @ qp.a, v0 + H_m @ qp.a, t_response
+
+
+def task_point_weights(task) -> dict[int, float] | None:
+    """A task's weight per target point id (``task.point_weights()``, e.g. a marker task's per-marker
+    weights), or None: all points weigh 1. The default terms of every controller apply them."""
+    fn = getattr(task, "point_weights", None)
+    return dict(fn()) if callable(fn) else None
 
 
 def task_reference(task) -> tuple[Targets, Callable[[float], np.ndarray], Callable[[float], np.ndarray] | None]:

@@ -66,10 +66,12 @@ class HorizonSettings:
             validate.nonnegative("position_weight", self.position_weight, "weight of the stage position target")
 
 
-def default_horizon_terms(settings: ControllerSettings, horizon: HorizonSettings, h: float) -> list[Term]:
-    """Stage-wise position tracking plus the L2 regulariser, weighted like the local controller (module doc)."""
+def default_horizon_terms(settings: ControllerSettings, horizon: HorizonSettings, h: float,
+                          point_weights=None) -> list[Term]:
+    """Stage-wise position tracking plus the L2 regulariser, weighted like the local controller (module doc);
+    ``point_weights`` (target point id → weight) as a task gives them."""
     w_p = settings.w_m / h ** 2 if horizon.position_weight is None else horizon.position_weight
-    return [MotionTarget(w_p, quantity="position"), L2(settings.w_a)]
+    return [MotionTarget(w_p, quantity="position", node_weights=point_weights), L2(settings.w_a)]
 
 
 class CondensedQP:
@@ -214,10 +216,10 @@ class HorizonController(TrackingController):
 
     def __init__(self, sim: Simulator, targets, reference, terms: list[Term] | None = None,
                  settings: ControllerSettings = ControllerSettings(), horizon: HorizonSettings = HorizonSettings(),
-                 n_steps: int | None = None, reference_velocity=None):
+                 n_steps: int | None = None, reference_velocity=None, point_weights=None):
         self.horizon = horizon
         h = sim.settings.h
-        terms = list(terms) if terms is not None else default_horizon_terms(settings, horizon, h)
+        terms = list(terms) if terms is not None else default_horizon_terms(settings, horizon, h, point_weights)
         super().__init__(sim, targets, reference, terms, settings, reference_velocity)
         self.n_steps = n_steps
         """Steps of the movement (needed by end='shrink')."""

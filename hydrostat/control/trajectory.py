@@ -49,7 +49,7 @@ from .. import validate
 from ..errors import HydrostatError
 from ..fe.implicit import ImplicitSolution, ImplicitStep
 from ..fe.step import Simulator
-from .controller import ControllerSettings, task_reference
+from .controller import ControllerSettings, task_point_weights, task_reference
 from .horizon import HorizonSettings, default_horizon_terms
 from .stages import StageTerms
 from .terms import Term
@@ -186,7 +186,8 @@ class TrajectoryProblem:
         self.B = grid_matrix(K, h, settings.grid)
         self.n_knots = self.B.shape[1]
         self.targets, ref, velocity = task_reference(task)
-        self.terms = list(terms) if terms is not None else default_horizon_terms(controller, HorizonSettings(), h)
+        self.terms = list(terms) if terms is not None else \
+            default_horizon_terms(controller, HorizonSettings(), h, task_point_weights(task))
         names = list(sim.model.exciter_names)
         max_force = np.asarray(disc.excitation.T @ disc.segments.max_force).ravel() if disc.m else np.zeros(0)
         self.stages = StageTerms(self.terms, names, max_force, self.targets, h, K, "trajectory")

@@ -159,15 +159,15 @@ class MarkerTask:
         """(n, 3) per-marker values → the target rows (each marker's axes)."""
         return np.concatenate([p[i, ["xyz".index(c) for c in a]] for i, a in enumerate(self.axes)])
 
+    def point_weights(self) -> dict[int, float]:
+        """Weight of each marker by its point id (the controllers' default terms apply them)."""
+        return {int(i): float(w) for i, w in zip(self.ids, self.weights)}
+
     def controller(self, sim, terms=None, settings=None):
         """The tracking controller on the markers; default terms weight each marker's rows by its weight."""
         from ..control.controller import ControllerSettings, TrackingController
-        from ..control.terms import L2, MotionTarget
 
         settings = ControllerSettings() if settings is None else settings
-        if terms is None:
-            terms = [MotionTarget(settings.w_m, node_weights={int(i): float(w) for i, w in zip(self.ids, self.weights)}),
-                     L2(settings.w_a)]
         return TrackingController.for_task(sim, self, terms=terms, settings=settings)
 
 

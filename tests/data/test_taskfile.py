@@ -96,6 +96,15 @@ def test_axes_and_weights(tmp_path, beam):
     assert task.reference(0.3).shape == (5,)
     ctl = task.controller(Simulator(beam))
     assert ctl.terms[0].node_weights[int(task.ids[1])] == 4.0
+    # the same weights in every controller's default terms: horizon stages and the whole movement
+    from hydrostat.control.horizon import HorizonController, HorizonSettings
+    from hydrostat.control.trajectory import TrajectoryProblem
+
+    hc = HorizonController.for_task(Simulator(beam), task, horizon=HorizonSettings(n_stages=2), n_steps=4)
+    pb = TrajectoryProblem(Simulator(beam), task, steps=4)
+    for terms in (hc.terms, pb.terms):
+        assert terms[0].quantity == "position" and terms[0].node_weights == {int(task.ids[0]): 1.0,
+                                                                              int(task.ids[1]): 4.0}
 
 
 def _blank(lines, t0, t1, columns=slice(4, 7)):
