@@ -154,8 +154,9 @@ def optimise(sim: Simulator, task, terms=None, settings: TrajectorySettings = Tr
     result.wall_time_s = time.perf_counter() - t_start
     result.forward_simulations = problem.forward_simulations
     result.adjoint_simulations = problem.adjoint_simulations
-    info = {"method": {"method": "trajectory", **{k: v for k, v in asdict(settings).items()
-                                                   if k != "warm_start"}, "warm_start": source},
+    # 'method' says what made the record (replay reads it); the settings' own method is the transcription
+    info = {"method": {**{k: v for k, v in asdict(settings).items() if k not in ("warm_start", "method")},
+                       "method": "trajectory", "transcription": settings.method, "warm_start": source},
             "controller": asdict(controller), "step": asdict(sim.settings),
             "terms": [repr(t) for t in problem.terms], **(meta or {})}
     record = record_of(problem, result.alpha, info)

@@ -620,7 +620,10 @@ def replay(sim: Simulator, record: RunRecord, progress: bool = False) -> list[St
     """Re-run a record's activations open loop (no controller), from the record's first state.
 
     Each step uses the fibre stiffness at the previous step's activations,
-    as the controller did, so the trajectory is reproduced to rounding.
+    as the controller did, so the trajectory is reproduced to rounding. A
+    whole-movement optimisation's record is replayed on the map it was
+    optimised on, the fully implicit step (:class:`hydrostat.fe.implicit.ImplicitStep`,
+    to the run's ``step_tol``): the linearised step would stray from it by O(h²) per step.
     """
     sim.state = State(record.times[0], np.asarray(record.positions[0]).copy(), np.zeros_like(record.positions[0]),
                       np.zeros(sim.m), np.zeros(sim.disc.n_constraints))
@@ -633,7 +636,27 @@ def replay(sim: Simulator, record: RunRecord, progress: bool = False) -> list[St
         from tqdm import tqdm
 
         it = tqdm(it, desc="replay", unit="step")
+    method = record.settings.get("method") or {}
+    if method.get("method") == "trajectory" or "optimiser" in method:  # (older records lack the first)
+        return states + _replay_implicit(sim, it, float(method.get("step_tol", 1e-11)))
     for a in it:
         states.append(sim.step(a, stiffness_activation=a_prev).copy())
         a_prev = np.asarray(a, dtype=float)
     return states
+
+
+def _replay_implicit(sim: Simulator, activations, step_tol: float) -> list[State]:
+    from ..fe.implicit import ImplicitStep
+
+    disc, h = sim.disc, sim.settings.h
+    imp = ImplicitStep(disc, h, sim.settings.linear_solver, tol=step_tol, fibre_stiffness=sim.settings.fibre_stiffness)
+    x, u, t = sim.state.x, disc.reduce(sim.state.u.ravel()), sim.state.t
+    out, ws = [], []
+    for a in activations:
+        guess = None if not ws else ws[-1] if len(ws) == 1 else 2 * ws[-1] - ws[-2]  # as the optimiser's
+        sol = imp.solve(x, u, np.asarray(a, dtype=float), t, guess)
+        ws.append(sol.w)
+        x, u, t = sol.x_next, sol.w[: disc.n], t + h
+        sim.state = State(t, x, disc.expand(u).reshape(-1, 3), np.asarray(a, dtype=float).copy(), -sol.w[disc.n:])
+        out.append(sim.state.copy())
+    return out

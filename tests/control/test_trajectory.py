@@ -211,6 +211,18 @@ def test_optimisation_json_and_resume(optimised, small):
     np.testing.assert_allclose(np.asarray(again.activations), np.asarray(record.activations), rtol=0, atol=1e-9)
 
 
+def test_replay_of_an_optimised_run_follows_the_implicit_map(optimised, small):
+    """An optimised record replays on the map it was optimised on: positions to the step tolerance
+    (1e-11 relative residual ⇒ ≲ 1e-12 m on a 60 mm beam), not the linearised step's O(h²) drift."""
+    from hydrostat.output.run import RunRecord, replay
+
+    model, _ = small
+    record = RunRecord.load(optimised[2])
+    states = replay(Simulator(model), record)
+    got = np.array([s.x for s in states])
+    np.testing.assert_allclose(got, np.asarray(record.positions), rtol=0, atol=1e-10)
+
+
 @pytest.mark.parametrize("optimiser", ["lbfgsb", "ipopt"])
 def test_other_reduced_optimisers_reach_the_same_point(optimised, small, optimiser):
     model, task = small
