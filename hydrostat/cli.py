@@ -524,7 +524,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="optimiser of the reduced method (default sqp: Gauss–Newton Hessian along the movement, "
                         "BFGS near the optimum, line search)")
     s.add_argument("--hessian", choices=("gauss-newton", "limited-memory", "exact"), default=None,
-                   help="Hessian model (default: gauss-newton for sqp on ≤ 400 knot values, limited-memory "
+                   help="Hessian model (default: gauss-newton for sqp on ≤ 600 knot values, limited-memory "
                         "otherwise, exact for --method full)")
     s.add_argument("--max-iter", default=200, help="iteration limit (≥ 0)")
     s.add_argument("--tol", default=1e-6, help="stationarity tolerance (relative objective, > 0)")

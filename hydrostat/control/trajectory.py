@@ -56,7 +56,7 @@ from .terms import Term
 
 OPTIMISERS = ("sqp", "lbfgsb", "ipopt")
 METHODS = ("reduced", "full")
-GAUSS_NEWTON_MAX_VARIABLES = 400
+GAUSS_NEWTON_MAX_VARIABLES = 600
 """Above this many knot values the SQP's default Hessian is the frozen one with BFGS updates."""
 HESSIANS = ("limited-memory", "exact", "gauss-newton")
 
@@ -84,7 +84,7 @@ class TrajectorySettings:
     """'gauss-newton' (SQP only: Σ_j T_jᵀ∇²ℓ_j T_j from the tangents of the movement simulated at
     each iterate, :meth:`TrajectoryProblem.gauss_newton`), 'limited-memory' (SQP: the frozen
     linearisation at the start corrected by BFGS; L-BFGS for 'lbfgsb'/'ipopt') or 'exact' (full
-    method only). None: 'gauss-newton' for SQP on a control grid of ≤ 400 knot values (its cost
+    method only). None: 'gauss-newton' for SQP on a control grid of ≤ 600 knot values (its cost
     grows with their number), 'limited-memory' for other reduced runs, 'exact' for 'full'."""
     warm_start: object = "local"
     """'local' (a local-tracking run first, the default), 'zero', or a RunRecord whose activations
