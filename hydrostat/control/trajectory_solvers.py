@@ -516,6 +516,7 @@ def solve_sqp(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
     H = 0.5 * (H + H.T)
     t_h = time.perf_counter() - t_h
     n_hessians = 1
+    accepted_steps: list[dict] = []  # per iteration: line-search step, damping, model quality (diagnostics)
     n = H.shape[0]
     from .qp import _OPTIONS, _silenced_stdout
 
@@ -567,6 +568,8 @@ def solve_sqp(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
                     break
                 continue
             new = alpha + step * d
+            accepted_steps.append({"step": step, "mu_over_max_diag": mu / top,
+                                   "actual_over_predicted": (f - f_new) / predicted if predicted > 0 else None})
             g_new = ev.gradient(new)
             if kind == "gauss-newton" and f - f_new > GN_REFRESH_DECREASE * abs(f):
                 t = time.perf_counter()
@@ -580,6 +583,6 @@ def solve_sqp(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
         status, interrupted = "User_Requested_Stop", True
     interrupted |= monitor.stop_requested
     timings = {"hessian": kind, "hessians": n_hessians, "gauss_newton_hessian_s": t_h, "forward_s": ev.t_forward,
-               "adjoint_s": ev.t_adjoint}
+               "adjoint_s": ev.t_adjoint, "accepted_steps": accepted_steps}
     return _finish(problem, "reduced", ev, scale, monitor, status, success, {"iter_count": it}, t_start, j0,
                    alpha, interrupted, timings)
