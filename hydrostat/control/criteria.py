@@ -1,10 +1,16 @@
-"""Further cost criteria for redundancy studies (beyond terms.py's L2, L1, WeightedL2, Effort)."""
+r"""Further cost criteria for redundancy studies (beyond terms.py's L2, L1, WeightedL2, Effort).
+
+- :class:`Cubic`: Σ a³ (Crowninshield & Brand 1981), needs Ipopt;
+- :class:`MinMax`: the largest activation, max_i a_i, as the exact LP/QP
+  reformulation with one auxiliary variable t (min t s.t. a_i ≤ t).
+"""
 from __future__ import annotations
 
 import casadi as ca
+import numpy as np
 
 from .. import validate
-from .terms import Term
+from .terms import Constraint, Term
 
 
 class Cubic(Term):
@@ -15,3 +21,37 @@ class Cubic(Term):
 
     def _objective(self, ctx):
         return self.weight * ca.sum1(ctx.a ** 3)
+
+
+class MinMax(Term):
+    r"""w max_i a_i + (ε/2) aᵀa: minimise the largest activation (the min–max / "minimum fatigue" criterion).
+
+    Exact reformulation with one auxiliary decision variable t ∈ [0, 1]
+    (terms.py, "Auxiliary variables"):
+
+        min  w t + (ε/2) aᵀa     s.t.  a_i − t ≤ 0  (i = 1 … m),
+
+    which equals w max_i a_i + (ε/2) aᵀa at the optimum (t = max_i a_i,
+    because a ≥ 0 and t is pushed down). An LP in t, a QP with the other
+    terms. max_i a_i alone has many minimisers (all a with the same largest
+    entry); the small L2 part ``regularisation`` ε picks the one of least
+    norm among them (within O(ε/w) of the min–max optimum).
+
+    Local problem only: a horizon's condensed QP has no auxiliary variables
+    yet, and there the term raises a clear error.
+    """
+
+    def __init__(self, weight: float = 1.0, regularisation: float = 1e-6):
+        self.weight = validate.nonnegative("MinMax.weight", weight, "weight of the largest activation, w·max a")
+        self.regularisation = validate.nonnegative("MinMax.regularisation", regularisation,
+                                                   "weight ε of the tie-breaking (ε/2)‖a‖²")
+
+    def variables(self, m, k):
+        return {"t": (1, 0.0, 1.0)}
+
+    def _objective(self, ctx):
+        return self.weight * ctx.variable(self, "t") + 0.5 * self.regularisation * ca.dot(ctx.a, ctx.a)
+
+    def _constraints(self, ctx):
+        t = ctx.variable(self, "t")
+        return [Constraint(ctx.a - ca.repmat(t, ctx.m, 1), np.full(ctx.m, -np.inf), np.zeros(ctx.m))]

@@ -60,6 +60,8 @@ class QPResult:
     objective: float = float("nan")
     plan: np.ndarray | None = None
     """A horizon's whole plan (N, m), whose first row is ``a``; None for the local QP."""
+    auxiliary: np.ndarray | None = None
+    """The terms' auxiliary decision variables, in declaration order (local QP; empty when none)."""
 
 
 @contextlib.contextmanager
@@ -110,12 +112,22 @@ class ActivationProblem:
                 self.step_layout.append((t, name, int(size)))
                 step_syms.append(sym)
                 step_data[(id(t), name)] = sym
+        # auxiliary decision variables the terms declare (terms.py, "Auxiliary variables"), after a
+        aux, aux_vars, aux_lo, aux_hi = [], {}, [], []
+        for i, t in enumerate(self.terms):
+            for name, (size, lo, hi) in dict(t.variables(m, k)).items():
+                sym = ca.SX.sym(f"{type(t).__name__}{i}_{name}", int(size))
+                aux.append(sym)
+                aux_vars[(id(t), name)] = sym
+                aux_lo.append(np.broadcast_to(np.asarray(lo, dtype=float), (int(size),)))
+                aux_hi.append(np.broadcast_to(np.asarray(hi, dtype=float), (int(size),)))
+        x = ca.vertcat(a, *aux)
         self.ctx = StageContext(
             a=a, a_prev=a_prev, velocity=velocity, position=p0 + h * velocity, velocity_target=v0 + v_bar,
             position_target=p_star, exciter_names=tuple(exciter_names), max_force=np.asarray(max_force, dtype=float),
             target_labels=tuple(targets.labels), target_nodes=np.asarray(targets.nodes),
             target_axes=np.asarray(targets.directions), h=h, stage=0, time=time, n_stages=1, terminal=True,
-            problem="local", _H_m=H_m, _v_bar=v_bar, _step_data=step_data)
+            problem="local", _H_m=H_m, _v_bar=v_bar, _step_data=step_data, _variables=aux_vars)
         f = ca.SX(0)
         lower, upper = np.zeros(m), np.ones(m)
         g, lbg, ubg = [], [], []
@@ -135,8 +147,8 @@ class ActivationProblem:
                 g.append(ca.vec(con.expr))
                 lbg.append(np.broadcast_to(con.lower, (n,)))
                 ubg.append(np.broadcast_to(con.upper, (n,)))
-                affine &= not ca.depends_on(ca.jacobian(ca.vec(con.expr), a), a)
-            if not affine or ca.depends_on(ca.hessian(obj, a)[0], a):
+                affine &= not ca.depends_on(ca.jacobian(ca.vec(con.expr), x), x)
+            if not affine or ca.depends_on(ca.hessian(obj, x)[0], x):
                 self.nonquadratic.append(repr(t))
         empty = lower > upper
         if empty.any():
@@ -144,18 +156,23 @@ class ActivationProblem:
             raise HydrostatError(f"bounds of exciter {exciter_names[i]} are empty: {lower[i]} > {upper[i]} "
                                  "(the terms' Bounds contradict each other)")
         self.lower, self.upper = lower, upper
+        self.n_x = x.numel()
+        """Size of the decision vector x = (a, auxiliary variables)."""
+        self.x_lower = np.concatenate([lower, *aux_lo])
+        self.x_upper = np.concatenate([upper, *aux_hi])
         # the objective is scaled per step so that its Hessian's largest diagonal
         # entry is 1: solver tolerances are absolute, the data's units are not
         scale = ca.SX.sym("scale")
         p = ca.vertcat(ca.vec(H_m), v0, v_bar, a_prev, p0, p_star, time, *step_syms)
         self.n_parameters = p.numel()
-        self.hessian_diagonal = ca.Function("hessian_diagonal", [a, p], [ca.diag(ca.hessian(f, a)[0])])
-        self.nlp = {"x": a, "p": ca.vertcat(p, scale), "f": scale * f}
+        self.hessian_diagonal = ca.Function("hessian_diagonal", [x, p], [ca.diag(ca.hessian(f, x)[0])])
+        self.nlp = {"x": x, "p": ca.vertcat(p, scale), "f": scale * f}
         if g:
             self.nlp["g"] = ca.vertcat(*g)
         self.lbg = np.concatenate(lbg) if g else np.zeros(0)
         self.ubg = np.concatenate(ubg) if g else np.zeros(0)
-        self.objective = ca.Function("objective", [a, p], [f])
+        self.objective = ca.Function("objective", [x, p], [f])
+        """Objective at (x, p); x = a when no term declares auxiliary variables."""
 
     @property
     def needs_step_data(self) -> bool:
@@ -201,8 +218,8 @@ class ActivationProblem:
         return p
 
     def scale(self, p: np.ndarray, a: np.ndarray | None = None) -> float:
-        """1 / the largest Hessian diagonal entry of the objective at parameters p."""
-        a = np.zeros(self.m) if a is None else a
+        """1 / the largest Hessian diagonal entry of the objective at parameters p (and decision vector a)."""
+        a = np.zeros(self.n_x) if a is None else a
         d = np.abs(np.asarray(self.hessian_diagonal(a, p)).ravel())
         top = d.max(initial=0.0)
         return 1.0 / top if top > 0 else 1.0
@@ -288,7 +305,7 @@ class ActivationSolver(SolverChain):
 
     def _arguments(self, name, p, scale):
         pb = self.problem
-        return dict(p=np.r_[p, scale], lbx=pb.lower, ubx=pb.upper, lbg=pb.lbg, ubg=pb.ubg)
+        return dict(p=np.r_[p, scale], lbx=pb.x_lower, ubx=pb.x_upper, lbg=pb.lbg, ubg=pb.ubg)
 
     def _warm_start(self, sol):
         warm = {"x0": sol["x"], "lam_x0": sol["lam_x"]}
@@ -303,5 +320,6 @@ class ActivationSolver(SolverChain):
         p = pb.parameters(H_m, v_bar, a_prev, **stage)
         t0 = time.perf_counter()
         name, sol, status, failures = self._solve_chain(step, p, pb.scale(p))
-        a = np.clip(np.asarray(sol["x"], dtype=float).ravel(), pb.lower, pb.upper)
-        return QPResult(a, name, status, time.perf_counter() - t0, failures, float(pb.objective(a, p)))
+        x = np.clip(np.asarray(sol["x"], dtype=float).ravel(), pb.x_lower, pb.x_upper)
+        return QPResult(x[: pb.m], name, status, time.perf_counter() - t0, failures, float(pb.objective(x, p)),
+                        auxiliary=x[pb.m:])

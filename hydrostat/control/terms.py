@@ -44,7 +44,16 @@ declares them and fills them each step, and stays a QP term:
   parameters' values for that step.
 
 Only the local problem provides step data so far; in a horizon or
-trajectory problem ``ctx.step_data`` raises a clear error. For the QP solvers, objectives must be at most
+trajectory problem ``ctx.step_data`` raises a clear error.
+
+Auxiliary variables. A term whose exact form needs decision variables
+besides the activations (e.g. the bound t of a min–max criterion,
+min t s.t. a_i ≤ t) declares them with ``variables(m, k) -> {name: (size,
+lower, upper)}``; the problem appends them to its decision vector, and the
+hooks reach them as ``ctx.variable(self, name)``. Objective and constraints
+stay quadratic/affine in (a, aux), so the problem stays a QP. Only the
+local problem provides them so far (the horizon's condensed QP is in the
+activations alone); elsewhere ``ctx.variable`` raises a clear error. For the QP solvers, objectives must be at most
 quadratic and constraints affine in the stage quantities; a term that is not
 is refused by name. Ipopt accepts any smooth term.
 """
@@ -118,18 +127,28 @@ class StageContext:
     _H_m: ca.SX | None = field(default=None, repr=False)
     _v_bar: ca.SX | None = field(default=None, repr=False)
     _step_data: dict | None = field(default=None, repr=False)
+    _variables: dict | None = field(default=None, repr=False)
+
+    def variable(self, term: "Term", name: str) -> ca.SX:
+        """The auxiliary decision variable ``name`` that ``term`` declared in ``variables`` (module doc)."""
+        return self._declared(self._variables, term, name, "an auxiliary decision variable", "a variable",
+                              "variables")
 
     def step_data(self, term: "Term", name: str) -> ca.SX:
         """The per-step parameter ``name`` that ``term`` declared in ``step_parameters`` (module doc)."""
-        if self._step_data is None:
+        return self._declared(self._step_data, term, name, "per-step data", "step data", "step_parameters")
+
+    def _declared(self, store, term, name, what, short, hook):
+        """A symbol a term declared in ``hook``, from ``store`` (None: this problem provides none)."""
+        if store is None:
             raise HydrostatError(
-                f"{type(term).__name__} needs per-step data ({name!r}, filled by its prepare hook), which only the "
-                f"local one-step problem provides so far, not a {self.problem} problem")
+                f"{type(term).__name__} needs {what} ({name!r}, declared in its {hook} hook), which only the local "
+                f"one-step problem provides so far, not a {self.problem} problem")
         try:
-            return self._step_data[(id(term), name)]
+            return store[(id(term), name)]
         except KeyError:
-            raise HydrostatError(f"{type(term).__name__} asks for step data {name!r} it did not declare in "
-                                 "step_parameters") from None
+            raise HydrostatError(f"{type(term).__name__} asks for {short} {name!r} it did not declare in "
+                                 f"{hook}") from None
 
     @property
     def m(self) -> int:
@@ -276,6 +295,10 @@ class Term:
 
     def prepare(self, ls, a_prev: np.ndarray) -> dict[str, np.ndarray]:
         """Values of the per-step data for the step factorised in ``ls`` (module doc)."""
+        return {}
+
+    def variables(self, m: int, k: int) -> dict[str, tuple[int, float, float]]:
+        """Auxiliary decision variables {name: (size, lower, upper)} this term needs (module doc); none by default."""
         return {}
 
     def __repr__(self) -> str:
