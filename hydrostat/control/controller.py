@@ -173,16 +173,30 @@ class TrackingController:
         return ControlStep(state, state.a.copy(), self.reference(state.t), self.targets.measure(state.x),
                            out["qp"], out["predicted"], timings)
 
+    def response(self, ls=None):
+        """The linear response of the step from the current state: (x₀, H, H_m, J_m u₀, v̄).
+
+        x(a) = x₀ + H a is the step's solution (u⁺, −λ) for activations a, H_m = J_m H_u the target
+        rows' response and v̄ = v* − J_m u₀ (module doc). ``ls`` is the factorised step (default: the
+        controller's own linearisation, fibre stiffness at the state's activations), so a study can ask
+        for the problem the controller solves at this state without taking the step.
+        """
+        sim = self.sim
+        if ls is None:
+            s0 = sim.state
+            ls = sim.linearise(stiffness_activation=s0.a if len(s0.a) == sim.m else np.zeros(sim.m))
+        n = sim.disc.n
+        x0, H = ls.activation_response()
+        v0 = self.J @ x0[:n]
+        return x0, H, self.J @ H[:n], v0, self.target_velocity(sim.state.t, sim.state.x) - v0
+
     def _choose(self, ls, a_prev: np.ndarray, step_index: int | None):
         """The step's activations from the factorised step ``ls``: (QPResult, step solution (u⁺, −λ),
         predicted J_m u⁺, seconds spent on the response)."""
         sim = self.sim
-        s0, n = sim.state, sim.disc.n
+        s0 = sim.state
         t1 = time.perf_counter()
-        x0, H = ls.activation_response()
-        H_m = self.J @ H[:n]
-        v0 = self.J @ x0[:n]
-        v_bar = self.target_velocity(s0.t, s0.x) - v0
+        x0, H, H_m, v0, v_bar = self.response(ls)
         extra = {"step_data": self.problem.prepare(ls, a_prev)} if self.problem.needs_step_data else {}
         t_response = time.perf_counter() - t1
         qp = self.solver.solve(H_m, v_bar, a_prev, step_index, v0=v0, p0=self.targets.measure(s0.x),
