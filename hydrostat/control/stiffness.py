@@ -49,6 +49,15 @@ def _system(ls, a_prev) -> StiffnessSystem:
     return cache[key]
 
 
+def _pressure_response(ls) -> np.ndarray:
+    """∂p/∂a (E, m) of the step's pressures p = λ/h (the step's solution holds −λ: H's multiplier rows)."""
+    cache = ls.__dict__.setdefault("_stiffness_systems", {})
+    if "dpressure" not in cache:
+        _, H = ls.activation_response()
+        cache["dpressure"] = -H[ls.disc.n:] / ls.h
+    return cache["dpressure"]
+
+
 class StiffnessTarget(ResidualTerm):
     r"""Relative stiffness error r = (k_lin(a) − k*) / k* of ``nodes`` along ``direction``.
 
@@ -67,12 +76,24 @@ class StiffnessTarget(ResidualTerm):
     violent (the fibre stiffness in the step matrix lags by one step) and the
     linear model poor; a ramp keeps each step's change small.
 
+    ``pressure_response`` (default True) adds to ∇k the change of the
+    hydrostatic pressures with the activations over the step: the next
+    state's stiffness is measured with the next step's pressures p(a) =
+    λ(a)/h, affine in a (the multiplier rows of the step's response H), and
+    K holds −Σ_e p_e ∇²V_e, so ∂k/∂a_j gains −Σ_e (∂p_e/∂a_j) x̂_eᵀ∇²V_e x̂_e
+    (:meth:`~hydrostat.fe.stiffness.StiffnessSystem.pressure_gradient`).
+    Without it the model sees only the fibres' own stiffness and overrates
+    what co-contraction gives: squeezing the incompressible tissue raises
+    its pressure, whose curvature term lowers k.
+
     A QP term with per-step data (terms.py, "Per-step data"): ``prepare``
-    measures k and ∇k at the current state and a_prev with one solve.
+    measures k and ∇k at the current state and a_prev with one solve (and,
+    for the pressure response, the step's m + 1 back-solves).
     """
 
     def __init__(self, nodes, direction, k_target: float, weight: float = 1.0, as_constraint: bool = False,
-                 lower: float = 0.0, upper: float = np.inf, stages: str = "all", ramp_time: float = 0.0):
+                 lower: float = 0.0, upper: float = np.inf, stages: str = "all", ramp_time: float = 0.0,
+                 pressure_response: bool = True):
         nodes = np.atleast_1d(np.asarray(nodes))
         if nodes.size == 0 or nodes.dtype.kind not in "iu":
             raise validate.ParameterError("StiffnessTarget.nodes", nodes.tolist(), "a nonempty list of node indices",
@@ -85,6 +106,7 @@ class StiffnessTarget(ResidualTerm):
                                           "direction of the targeted stiffness") from None
         self.k_target = validate.positive("StiffnessTarget.k_target", k_target, "target stiffness in N/m")
         self._setup(weight, "constraint" if as_constraint else "cost", stages, lower, upper)
+        self.pressure_response = bool(pressure_response)
         self.ramp_time = validate.nonnegative("StiffnessTarget.ramp_time", ramp_time,
                                               "time over which the target rises linearly from 0 to k_target, s")
 
@@ -92,8 +114,12 @@ class StiffnessTarget(ResidualTerm):
         return {"k": 1, "gradient": m}
 
     def prepare(self, ls, a_prev):
-        meas = _system(ls, a_prev).measure(load_vector(ls.disc, self.nodes, self.direction))
-        return {"k": [meas.k], "gradient": meas.gradient}
+        system = _system(ls, a_prev)
+        meas = system.measure(load_vector(ls.disc, self.nodes, self.direction))
+        gradient = meas.gradient
+        if self.pressure_response and ls.disc.n_constraints:
+            gradient = gradient + system.pressure_gradient(meas.shape, _pressure_response(ls))
+        return {"k": [meas.k], "gradient": gradient}
 
     def linear_stiffness(self, ctx) -> ca.SX:
         """k_lin(a) as an expression of the stage's activations."""

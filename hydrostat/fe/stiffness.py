@@ -108,10 +108,11 @@ class StiffnessSystem:
         self.fib = ls.fib
         el = ls.tissue.K
         hard = disc.n_constraints > 0
+        self._x = ls.state.x
+        self._HV = None
         if hard and pressure is not None and np.any(pressure):
-            HV = volume_hessians(disc, ls.state.x)
             # static equilibrium: f_e + f_f + Gᵀλ_s = 0 ⇒ tangent K = −∂(f + Gᵀλ_s)/∂q = K_t − λ_s ∇²V
-            el = el - np.asarray(pressure)[:, None] * HV
+            el = el - np.asarray(pressure)[:, None] * self.volume_hessians()
         self.fibre_blocks = disc.fibre_stiffness_blocks(ls.fib, self.a, nonnegative=False)
         dV = ls.tissue.dV if hard else np.zeros((disc.n_elements, 24))
         self.matrix = disc.kkt_matrix(np.zeros(disc.n), el, self.fibre_blocks, dV)
@@ -133,6 +134,23 @@ class StiffnessSystem:
                                  "state is statically unstable along this direction")
         xh = x / c
         return StiffnessMeasurement(1.0 / c, self.gradient(xh), xh)
+
+    def volume_hessians(self) -> np.ndarray:
+        """∇²V_e (E, 576) at this system's state (computed once)."""
+        if self._HV is None:
+            self._HV = volume_hessians(self.disc, self._x)
+        return self._HV
+
+    def pressure_gradient(self, xh: np.ndarray, dpressure: np.ndarray) -> np.ndarray:
+        r"""∂k/∂a (m,) through the pressures p(a) with ∂p/∂a = ``dpressure`` (E, m).
+
+        K depends on the pressures through −Σ_e p_e ∇²V_e, so by the envelope theorem
+        ∂k/∂p_e = −x̂_eᵀ ∇²V_e x̂_e and ∂k/∂a_j = −Σ_e (∂p_e/∂a_j) x̂_eᵀ ∇²V_e x̂_e.
+        """
+        disc = self.disc
+        xe = disc.expand(xh).reshape(-1, 3)[disc.mesh.elements].reshape(disc.n_elements, 24)
+        s = np.einsum("ei,eij,ej->e", xe, self.volume_hessians().reshape(-1, 24, 24), xe)
+        return -np.asarray(dpressure).T @ s
 
     def gradient(self, xh: np.ndarray) -> np.ndarray:
         """∂k/∂a_j = x̂ᵀ K_j x̂ for all exciters (m,)."""
@@ -193,3 +211,91 @@ def linear_model_error(sim, nodes, direction, a0, a, state=None) -> dict:
     k = stiffness(sim, nodes, direction, a, state)
     lin = float(k0 + g @ (np.asarray(a, dtype=float) - np.asarray(a0, dtype=float)))
     return {"k0": k0, "k": k, "k_linear": lin, "relative_error": (lin - k) / k}
+
+
+@dataclass
+class StiffnessMaximum:
+    k: float
+    """Largest stiffness found, N/m (attained at ``a``)."""
+    a: np.ndarray
+    """Activations (m,) that attain it."""
+    upper_bound: float
+    """Certified upper bound on the maximum (the cutting-plane LP's value), N/m."""
+    iterations: int
+    posture_displacement: np.ndarray | None = None
+    """First-order static displacement of the posture rows at ``a`` (rows,), m."""
+
+
+def max_stiffness(sim, nodes, direction, posture_nodes=None, tolerance: float = 5e-4, state=None,
+                  rel_gap: float = 1e-3, max_iter: int = 60) -> StiffnessMaximum:
+    r"""The largest static stiffness any activations 0 ≤ a ≤ 1 give, optionally while holding a posture.
+
+        max_a k(a)   s.t.  0 ≤ a ≤ 1,   |J_p D a|_∞ ≤ tolerance  (if ``posture_nodes``),
+
+    at ``sim``'s state (default: the current one), with the state's constraint pressures. k is concave
+    (module doc), so this is a convex problem, solved by Kelley's cutting planes: with the
+    supergradients of the iterates a_i, k(a) ≤ k(a_i) + ∇k(a_i)·(a − a_i) for all a, and
+
+        max t  s.t.  t ≤ k(a_i) + ∇k(a_i)·(a − a_i)  (all i),  posture rows,  0 ≤ a ≤ 1
+
+    (an LP, scipy HiGHS) bounds the maximum from above while the best k(a_i) bounds it from below;
+    iterations stop when the gap is below ``rel_gap`` (relative). Posture: D (n × m) is the static
+    response of the constrained system to each exciter's force at full activation,
+    [K Gᵀ; G 0][D; ·] = [A; 0] with K at a = 0, so D a is the first-order static displacement the
+    activations cause; J_p picks the x, y, z rows of ``posture_nodes``. This is a model of a held
+    posture only to first order: the hydrostatic pressure the co-contraction raises and the change of
+    geometry it causes (fibre lengths off the plateau of f_L) are not in k here.
+    """
+    from scipy.optimize import linprog
+
+    disc = sim.disc
+    b = load_vector(disc, nodes, direction)
+    m = disc.m
+    ls_state = state or sim.state
+    rows = None
+    if posture_nodes is not None:
+        tolerance = validate.positive("tolerance", tolerance, "largest posture displacement, m")
+        S0 = stiffness_system(sim, np.zeros(m), state)
+        old = sim.state
+        sim.state = ls_state
+        try:
+            A = sim.linearise().activation_forces[disc.free_dofs_full]
+        finally:
+            sim.state = old
+        D = np.column_stack([S0.deflection(A[:, j]) for j in range(m)])
+        P = posture_matrix(disc, posture_nodes)
+        rows = P @ D
+    cuts_A, cuts_b = [], []
+    a = np.zeros(m)
+    best_k, best_a, ub = -np.inf, a, np.inf
+    for it in range(1, max_iter + 1):
+        meas = stiffness_system(sim, a, state).measure(b)
+        if meas.k > ub * (1 + 1e-6):
+            raise HydrostatError(f"max_stiffness: k = {meas.k:.6g} N/m at the LP's point exceeds its bound "
+                                 f"{ub:.6g}: k is not concave here (the constrained stiffness is indefinite)")
+        if meas.k > best_k:
+            best_k, best_a = meas.k, a.copy()
+        cuts_A.append(np.r_[-meas.gradient, 1.0])
+        cuts_b.append(meas.k - meas.gradient @ a)
+        A_ub, b_ub = np.array(cuts_A), np.array(cuts_b)
+        if rows is not None:
+            A_ub = np.vstack([A_ub, np.c_[rows, np.zeros(len(rows))], np.c_[-rows, np.zeros(len(rows))]])
+            b_ub = np.r_[b_ub, np.full(2 * len(rows), tolerance)]
+        res = linprog(np.r_[np.zeros(m), -1.0], A_ub=A_ub, b_ub=b_ub, bounds=[(0.0, 1.0)] * m + [(None, None)],
+                      method="highs")
+        if res.status != 0:
+            raise HydrostatError(f"max_stiffness: the cutting-plane LP failed ({res.message})")
+        a, ub = np.clip(res.x[:m], 0.0, 1.0), float(res.x[m])
+        if ub - best_k <= rel_gap * best_k:
+            break
+    return StiffnessMaximum(best_k, best_a, ub, it, None if rows is None else rows @ best_a)
+
+
+def posture_matrix(disc, nodes) -> "np.ndarray":
+    """J_p (3·len(nodes), n): the x, y, z displacement rows of ``nodes`` on the free dofs."""
+    nodes = np.atleast_1d(np.asarray(nodes, dtype=np.int64))
+    load_vector(disc, nodes, (1.0, 0.0, 0.0))  # checks the nodes (free, in the mesh)
+    J = np.zeros((3 * len(nodes), disc.n))
+    for r, (i, c) in enumerate((i, c) for i in nodes for c in range(3)):
+        J[r, disc.dof[i, c]] = 1.0
+    return J
