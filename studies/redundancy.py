@@ -1,6 +1,6 @@
 """Muscle redundancy and stiffness: criteria, feasible ranges, effectiveness, lesions, hemiparesis, stiffness targets.
 
-Cases (each a run, cached per configuration and code version under results/redundancy/cases/), as dask sweeps:
+Cases (each a run, cached per configuration and code version under results/redundancy/<model>/cases/), as dask sweeps:
 - criteria: L2 (the paper), L1, Σa³ (Crowninshield & Brand, Ipopt), effort weighted by max force, min–max;
 - ranges: the L2 run with each muscle's feasible activation range (tracking residual within 1 % and 5 % of
   its optimum) every 50 ms, necessary muscles, and the muscles' effectiveness at rest and at the peak;
@@ -10,7 +10,7 @@ Cases (each a run, cached per configuration and code version under results/redun
 - stiffness (built-in tongue only): posture holding with the tip stiffness along x and z at 2×, 4×, 8×
   passive and at a reachable fraction of the computed posture-holding maximum.
 
-Writes results/redundancy/{criteria,ranges,effectiveness,lesions,hemiparesis,stiffness}.json, tables.md and
+Writes results/redundancy/<model>[-quick]/{criteria,ranges,effectiveness,lesions,hemiparesis,stiffness}.json, tables.md and
 figures (criteria.png, ranges_<task>.png, lesions.png, stiffness.png).
 Usage: python studies/redundancy.py [--quick] [--model tongue|artisynth] [--scheduler ADDRESS] [--workers N]
        [--serial] [--only criteria,ranges,lesions,hemiparesis,stiffness]
@@ -216,13 +216,15 @@ def tables(out: Path, model: str, quick: bool):
     h, st = _load(out / "hemiparesis.json"), _load(out / "stiffness.json")
     lines = [f"# Redundancy ({model}, {'quick: protrusion, 15 steps' if quick else 'full tasks'})", ""]
     if crit:
-        names = list(crit["cases"][0]["peak_activation"]) if crit["cases"] else []
-        lines += ["## Cost criteria: peak activation (%) and RMS tip error", "",
-                  "| task | criterion | RMS error (% of peak) | " + " | ".join(names) + " |",
-                  "|---|---|---:|" + "---:|" * len(names)]
-        for c in crit["cases"]:
-            lines.append(f"| {c['task']} | {c['criterion']} | {100 * c['relative_error']:.1f} | "
-                         + " | ".join(f"{100 * c['peak_activation'].get(n, 0):.0f}" for n in names) + " |")
+        lines += ["## Cost criteria: peak activation (%) and RMS tip error"]
+        for t in dict.fromkeys(c["task"] for c in crit["cases"]):
+            rows = [c for c in crit["cases"] if c["task"] == t]
+            names = list(rows[0]["peak_activation"])
+            lines += ["", "| task | criterion | RMS error (% of peak) | " + " | ".join(names) + " |",
+                      "|---|---|---:|" + "---:|" * len(names)]
+            for c in rows:
+                lines.append(f"| {t} | {c['criterion']} | {100 * c['relative_error']:.1f} | "
+                             + " | ".join(f"{100 * c['peak_activation'].get(n, 0):.0f}" for n in names) + " |")
         lines += ["", "Spearman rank correlation of peak activations between criteria:", ""]
         lines += [f"- {k}: {'undefined' if v is None else f'{v:.2f}'}" for k, v in crit["spearman_peak_activation"].items()]
     if rng:
@@ -233,7 +235,8 @@ def tables(out: Path, model: str, quick: bool):
         for t, x in rng["tasks"].items():
             m = len(x["exciters"])
             for e, n in x["necessary_at_any_instant"].items():
-                lines.append(f"| {t} | {float(e):.0%} | {', '.join(n) or '–'} | {len(n)}/{m} | "
+                eps = "as good as L2" if e == "as_chosen" else f"{float(e):.0%}"
+                lines.append(f"| {t} | {eps} | {', '.join(n) or '–'} | {len(n)}/{m} | "
                              f"{max(x['necessary_count_per_instant'][e], default=0)} |")
     if eff:
         lines += ["", "## Effectiveness: tip velocity per unit activation along the task direction (mm/s), "
