@@ -273,9 +273,16 @@ def tables(out: Path, model: str, quick: bool):
             mv = "–" if c["max_tip_displacement_m"] is None else f"{1e3 * c['max_tip_displacement_m']:.2f}"
             lines.append(f"| {c['axis']} | {c['k_target_over_passive']:.2f} | {f(c['k_measured'])} | "
                          f"{f(c['k_measured_mean_last10'])} | {c['k_max_posture'] / k0:.2f} | {c['k_max_free'] / k0:.2f} | "
-                         f"{mv} | {c['error'] or 'ran 30 steps'} |")
+                         f"{mv} | {_short(c['error']) if c['error'] else 'ran 30 steps'} |")
     write_atomic(out / "tables.md", ("\n".join(lines) + "\n").encode())
     print("\n".join(lines))
+
+
+def _short(error: str) -> str:
+    """'step 15: SimulationError: step 15 (t = …) failed: element 638 inverted (…)…' → 'step 15: element 638 inverted'."""
+    step = error.split(":", 1)[0]
+    what = error.split("failed: ", 1)[-1].split(" (", 1)[0]
+    return f"{step}: {what}"
 
 
 def figures(out: Path, dpi: int = 90):
@@ -391,7 +398,7 @@ def figures(out: Path, dpi: int = 90):
         a2.set_xticks(np.arange(len(names)) + 0.4 - width / 2, names, fontsize=8)
         a2.set_ylabel("final activation (%)")
         a2.set_title("co-contraction pattern (last good step)", fontsize=9)
-        a2.legend(fontsize=7, ncol=2)
+        a2.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
         save(fig, "stiffness.png")
 
 

@@ -22,7 +22,11 @@ k_lin = 66.0 (+32 %), a = 0.2: 75.4 against 165 (+119 %), a = 1: 156 against
 model is good only for small activation changes per step (error ∝ Δa²; on the
 beam 1e-4 → < 1e-6 relative), which is what the ramp below is for. Note also
 that with every exciter at 1 the built-in tongue's tip reaches only 4.7×
-(x) and 7.4× (z) its passive stiffness: an 8× target is not reachable there.
+(x) and 7.4× (z) its passive stiffness (at the rest geometry every fibre is
+at r = 1, where f_L' = 0, so activation adds only the geometric stiffness
+F/l across the fibre), and holding the tip within 0.5 mm (first order,
+:func:`hydrostat.fe.stiffness.max_stiffness`) only 1.60× (x) and 2.19× (z):
+an 8× target is not reachable there.
 The model is also evaluated
 at the current state q_k: motion over the step changes K, a second source of
 error that the zero-velocity posture keeps small.

@@ -196,9 +196,9 @@ def test_reachable_stiffness_targets_are_met_with_the_posture_held(tongue_at_res
     the target, and no tip node moves more than 0.5 mm. The mean, because the measurement at a moving
     state takes the step's constraint impulses / h as the pressures, and their curvature term swings k by
     ±10 % from step to step (element pressures vary by as much as their mean, ~2 kPa, under
-    co-contraction). Along z the controller falls short at 0.7 × the maximum (mean 1.31× for 1.53×) and
-    at 0.9× (2×) its co-contraction turns the state statically unstable (indefinite constrained
-    stiffness) within 0.2 s; along x 4× makes the simulation diverge (results/redundancy/README.md)."""
+    co-contraction). Along z at 0.7 × the maximum (1.53×) the stiffness is met (1.48×) but the tip moves
+    0.85 mm; at 2× and 4× (x and z) and 8× the posture is lost or the simulation diverges within 0.15 s
+    (results/redundancy/README.md)."""
     model, tip = tongue_at_rest
     sim = Simulator(model)
     d = AXES[axis]
