@@ -46,7 +46,18 @@ def run(name, artisynth, grid, max_iter, tol, out: Path | None) -> dict:
             "objective_over_local": res.objective / res.objective_start, "stationarity": res.stationarity,
             "tol": res.tol, "forward_simulations": res.forward_simulations,
             "adjoint_simulations": res.adjoint_simulations, "timings_s": res.timings_s,
-            "rms_tip_error_m": record.rms_tip_error}
+            "rms_tip_error_m": record.rms_tip_error, "objective_history": res.objective_history,
+            "seconds_to_within_1pct_of_final": _time_to(res, 0.01)}
+
+
+def _time_to(res, rel: float) -> float | None:
+    """Optimisation wall time until J/J0 first came within ``rel`` of its final value (None if not recorded)."""
+    times = res.timings_s.get("iteration_times_s") or []
+    final = min(res.objective_history) if res.objective_history else None
+    for t, f in zip(times, res.objective_history):
+        if final is not None and f <= final * (1 + rel):
+            return float(t)
+    return None
 
 
 def main():

@@ -67,6 +67,9 @@ class Monitor:
 
     def __init__(self, on_iteration=None):
         self.history: list[float] = []
+        self.times: list[float] = []
+        """Wall time, s, from the monitor's creation to each iteration (time-to-objective curves)."""
+        self._t0 = time.perf_counter()
         self.best_alpha = None
         self.best_f = np.inf
         self.on_iteration = on_iteration
@@ -74,6 +77,7 @@ class Monitor:
 
     def iteration(self, alpha: np.ndarray, f_scaled: float, stationarity: float | None) -> bool:
         self.history.append(float(f_scaled))
+        self.times.append(time.perf_counter() - self._t0)
         if self.on_iteration is not None:
             self.on_iteration(len(self.history) - 1, alpha, f_scaled, stationarity)
         return self.stop_requested
@@ -249,6 +253,7 @@ def _finish(problem, method, evaluator_or_none, scale, monitor, status, success,
     it = stats.get("iterations", {}) if stats else {}
     if it and it.get("inf_du"):
         inf_du = float(it["inf_du"][-1])
+    timings = {**timings, "iteration_times_s": list(monitor.times)}
     return OptimisationResult(method, status, bool(success), int(stats.get("iter_count", len(monitor.history)))
                               if stats else len(monitor.history), objective, float(j_start),
                               list(monitor.history), stat, problem.settings.tol, float(1.0 / scale),
