@@ -179,7 +179,7 @@ class TrackingController:
         sim = self.sim
         s0, n = sim.state, sim.disc.n
         t1 = time.perf_counter()
-        x0, H = ls.activation_response()
+        x0, H = ls.activation_response(refine=False)  # the step's solution x0 + H a is refined when finished
         H_m = self.J @ H[:n]
         v0 = self.J @ x0[:n]
         v_bar = self.target_velocity(s0.t, s0.x) - v0

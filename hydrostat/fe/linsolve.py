@@ -49,6 +49,21 @@ class LinearSolver:
         if not np.isfinite(A.data).all():
             raise FloatingPointError("the step matrix has non-finite entries")
         self._factorize(A)
+        self.A, self._norm_A = A, None
+
+    @property
+    def norm_A(self) -> float:
+        """‖A‖∞ of the factorised matrix (row sums of |A|; A is symmetric, so column sums of the CSC data)."""
+        if self._norm_A is None:
+            A = self.A
+            self._norm_A = float(np.add.reduceat(np.abs(A.data), A.indptr[:-1]).max()) if A.nnz else 0.0
+        return self._norm_A
+
+    def backward_error(self, B: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(R = B − A X, the normwise backward error of each column ‖R‖∞ / (‖B‖∞ + ‖A‖∞ ‖X‖∞))."""
+        R = B - self.A @ X
+        scale = np.abs(B).max(axis=0) + self.norm_A * np.abs(X).max(axis=0)
+        return R, np.abs(R).max(axis=0) / np.where(scale > 0, scale, 1.0)
 
     def solve(self, B: np.ndarray, refine: bool = True) -> np.ndarray:
         """X = A⁻¹ B. ``refine=False`` allows a solver that refines iteratively
@@ -102,12 +117,12 @@ class CasadiLinsol(LinearSolver):
             self.sparsity = ca.Sparsity(A.shape[0], A.shape[1], A.indptr.tolist(), A.indices.tolist())
             self.ls = ca.Linsol("kkt", self.plugin, self.sparsity)
             self.ls.sfact(ca.DM(self.sparsity, A.data))
-        self.A = ca.DM(self.sparsity, A.data)
+        self.values = ca.DM(self.sparsity, A.data)
 
     def _solve(self, B, refine):
         import casadi as ca
 
-        return np.asarray(self.ls.solve(self.A, ca.DM(B)))
+        return np.asarray(self.ls.solve(self.values, ca.DM(B)))
 
 
 # -- symmetric positive-definite factorisations (the inner solve of SaddlePoint) -----
@@ -148,6 +163,11 @@ class PardisoCholesky(SPDSolver):
         # its own variable names the library found, so every later solver of this process skips the search
         os.environ.setdefault("PYPARDISO_MKL_RT", self.ps.libmkl._name)
         self.ps.msglvl = 0
+        # no iterative refinement inside PARDISO (pypardiso asks for 2 steps): each would cost another
+        # triangular solve pair per right-hand side, and SaddlePoint refines against the true KKT matrix
+        # anyway (measured on the 740-hex tongue: a 12-column solve 28 → 13 ms, same backward error);
+        # 0 still refines automatically after perturbed pivots (the indefinite fallback)
+        self.ps.set_iparm(8, 0)
         self.pattern = None
 
     def _phase(self, phase: int, A, B) -> np.ndarray:
@@ -206,7 +226,7 @@ class SaddlePoint(LinearSolver):
     def __init__(self, n: int, inner: SPDSolver, delta: float = 1e-8, max_refinements: int = 6,
                  backward_error: float = 1e-14):
         self.n, self.inner, self.delta = n, inner, delta
-        self.max_refinements, self.backward_error = max_refinements, backward_error
+        self.max_refinements, self.tolerance = max_refinements, backward_error
         self.name = inner.name
         self._plan = None
         self.refinements = 0
@@ -232,8 +252,7 @@ class SaddlePoint(LinearSolver):
                               minlength=plan["nnz"])
         upper = sp.csr_matrix((values, plan["indices"], plan["indptr"]), shape=(n, n))
         self.inner.factorize(upper)
-        self.A, self.G, self.w = A, A[n:, :n].tocsr(), w
-        self.norm_A = float(abs(A).sum(axis=1).max())
+        self.G, self.w = A[n:, :n].tocsr(), w
 
     def _solve_regularised(self, R):
         n, G, w = self.n, self.G, self.w
@@ -246,12 +265,9 @@ class SaddlePoint(LinearSolver):
         if not refine:
             self.refinements = 0
             return X
-        b_norm = np.abs(B).max(axis=0)
         for k in range(self.max_refinements + 1):
-            R = B - self.A @ X
-            scale = b_norm + self.norm_A * np.abs(X).max(axis=0)
-            err = np.abs(R).max(axis=0) / np.where(scale > 0, scale, 1.0)
-            if (err <= self.backward_error).all() or k == self.max_refinements:
+            R, err = self.backward_error(B, X)
+            if (err <= self.tolerance).all() or k == self.max_refinements:
                 break
             X = X + self._solve_regularised(R)
         self.refinements = k

@@ -138,7 +138,7 @@ class LinearisedStep:
         if hard:
             rhs[disc.n :] = (disc.V0 - tissue.V) / h
         self.rhs0 = rhs
-        self._A = None
+        self._A = self._rhs_activation = None
         self.timings = StepTimings(assembly=time.perf_counter() - t0)
         t1 = time.perf_counter()
         self.solver = solver
@@ -162,10 +162,13 @@ class LinearisedStep:
 
     @property
     def rhs_activation(self) -> np.ndarray:
-        disc = self.disc
-        out = np.zeros((disc.kkt_size, disc.m))
-        out[: disc.n] = self.h * self.activation_forces[disc.free_dofs_full]
-        return out
+        if self._rhs_activation is None:
+            disc = self.disc
+            out = np.zeros((disc.kkt_size, disc.m))
+            out[: disc.n] = self.h * self.activation_forces[disc.free_dofs_full]
+            out.flags.writeable = False  # shared by every caller of this step
+            self._rhs_activation = out
+        return self._rhs_activation
 
     def solve(self, rhs: np.ndarray, refine: bool = True) -> np.ndarray:
         """The step's solution (u⁺, −λ) for one or several right-hand sides (columns)."""
@@ -174,15 +177,18 @@ class LinearisedStep:
         self.timings.solve += time.perf_counter() - t
         return sol
 
-    def activation_response(self) -> tuple[np.ndarray, np.ndarray]:
+    def activation_response(self, refine: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """(x₀, H) with the step's solution x(a) = x₀ + H a exactly (SPEC §2).
 
         x = (u⁺, −λ) stacks velocities on the free dofs and constraint
         multipliers; x₀ (n + c,) solves the step at a = 0 and column j of H
         (n + c, m) the right-hand side (h A(q) e_j, 0). One multi-right-hand-side
-        solve with this step's factorisation: m + 1 back-solves.
+        solve with this step's factorisation: m + 1 back-solves. ``refine=False``
+        skips the solver's iterative refinement (relative error ~1e-8 with the
+        default solver): enough for choosing a when the step's solution x₀ + H a
+        is refined afterwards, as :meth:`Simulator.guarded` does.
         """
-        X = self.solve(np.column_stack([self.rhs0, self.rhs_activation]))
+        X = self.solve(np.column_stack([self.rhs0, self.rhs_activation]), refine)
         return X[:, 0], X[:, 1:]
 
     def rhs(self, a: np.ndarray) -> np.ndarray:
@@ -251,7 +257,7 @@ class Simulator:
 
         def solve():
             ls = self.linearise(aK, f_ext)
-            return ls, ls.solve(ls.rhs(a)), a
+            return ls, ls.solve(ls.rhs(a), refine=False), a  # guarded() refines
 
         return self.guarded(solve)
 
@@ -274,7 +280,9 @@ class Simulator:
     def guarded(self, solve) -> State:
         """Run ``solve() -> (LinearisedStep, solution, a)``, finish the step and commit it.
 
-        Any numerical failure (non-finite numbers, a singular system, an
+        The solution may be unrefined (``refine=False``): finishing refines it
+        against the step's right-hand side for ``a`` while it drives the element
+        volumes to rest (:meth:`_project_volumes`). Any numerical failure (non-finite numbers, a singular system, an
         inverted element, a diverging speed) raises :class:`SimulationError`
         with the simulator left at the last good state. Callers that solve the
         step system themselves (the tracking controller) use this too.
@@ -283,7 +291,7 @@ class Simulator:
         try:
             with np.errstate(divide="raise", over="raise", invalid="raise"):
                 ls, sol, a = solve()
-                sol = self._project_volumes(ls, sol)
+                sol = self._project_volumes(ls, sol, ls.rhs0 + ls.rhs_activation @ a if self.m else ls.rhs0)
             new = ls.advance(sol, a)
             self._check(new)
         except (FloatingPointError, ArithmeticError, RuntimeError, np.linalg.LinAlgError, ValueError) as e:
@@ -296,24 +304,52 @@ class Simulator:
         self.steps_taken += 1
         return new
 
-    def _project_volumes(self, ls: LinearisedStep, sol: np.ndarray) -> np.ndarray:
+    def _project_volumes(self, ls: LinearisedStep, sol: np.ndarray, rhs: np.ndarray | None = None) -> np.ndarray:
         """Chord iterations on R_λ = (V(q + h u⁺) − V₀)/h = 0 with the step's factorisation.
 
         Each solves [M̂ Gᵀ; G 0] [δu; δμ] = [0; −R_λ]: the M̂-weighted smallest
-        velocity correction that removes the remaining volume error.
+        velocity correction that removes the remaining volume error. With
+        ``rhs``, the step's right-hand side, ``sol`` may be unrefined: each
+        iteration then also carries the residual rhs − A sol (iterative
+        refinement), so refinement and chord iterations share their back-solves,
+        and the result meets the solver's backward-error tolerance (a
+        :class:`~hydrostat.fe.linsolve.SaddlePoint`'s, 1e-14) as a refined solve would.
         """
-        disc, h = self.disc, self.settings.h
-        if disc.n_constraints == 0 or self.settings.constraint_iterations == 0:
+        disc, h, solver = self.disc, self.settings.h, ls.solver
+        chords = self.settings.constraint_iterations if disc.n_constraints else 0
+        if rhs is None and not chords:
             return sol
-        V0, mesh, x0 = disc.V0, self.model.mesh, self.state.x
-        rhs = np.zeros(disc.kkt_size)
-        for _ in range(self.settings.constraint_iterations):
-            V = mesh.element_volumes(x0 + h * disc.expand(sol[: disc.n]).reshape(-1, 3))
-            err = V0 - V
-            if np.abs(err / V0).max() <= self.settings.volume_tolerance:
-                break
-            rhs[disc.n :] = err / h
-            sol = sol + ls.solve(rhs, refine=False)
+        V0, mesh, x0, n = disc.V0, self.model.mesh, self.state.x, disc.n
+        b = None if rhs is None else np.array(rhs, dtype=float)
+        refinements = getattr(solver, "max_refinements", 0)
+        tolerance = getattr(solver, "tolerance", 0.0)
+        err = 0.0
+        while True:
+            volume_error = None
+            if chords:
+                e = V0 - mesh.element_volumes(x0 + h * disc.expand(sol[:n]).reshape(-1, 3))
+                if np.abs(e / V0).max() > self.settings.volume_tolerance:
+                    volume_error, chords = e / h, chords - 1
+                else:
+                    chords = 0  # converged: the volumes are not looked at again
+            if b is None:
+                if volume_error is None:
+                    return sol
+                R = np.zeros(disc.kkt_size)
+                R[n:] = volume_error
+            else:
+                if volume_error is not None:
+                    b[n:] += volume_error
+                R, err = solver.backward_error(b, sol)
+                if volume_error is None:
+                    if err <= tolerance or refinements == 0:
+                        break
+                    refinements -= 1
+            sol = sol + ls.solve(R, refine=False)
+        if err > 1e-9:
+            raise np.linalg.LinAlgError(f"the step system did not converge under refinement (backward error "
+                                        f"{err:.1e}): the constraints are (nearly) dependent or M̂ is not positive "
+                                        "definite")
         return sol
 
     def _check(self, s: State):
