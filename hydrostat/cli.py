@@ -259,6 +259,10 @@ def cmd_track(args) -> int:
     if not args.no_figures:
         status = _figures(model, record, out, animation=not args.no_animation)
     _print_run(record, out)
+    if args.profile:
+        from .timing import format_profile
+
+        print(format_profile(record.timings))
     return status
 
 
@@ -482,6 +486,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-frames", action="store_true", help="do not write the ParaView time series")
     s.add_argument("--no-figures", action="store_true", help="do not draw the run's figures")
     s.add_argument("--no-animation", action="store_true", help="draw the figures but not the animation")
+    s.add_argument("--profile", action="store_true",
+                   help="print the per-step phase medians (assembly, factorisation, H, QP, finish), as the benchmark")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_track)
     s = sub.add_parser("export", help="write a built-in model as a model file (TOML + VTU mesh)")

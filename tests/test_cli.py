@@ -1,6 +1,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from hydrostat.cli import main
 
@@ -36,6 +37,23 @@ def test_track_and_replay_on_the_beam(tmp_path, capsys):
     assert summary["steps"] == 8 and summary["settings"]["model_spec"] == "beam"
     assert main(["replay", str(out), "--quiet"]) == 0
     assert json.loads((out / "replay.json").read_text())["max_deviation_m"] < 1e-6
+
+
+def test_track_profile_prints_the_phase_medians(tmp_path, capsys):
+    """--profile prints the per-phase medians the benchmark reports, from the run's own timings."""
+    from hydrostat.output.run import RunRecord
+    from hydrostat.timing import LABELS, PHASES
+
+    out = tmp_path / "run"
+    assert main(["track", "protrusion", "--model", "beam", "--steps", "4", "--quiet", "--out", str(out),
+                 "--no-figures", "--no-frames", "--profile"]) == 0
+    text = capsys.readouterr().out
+    assert "per-step phases over 3 steps" in text
+    medians = RunRecord.load(out).median_timings()
+    for phase in (*PHASES, "total"):
+        line = next(ln for ln in text.splitlines() if ln.strip().startswith(LABELS[phase]))
+        assert float(line[len(LABELS[phase]) + 2:].split()[0]) == pytest.approx(medians[phase], abs=0.006)
+    assert medians["total"] >= sum(medians[p] for p in PHASES) * 0.999
 
 
 def test_track_unknown_task_lists_the_valid_ones(capsys):

@@ -28,6 +28,7 @@ from typing import Callable
 import numpy as np
 
 from .qp import ActivationProblem, ActivationSolver, QPResult
+from ..timing import PhaseTimer
 from ..fe.step import Simulator, State
 from .targets import Targets
 from .terms import L2, MotionTarget, Term
@@ -153,23 +154,22 @@ class TrackingController:
         s0 = sim.state
         a_prev = s0.a if len(s0.a) == sim.m else np.zeros(sim.m)
         out = {}
-        t_start = time.perf_counter()
+        timer = PhaseTimer()
 
         def solve():
             ls = sim.linearise(stiffness_activation=a_prev)
-            t1 = time.perf_counter()
+            timer.add("assembly", ls.timings.assembly)
+            timer.add("factor", ls.timings.factor)
+            timer.mark()
             qp, x, predicted, t_response = self._choose(ls, a_prev, step_index)
-            out.update(qp=qp, predicted=predicted, t=(t1, t_response, time.perf_counter()), ls=ls)
+            timer.add("h", t_response)
+            timer.add("qp", timer.lap() - t_response)
+            out.update(qp=qp, predicted=predicted)
             return ls, x, qp.a
 
         state = sim.guarded(solve)
-        t_end = time.perf_counter()
-        ls, (t1, t_response, t3) = out["ls"], out["t"]
-        timings = {
-            "assembly": ls.timings.assembly * 1e3, "factor": ls.timings.factor * 1e3,
-            "h": t_response * 1e3, "qp": (t3 - t1 - t_response) * 1e3, "finish": (t_end - t3) * 1e3,
-            "total": (t_end - t_start) * 1e3,
-        }
+        timer.lap("finish")
+        timings = timer.result()
         return ControlStep(state, state.a.copy(), self.reference(state.t), self.targets.measure(state.x),
                            out["qp"], out["predicted"], timings)
 

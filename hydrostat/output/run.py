@@ -146,10 +146,10 @@ class RunRecord:
         return {n: float(v) for n, v in zip(self.exciter_names, peak)}
 
     def median_timings(self) -> dict[str, float]:
-        if not self.timings:
-            return {}
-        skip = 1 if len(self.timings) > 1 else 0  # the first step pays one-off analysis and warm-up
-        return {k: float(np.median([t[k] for t in self.timings[skip:]])) for k in self.timings[0]}
+        """Median milliseconds per phase (:func:`hydrostat.timing.phase_medians`; the first step excluded)."""
+        from ..timing import phase_medians
+
+        return phase_medians(self.timings)
 
     def summary(self) -> dict:
         import casadi
