@@ -47,12 +47,13 @@ def model_spec(name: str, artisynth_dir: str | None = None) -> str:
     return f"artisynth:{artisynth_dir}" if name == "artisynth" and artisynth_dir else name
 
 
-def get_model_with_exciters(spec: str, exciters: str | None = None):
+def get_model_with_exciters(spec: str, exciters: str | None = None, **options):
     """The model ``spec`` with the exciter set a task asks for ('bilateral' or 'unilateral').
 
-    The tongues build either set (a model file the sets it has); the beam has its one set, so ``exciters`` is not passed to it.
+    The tongues build either set (a model file the sets it has); the beam has its one set, so ``exciters`` is
+    not passed to it. ``options`` go to the model's builder (e.g. ``refine=1`` for the ArtiSynth tongue).
     """
     key = "file" if spec.endswith(".toml") else spec.partition(":")[0]
     if key in ("tongue", "artisynth", "file") and exciters is not None:
-        return get_model(spec, exciters=exciters)
-    return get_model(spec)
+        return get_model(spec, exciters=exciters, **options)
+    return get_model(spec, **options)

@@ -836,7 +836,7 @@ def _side_exciter(path: Path, b: int, groups: list[MuscleGroup], sizes: list[int
 
 def load_artisynth(path: str | Path | None = None,
                    exciters: Literal["bilateral", "unilateral"] = "bilateral",
-                   tip_nodes: Sequence[int] | None = None) -> Model:
+                   tip_nodes: Sequence[int] | None = None, refine: int = 0) -> Model:
     """The ArtiSynth tongue as a :class:`~hydrostat.fe.model.Model` (SPEC §5).
 
     ``path`` is the data directory (default ``$HYDROSTAT_ARTISYNTH_DIR``).
@@ -844,7 +844,15 @@ def load_artisynth(path: str | Path | None = None,
     or ``"unilateral"`` (22: GGP_L, GGP_R, …, SL_L, SL_R). Jaw, hyoid and
     styloid nodes are fixed; node sets ``tip`` (``tip_nodes``, default the
     14 targets of SPEC §4), ``jaw``, ``hyoid`` and ``styloid``.
+    ``refine`` > 0 splits every hex into 8 that many times
+    (:func:`hydrostat.fe.refine.refine_model`: fibres, muscle element groups,
+    attachments and the tip nodes carried along; 740 → 5920 hexes once), and
+    appends ``_refined{refine}`` to the model's name.
     """
+    from hydrostat import validate as v
+
+    refine = v.integer("refine", refine, "uniform refinements of the mesh (each splits every hex into 8)",
+                       minimum=0, maximum=3)
     if exciters not in ("bilateral", "unilateral"):
         raise ModelError(f"exciters must be 'bilateral' or 'unilateral', got {exciters!r}")
     root = data_dir(path)
@@ -868,5 +876,11 @@ def load_artisynth(path: str | Path | None = None,
     from hydrostat.output.provenance import file_hash
 
     source = {"spec": f"artisynth:{root}", "data_dir": str(root), "files": {f: file_hash(root / f) for f in files}}
-    return Model(m.mesh, fixed_nodes=fixed, muscles=MuscleSystem(groups, ex),
-                 name=f"artisynth_tongue_{exciters}", node_sets=sets, source=source)
+    model = Model(m.mesh, fixed_nodes=fixed, muscles=MuscleSystem(groups, ex),
+                  name=f"artisynth_tongue_{exciters}", node_sets=sets, source=source)
+    if refine:
+        from hydrostat.fe.refine import refine_model
+
+        model = refine_model(model, refine)
+        model.name += f"_refined{refine}"
+    return model

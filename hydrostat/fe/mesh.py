@@ -191,6 +191,15 @@ def refine(mesh: HexMesh) -> tuple[HexMesh, np.ndarray]:
     node sets (fixed nodes, fibres) carry over unchanged; points shared by
     neighbours are created once.
     """
+    fine, parent, _ = refine_with_sources(mesh)
+    return fine, parent
+
+
+def refine_with_sources(mesh: HexMesh) -> tuple[HexMesh, np.ndarray, np.ndarray]:
+    """:func:`refine`, and ``sources`` (N_fine, 8): the coarse nodes whose mean each fine node is, −1-padded
+    and sorted (an old node is its own source; an edge midpoint has 2, a face centre 4, a body centre 8).
+    The positions are the trilinear map's at the lattice points, so every fine hex is exactly the part
+    of its parent's trilinear map it covers."""
     E = mesh.elements
     # lattice point (a, b, c) ∈ {0,1,2}³ of an element is the mean of the
     # corners that agree with it on every axis where it is not at the middle
@@ -229,4 +238,7 @@ def refine(mesh: HexMesh) -> tuple[HexMesh, np.ndarray]:
                 )
     elements = np.stack(children, axis=1).reshape(-1, 8)
     parent = np.repeat(np.arange(mesh.n_elements), 8)
-    return HexMesh(nodes, elements, node_labels=None, element_labels=None), parent
+    sources = np.full((len(nodes), 8), -1, dtype=np.int64)
+    sources[: mesh.n_nodes, 0] = np.arange(mesh.n_nodes)
+    sources[mesh.n_nodes :] = uniq[multi]
+    return HexMesh(nodes, elements, node_labels=None, element_labels=None), parent, sources

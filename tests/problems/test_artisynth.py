@@ -186,6 +186,58 @@ def test_node_sets(bilateral):
     assert not np.isin(bilateral.node_sets["tip"], bilateral.fixed_nodes).any()
 
 
+@pytest.fixture(scope="module")
+def refined(data_dir):
+    return load_artisynth(data_dir, "unilateral", refine=1)
+
+
+@pytest.mark.artisynth
+def test_refined_tongue(unilateral, refined):
+    """refine=1: every hex split into 8 with volume and mass kept, the attachments refined with the mesh,
+    a node inserted in every fibre segment that lies in a hex, the tip targets and exciters unchanged."""
+    from hydrostat.fe.assembly import Discretisation
+    from hydrostat.fe.mesh import refine_with_sources
+
+    c, f = unilateral, refined
+    assert f.name == c.name + "_refined1" and f.source["refine"] == 1
+    assert f.mesh.n_elements == 8 * 740 and np.array_equal(f.mesh.nodes[:948], c.mesh.nodes)
+    V0 = c.mesh.element_volumes().sum()
+    assert abs(f.mesh.element_volumes().sum() - V0) <= 1e-12 * V0
+    m0, m1 = Discretisation(c).nodal_mass.sum(), Discretisation(f).nodal_mass.sum()
+    assert abs(m1 - m0) <= 1e-12 * m0
+    # fixed: the coarse fixed nodes and exactly the new nodes all of whose sources are fixed
+    _, _, sources = refine_with_sources(c.mesh)
+    is_fixed = np.zeros(c.mesh.n_nodes + 1, dtype=bool)
+    is_fixed[c.fixed_nodes] = is_fixed[-1] = True
+    boundary = np.flatnonzero(is_fixed[sources].all(axis=1)[948:]) + 948
+    assert len(boundary) > 0
+    np.testing.assert_array_equal(f.fixed_nodes, np.union1d(c.fixed_nodes, boundary))
+    for name in ("jaw", "hyoid"):
+        assert np.isin(c.node_sets[name], f.node_sets[name]).all() and len(f.node_sets[name]) > len(c.node_sets[name])
+        assert np.isin(f.node_sets[name], f.fixed_nodes).all()
+    np.testing.assert_array_equal(f.node_sets["tip"], TIP_NODES)
+    np.testing.assert_array_equal(f.node_sets["styloid"], [946, 947])
+    assert f.exciter_names == c.exciter_names
+    for g0, g1 in zip(c.muscles.groups, f.muscles.groups):
+        assert len(g1.elements) == 8 * len(g0.elements) and len(g1.fascicles) == len(g0.fascicles)
+        for f0, f1 in zip(g0.fascicles, g1.fascicles):
+            assert np.array_equal(f1[np.isin(f1, f0)], f0)  # the old chain, in order, with nodes inserted
+    segments = f.muscles.segments(f.mesh)
+    assert len(segments) == 1574 + 1552  # 1502 edges, 40 face and 10 body diagonals split; 22 segments kept
+    for gi, g in enumerate(f.muscles.groups):  # SPEC §1: Σ over fascicles of the largest segment force = F_max
+        peak = [segments.max_force[(segments.group == gi) & (segments.fascicle == j)].max()
+                for j in range(len(g.fascicles))]
+        assert sum(peak) == pytest.approx(g.max_force, rel=1e-12)
+
+
+@pytest.mark.artisynth
+def test_refined_tongue_rest_is_static(refined):
+    from hydrostat.fe.step import Simulator
+
+    s = Simulator(refined).step()
+    assert np.abs(s.u).max() <= 1e-12
+
+
 @pytest.mark.artisynth
 def test_load_from_env_var(data_dir, monkeypatch):
     monkeypatch.setenv(ENV_VAR, str(data_dir))
