@@ -85,3 +85,15 @@ def format_profile(timings: list[dict], skip_first: bool = True) -> str:
         lines.append(f"  {LABELS.get(k, k):50s} {med[k]:8.2f} {np.percentile(v, 25):8.2f} "
                      f"{np.percentile(v, 75):8.2f} {share:>6s}")
     return "\n".join(lines)
+
+
+def factorisation_ms(solver, matrix, reps: int = 10) -> float:
+    """Median milliseconds of ``reps`` numeric factorisations of ``matrix`` by ``solver`` (which has factorised
+    a matrix of this pattern before, so the symbolic analysis is not counted): the unit of the benchmarks'
+    machine-independent ``total_over_factorisation``."""
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        solver.factorize(matrix)
+        times.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(times))

@@ -1,15 +1,22 @@
 """Benchmark of the forward step (engine issue): medians over ≥ 20 steps.
 
 Runs the Fig. 7 beam at tongue-like size (≈ 770 hexes, ≈ 2500 DOF) and one
-refinement level up (≈ 6100 hexes), with the upper longitudinal fibres fully
-active, and reports assembly (kernels + scatter), factorisation, back-solves
-(including the volume chord iterations) and total per 10 ms step, with peak
-memory. Writes results/bench_forward.json and prints the paper's figure beside.
-Usage: python studies/bench_forward.py [--steps 20] [--linear-solver auto]
+refinement level up (≈ 6100 hexes), with the upper longitudinal fibres half
+active, and — when its data are available — the ArtiSynth tongue (740 hexes)
+and the same tongue refined once (5920 hexes, ``refine=1``) with GGP and
+TRANS at 0.1 (a step to 0.2 at once makes the refined tongue diverge). Reports assembly (kernels + scatter), factorisation,
+back-solves (including refinement and the volume chord iterations) and total
+per 10 ms step, with peak memory, ``factorisation_ms`` (one numeric
+factorisation of the last step's matrix, repeated after the run) and
+``total_over_factorisation``, and the growth exponent p of total ∝ hexes^p
+between each pair of sizes. Writes results/bench_forward.json and prints
+the paper's figure beside.
+Usage: python studies/bench_forward.py [--steps 20] [--linear-solver auto] [--artisynth PATH]
 """
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import resource
 import time
@@ -19,6 +26,7 @@ import numpy as np
 
 from hydrostat.output.io import write_json
 from hydrostat.fe.step import Simulator, StepSettings
+from hydrostat.timing import factorisation_ms
 from problems.beam import beam
 
 PAPER = {"forward_ms": 104.0, "dof": 2493, "cpu": "2.2 GHz Core i7 (2012)"}
@@ -28,14 +36,24 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def run(divisions, steps, solver):
+def beam_case(divisions):
     model = beam(length=0.07, width=0.05, height=0.05, divisions=divisions,
                  longitudinal_force=2.0, transverse_force=2.0)
+    return model, {"UL_L": 0.5, "UL_R": 0.5}
+
+
+def tongue_case(artisynth, refine):
+    from problems.artisynth import load_artisynth
+
+    return load_artisynth(artisynth, refine=refine), {"GGP": 0.1, "TRANS": 0.1}
+
+
+def run(label, model, active, steps, solver):
     t0 = time.perf_counter()
     sim = Simulator(model, StepSettings(linear_solver=solver))
     setup = time.perf_counter() - t0
     a = np.zeros(sim.m)
-    a[[model.exciter_names.index(n) for n in ("UL_L", "UL_R")]] = 0.5
+    a[[model.exciter_names.index(n) for n in active]] = list(active.values())
     rows = []
     for _ in range(steps + 1):
         t = time.perf_counter()
@@ -44,33 +62,58 @@ def run(divisions, steps, solver):
         tm = sim.last_step.timings
         rows.append((tm.assembly, tm.factor, tm.solve, total))
     r = np.array(rows[1:]) * 1e3  # the first step pays the one-off symbolic analysis
+    factor = factorisation_ms(sim.solver, sim.last_step.matrix)
+    total = float(np.median(r[:, 3]))
     return {
-        "hexes": model.mesh.n_elements, "dof": sim.disc.n, "constraints": sim.disc.n_constraints,
-        "segments": sim.disc.n_segments, "setup_s": setup,
+        "model": label, "model_name": model.name, "hexes": model.mesh.n_elements, "dof": sim.disc.n,
+        "constraints": sim.disc.n_constraints, "segments": sim.disc.n_segments, "activations": active,
+        "setup_s": setup,
         "assembly_ms": float(np.median(r[:, 0])), "factor_ms": float(np.median(r[:, 1])),
-        "solve_ms": float(np.median(r[:, 2])), "total_ms": float(np.median(r[:, 3])),
+        "solve_ms": float(np.median(r[:, 2])), "total_ms": total,
         "total_ms_iqr": [float(np.percentile(r[:, 3], 25)), float(np.percentile(r[:, 3], 75))],
+        "factorisation_ms": factor, "total_over_factorisation": total / factor,
         "first_step_ms": float(rows[0][3] * 1e3), "peak_rss_mb": peak_rss_mb(), "steps": steps,
     }
+
+
+def growth(small: dict, large: dict) -> dict:
+    ratio = np.log(large["hexes"] / small["hexes"])
+    return {"models": [small["model"], large["model"]], "hexes": [small["hexes"], large["hexes"]],
+            **{f"{k}_exponent": float(np.log(large[f"{k}_ms"] / small[f"{k}_ms"]) / ratio)
+               for k in ("total", "assembly", "factor", "solve")}}
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--linear-solver", default="auto")
+    p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
     p.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results" / "bench_forward.json"))
     args = p.parse_args()
+    load_start = os.getloadavg()
+    cases = [("beam", lambda: beam_case((12, 8, 8))), ("beam-refined", lambda: beam_case((24, 16, 16)))]
+    if args.artisynth:
+        cases += [("artisynth", lambda: tongue_case(args.artisynth, 0)),
+                  ("artisynth-refined", lambda: tongue_case(args.artisynth, 1))]
+    else:
+        print("skipping the ArtiSynth tongue: pass --artisynth PATH or set HYDROSTAT_ARTISYNTH_DIR")
     meshes = []
-    for div in [(12, 8, 8), (24, 16, 16)]:
-        meshes.append(run(div, args.steps, args.linear_solver))
+    for label, build in cases:
+        meshes.append(run(label, *build(), args.steps, args.linear_solver))
         m = meshes[-1]
-        print(f"{m['hexes']:5d} hexes {m['dof']:6d} DOF: assembly {m['assembly_ms']:7.1f}  factor {m['factor_ms']:7.1f}"
-              f"  solve {m['solve_ms']:6.1f}  total {m['total_ms']:7.1f} ms/step  peak {m['peak_rss_mb']:.0f} MB",
-              flush=True)
+        print(f"{m['model']:18s} {m['hexes']:5d} hexes {m['dof']:6d} DOF: assembly {m['assembly_ms']:7.1f}  "
+              f"factor {m['factor_ms']:7.1f}  solve {m['solve_ms']:6.1f}  total {m['total_ms']:7.1f} ms/step  "
+              f"total/factorisation {m['total_over_factorisation']:.2f}  peak {m['peak_rss_mb']:.0f} MB", flush=True)
+    by = {m["model"]: m for m in meshes}
+    growths = [growth(by[a], by[a + "-refined"]) for a in ("beam", "artisynth") if a in by and a + "-refined" in by]
+    for g in growths:
+        print(f"growth {g['models'][0]}: {g['hexes'][0]} → {g['hexes'][1]} hexes, total ∝ n^{g['total_exponent']:.2f}")
     print(f"paper (ArtiSynth, {PAPER['cpu']}): {PAPER['forward_ms']:.0f} ms/step at {PAPER['dof']} DOF")
     write_json(Path(args.out), {
-        "meshes": meshes, "paper": PAPER, "linear_solver": args.linear_solver,
-        "machine": {"cpu": platform.processor() or platform.machine(), "python": platform.python_version()},
+        "meshes": meshes, "growth": growths, "paper": PAPER, "linear_solver": args.linear_solver,
+        "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+                    "python": platform.python_version(),
+                    "load_average_1_5_15min": {"start": list(load_start), "end": list(os.getloadavg())}},
     })
 
 

@@ -15,10 +15,19 @@ over the run (first step excluded: one-off symbolic analysis) of
   controller adds per step relative to simulating it (the paper's
   controller/forward ratio: 386/104 = 3.7 with 11 and 643/104 = 6.2 with 22
   activations; the ideal is the cost of m + 1 back-solves, far below 1);
-- ``realtime_factor``: total_ms / 10 ms (below 1 is faster than real time).
+- ``realtime_factor``: total_ms / 10 ms (below 1 is faster than real time);
+- ``factorisation_ms``: one numeric factorisation of the last step's matrix,
+  repeated after the run in the same process (median), and
+  ``total_over_factorisation`` = total_ms / factorisation_ms, a figure that
+  depends little on the machine;
+
+The phases are those of :mod:`hydrostat.timing` (what ``hydrostat track
+--profile`` prints). ``artisynth-refined`` is the ArtiSynth tongue refined
+once (5920 hexes, ``refine=1``), run for ``--refined-steps`` steps; the
+``growth`` entries give the exponent p of total ∝ hexes^p between the two.
 
 Writes results/bench_inverse.json. Usage:
-python studies/bench_inverse.py [--artisynth PATH] [--models artisynth tongue]
+python studies/bench_inverse.py [--artisynth PATH] [--models artisynth artisynth-refined tongue]
 """
 from __future__ import annotations
 
@@ -34,23 +43,27 @@ import numpy as np
 from hydrostat.output.io import write_json
 from hydrostat.output.run import replay, track
 from hydrostat.fe.step import Simulator
+from hydrostat.timing import factorisation_ms
 
 PAPER = {"forward_ms": 104.0, "controller_ms": {"11": 386.0, "22": 643.0}, "dof": 2493,
          "cpu": "2.2 GHz Core i7 (2012)"}
 CASES = {11: "protrusion", 22: "left-lateral-bending"}
 
 
-def run_case(name: str, m: int, artisynth: str | None) -> dict:
+def run_case(name: str, m: int, artisynth: str | None, steps: int | None = None) -> dict:
     from problems import get_model_with_exciters, model_spec
     from problems.tasks import TASK_EXCITERS, get_task
 
     task_name = CASES[m]
-    model = get_model_with_exciters(model_spec(name, artisynth), TASK_EXCITERS[task_name])
-    task = get_task(task_name, model, data_dir=artisynth if name == "artisynth" else None)
+    base, _, refined = name.partition("-")
+    options = {"refine": 1} if refined else {}
+    model = get_model_with_exciters(model_spec(base, artisynth), TASK_EXCITERS[task_name], **options)
+    task = get_task(task_name, model, data_dir=artisynth if base == "artisynth" else None)
     sim = Simulator(model)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        rec = track(sim, task, progress=True, frames=False)
+        rec = track(sim, task, progress=True, frames=False, steps=steps)
+    factor = factorisation_ms(sim.solver, sim.last_step.matrix)
     # the forward step with the same activations, timed step by step
     fwd = Simulator(model, discretisation=sim.disc)
     times = []
@@ -73,6 +86,7 @@ def run_case(name: str, m: int, artisynth: str | None) -> dict:
         "assembly_ms": t["assembly"], "factor_ms": t["factor"], "finish_ms": t["finish"],
         "controller_over_forward": (t["h"] + t["qp"]) / forward,
         "total_over_forward": t["total"] / forward,
+        "factorisation_ms": factor, "total_over_factorisation": t["total"] / factor,
         "realtime_factor": t["total"] / (rec.h * 1e3),
         "rms_tip_error_m": rec.rms_tip_error,
         "solvers_used": sorted(set(rec.solvers)),
@@ -82,28 +96,41 @@ def run_case(name: str, m: int, artisynth: str | None) -> dict:
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
-    p.add_argument("--models", nargs="*", default=["artisynth", "tongue"])
+    p.add_argument("--models", nargs="*", default=["artisynth", "artisynth-refined", "tongue"])
+    p.add_argument("--refined-steps", type=int, default=30, help="steps of the refined tongue's runs")
     p.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results" / "bench_inverse.json"))
     args = p.parse_args()
+    load_start = os.getloadavg()
     rows = []
     for name in args.models:
-        if name == "artisynth" and not args.artisynth:
+        if name.startswith("artisynth") and not args.artisynth:
             print("skipping the ArtiSynth tongue: pass --artisynth PATH or set HYDROSTAT_ARTISYNTH_DIR")
             continue
         for m in (11, 22):
-            r = run_case(name, m, args.artisynth)
+            r = run_case(name, m, args.artisynth, args.refined_steps if name.endswith("-refined") else None)
             rows.append(r)
-            print(f"{r['model_name']:28s} m={m:2d} {r['dof']:5d} DOF: forward {r['forward_ms']:6.1f}  "
+            print(f"{r['model_name']:36s} m={m:2d} {r['dof']:5d} DOF: forward {r['forward_ms']:6.1f}  "
                   f"H {r['h_ms']:5.1f}  QP {r['qp_ms']:5.2f}  total {r['total_ms']:6.1f} ms/step  "
-                  f"controller/forward {r['controller_over_forward']:.2f}  real time ×{r['realtime_factor']:.1f}",
-                  flush=True)
+                  f"controller/forward {r['controller_over_forward']:.2f}  real time ×{r['realtime_factor']:.1f}  "
+                  f"total/factorisation {r['total_over_factorisation']:.2f}", flush=True)
     print(f"paper ({PAPER['cpu']}, {PAPER['dof']} DOF): forward {PAPER['forward_ms']:.0f} ms, controller "
           f"{PAPER['controller_ms']['11']:.0f} ms (11) / {PAPER['controller_ms']['22']:.0f} ms (22): "
           f"controller/forward 3.7 / 6.2, real time ×{(104 + 386) / 10:.0f} / ×{(104 + 643) / 10:.0f}")
+    growth = []
+    for m in (11, 22):
+        pair = [r for r in rows if r["activations"] == m and r["model"] in ("artisynth", "artisynth-refined")]
+        if len(pair) == 2:
+            small, large = sorted(pair, key=lambda r: r["hexes"])
+            ratio = np.log(large["hexes"] / small["hexes"])
+            growth.append({"activations": m, "hexes": [small["hexes"], large["hexes"]],
+                           **{f"{k}_exponent": float(np.log(large[f"{k}_ms"] / small[f"{k}_ms"]) / ratio)
+                              for k in ("total", "forward", "assembly", "factor", "h", "finish")}})
+            print(f"growth {small['hexes']} → {large['hexes']} hexes, m = {m}: total ∝ n^{growth[-1]['total_exponent']:.2f}")
     write_json(Path(args.out), {
-        "cases": rows, "paper": PAPER,
+        "cases": rows, "growth": growth, "paper": PAPER,
         "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-                    "python": platform.python_version()},
+                    "python": platform.python_version(),
+                    "load_average_1_5_15min": {"start": list(load_start), "end": list(os.getloadavg())}},
     })
 
 

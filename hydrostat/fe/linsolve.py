@@ -35,6 +35,12 @@ import scipy.sparse.linalg as spla
 
 from ..errors import HydrostatError
 
+# MKL's OpenMP threads (PARDISO) spin for 200 ms after each parallel region by default, on the core the
+# element kernels' second thread and other processes need next; let them sleep at once (must be set
+# before MKL is loaded, which happens at the first PardisoCholesky). Measured on the 740-hex tongue,
+# 2 shared cores, interleaved runs: controlled step 388/220 → 191/188 ms (load 9), assembly 93/72 → 59/56 ms.
+os.environ.setdefault("KMP_BLOCKTIME", "0")
+
 
 class LinearSolver:
     """Public API: ``factorize(A)`` then ``solve(B)`` for any number of columns.
