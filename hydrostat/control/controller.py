@@ -179,7 +179,9 @@ class TrackingController:
         sim = self.sim
         s0, n = sim.state, sim.disc.n
         t1 = time.perf_counter()
-        x0, H = ls.activation_response(refine=False)  # the step's solution x0 + H a is refined when finished
+        # refined: an unrefined H (relative error ~1e-7 on the beam) was measured to move the activations by
+        # ~2e-8 between the local and the one-stage horizon controller, beyond their 1e-8 agreement
+        x0, H = ls.activation_response()
         H_m = self.J @ H[:n]
         v0 = self.J @ x0[:n]
         v_bar = self.target_velocity(s0.t, s0.x) - v0

@@ -222,16 +222,18 @@ class Discretisation:
         # the stiffness-only pattern (upper-left block) shares positions with the KKT's
         self.kkt_in_K = (uniq % size < n) & (uniq // size < n)
 
-    def kkt_matrix(self, diag, el_blocks, seg_blocks, dV) -> sp.csc_matrix:
-        """[[M̂, Gᵀ], [G, 0]] from diagonal, element and segment stiffness blocks.
+    def kkt_matrix(self, diag, el_blocks, seg_blocks, dV, el_scale: float = 1.0, seg_scale: float = 1.0) -> sp.csc_matrix:
+        """[[M̂, Gᵀ], [G, 0]] from diagonal, element and segment stiffness blocks (times ``el_scale`` and
+        ``seg_scale``, applied after the scatter: no scaled copy of the blocks).
 
         The constraint rows are entered with a + sign in both places, giving a
         symmetric matrix; the multiplier of this form is −λ of SPEC §1.
         """
         data = np.zeros(self.kkt_nnz)
-        for S, p in zip(self._scatter_matrices, (el_blocks, seg_blocks, diag, dV)):
+        for S, p, c in zip(self._scatter_matrices, (el_blocks, seg_blocks, diag, dV), (el_scale, seg_scale, 1.0, 1.0)):
             if S.nnz:
-                data += S @ np.asarray(p, dtype=float).ravel()
+                part = S @ np.asarray(p, dtype=float).ravel()
+                data += part if c == 1.0 else c * part
         return sp.csc_matrix((data, self.kkt_indices, self.kkt_indptr), shape=(self.kkt_size, self.kkt_size))
 
     def stiffness_matrix(self, el_blocks, seg_blocks=None, diag=None) -> sp.csc_matrix:

@@ -116,14 +116,13 @@ class LinearisedStep:
         self.fib = fib = disc.fibres(x)
         aK = np.asarray(stiffness_activation, dtype=float)
         cM, cK = 1.0 + h * alpha, h * beta + h * h
-        el_blocks = cK * tissue.K
+        el_blocks, el_scale = tissue.K, cK  # scaled inside the scatter
         if disc.mass_blocks is not None:
-            el_blocks = el_blocks + cM * disc.mass_blocks
+            el_blocks, el_scale = cK * tissue.K + cM * disc.mass_blocks, 1.0
         self.fibre_blocks = disc.fibre_stiffness_blocks(fib, aK, nonnegative=fibre_stiffness == "nonnegative")
-        seg_blocks = (h * h) * self.fibre_blocks
         hard = disc.n_constraints > 0
         dV = tissue.dV if hard else np.zeros((disc.n_elements, 24))
-        self.matrix = disc.kkt_matrix(cM * disc.mass_diag, el_blocks, seg_blocks, dV)
+        self.matrix = disc.kkt_matrix(cM * disc.mass_diag, el_blocks, self.fibre_blocks, dV, el_scale, h * h)
         # right-hand side at a = 0
         f = tissue.f + disc.scatter_full(disc.segments.max_force[:, None] * fib.fp) if disc.n_segments else tissue.f
         if f_ext is not None:
