@@ -260,7 +260,7 @@ def cmd_track(args) -> int:
         status = _figures(model, record, out, animation=not args.no_animation)
     _print_run(record, out)
     if args.profile:
-        from .timing import format_profile
+        from .control.timing import format_profile
 
         print(format_profile(record.timings))
     return status

@@ -26,7 +26,7 @@ import numpy as np
 
 from hydrostat.output.io import write_json
 from hydrostat.fe.step import Simulator, StepSettings
-from hydrostat.timing import factorisation_ms
+from hydrostat.control.timing import factorisation_ms
 from problems.beam import beam
 
 PAPER = {"forward_ms": 104.0, "dof": 2493, "cpu": "2.2 GHz Core i7 (2012)"}

@@ -21,7 +21,7 @@ over the run (first step excluded: one-off symbolic analysis) of
   ``total_over_factorisation`` = total_ms / factorisation_ms, a figure that
   depends little on the machine;
 
-The phases are those of :mod:`hydrostat.timing` (what ``hydrostat track
+The phases are those of :mod:`hydrostat.control.timing` (what ``hydrostat track
 --profile`` prints). ``artisynth-refined`` is the ArtiSynth tongue refined
 once (5920 hexes, ``refine=1``), run for ``--refined-steps`` steps; the
 ``growth`` entries give the exponent p of total ∝ hexes^p between the two.
@@ -43,7 +43,7 @@ import numpy as np
 from hydrostat.output.io import write_json
 from hydrostat.output.run import replay, track
 from hydrostat.fe.step import Simulator
-from hydrostat.timing import factorisation_ms
+from hydrostat.control.timing import factorisation_ms
 
 PAPER = {"forward_ms": 104.0, "controller_ms": {"11": 386.0, "22": 643.0}, "dof": 2493,
          "cpu": "2.2 GHz Core i7 (2012)"}

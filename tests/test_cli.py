@@ -42,7 +42,7 @@ def test_track_and_replay_on_the_beam(tmp_path, capsys):
 def test_track_profile_prints_the_phase_medians(tmp_path, capsys):
     """--profile prints the per-phase medians the benchmark reports, from the run's own timings."""
     from hydrostat.output.run import RunRecord
-    from hydrostat.timing import LABELS, PHASES
+    from hydrostat.control.timing import LABELS, PHASES
 
     out = tmp_path / "run"
     assert main(["track", "protrusion", "--model", "beam", "--steps", "4", "--quiet", "--out", str(out),

@@ -28,7 +28,7 @@ from typing import Callable
 import numpy as np
 
 from .qp import ActivationProblem, ActivationSolver, QPResult
-from ..timing import PhaseTimer
+from .timing import PhaseTimer
 from ..fe.step import Simulator, State
 from .targets import Targets
 from .terms import L2, MotionTarget, Term

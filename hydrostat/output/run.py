@@ -146,8 +146,8 @@ class RunRecord:
         return {n: float(v) for n, v in zip(self.exciter_names, peak)}
 
     def median_timings(self) -> dict[str, float]:
-        """Median milliseconds per phase (:func:`hydrostat.timing.phase_medians`; the first step excluded)."""
-        from ..timing import phase_medians
+        """Median milliseconds per phase (:func:`hydrostat.control.timing.phase_medians`; the first step excluded)."""
+        from ..control.timing import phase_medians
 
         return phase_medians(self.timings)
 
