@@ -43,6 +43,7 @@ from typing import Callable, Mapping
 import numpy as np
 
 from .qp import ActivationProblem, ActivationSolver, QPResult
+from .timing import PhaseTimer
 from ..fe.step import Simulator, State
 from .targets import Targets
 from .terms import L2, MotionTarget, Term
@@ -182,23 +183,22 @@ class TrackingController:
         s0 = sim.state
         a_prev = s0.a if len(s0.a) == sim.m else np.zeros(sim.m)
         out = {}
-        t_start = time.perf_counter()
+        timer = PhaseTimer()
 
         def solve():
             ls = sim.linearise(stiffness_activation=a_prev)
-            t1 = time.perf_counter()
+            timer.add("assembly", ls.timings.assembly)
+            timer.add("factor", ls.timings.factor)
+            timer.mark()
             qp, x, predicted, t_response = self._choose(ls, a_prev, step_index)
-            out.update(qp=qp, predicted=predicted, t=(t1, t_response, time.perf_counter()), ls=ls)
+            timer.add("h", t_response)
+            timer.add("qp", timer.lap() - t_response)
+            out.update(qp=qp, predicted=predicted)
             return ls, x, qp.a
 
         state = sim.guarded(solve)
-        t_end = time.perf_counter()
-        ls, (t1, t_response, t3) = out["ls"], out["t"]
-        timings = {
-            "assembly": ls.timings.assembly * 1e3, "factor": ls.timings.factor * 1e3,
-            "h": t_response * 1e3, "qp": (t3 - t1 - t_response) * 1e3, "finish": (t_end - t3) * 1e3,
-            "total": (t_end - t_start) * 1e3,
-        }
+        timer.lap("finish")
+        timings = timer.result()
         return ControlStep(state, state.a.copy(), self.reference(state.t), self.targets.measure(state.x),
                            out["qp"], out["predicted"], timings)
 
@@ -225,6 +225,8 @@ class TrackingController:
         sim = self.sim
         s0 = sim.state
         t1 = time.perf_counter()
+        # refined (response's default): an unrefined H (relative error ~1e-7 on the beam) was measured to move
+        # the activations by ~2e-8 between the local and the one-stage horizon controller, beyond their 1e-8
         x0, H, H_m, v0, v_bar = self.response(ls)
         extra = {"step_data": self.problem.prepare(ls, a_prev)} if self.problem.needs_step_data else {}
         t_response = time.perf_counter() - t1
