@@ -522,6 +522,7 @@ def solve_sqp(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
     t_h = time.perf_counter() - t_h
     n_hessians = 1
     accepted_steps: list[dict] = []  # per iteration: line-search step, damping, model quality (diagnostics)
+    qp_failures = 0
     n = H.shape[0]
     from .qp import _OPTIONS, _silenced_stdout
 
@@ -548,6 +549,13 @@ def solve_sqp(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
                 sol = qp(h=H + mu * np.eye(n), g=g, lbx=problem.lower - alpha, ubx=problem.upper - alpha)
             d = np.clip(np.asarray(sol["x"]).ravel(), problem.lower - alpha, problem.upper - alpha)
             slope = float(g @ d)
+            if not qp.stats().get("success", True) or not np.isfinite(slope) or slope >= 0:
+                # the QP solver stopped short (e.g. its working-set limit on a dense, ill-conditioned H):
+                # a diagonally scaled projected-gradient step, a descent direction whenever not stationary
+                qp_failures += 1
+                dg = np.diag(H) + mu
+                d = np.clip(alpha - g / np.where(dg > 0, dg, top), problem.lower, problem.upper) - alpha
+                slope = float(g @ d)
             if not np.isfinite(slope) or slope >= 0:
                 mu = max(10 * mu, 1e-6 * top)
                 continue
@@ -588,6 +596,6 @@ def solve_sqp(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
         status, interrupted = "User_Requested_Stop", True
     interrupted |= monitor.stop_requested
     timings = {"hessian": kind, "hessians": n_hessians, "gauss_newton_hessian_s": t_h, "forward_s": ev.t_forward,
-               "adjoint_s": ev.t_adjoint, "accepted_steps": accepted_steps}
+               "adjoint_s": ev.t_adjoint, "accepted_steps": accepted_steps, "qp_failures": qp_failures}
     return _finish(problem, "reduced", ev, scale, monitor, status, success, {"iter_count": it}, t_start, j0,
                    alpha, interrupted, timings)
