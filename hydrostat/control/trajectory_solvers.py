@@ -74,6 +74,8 @@ class Monitor:
         self.best_f = np.inf
         self.on_iteration = on_iteration
         self.stop_requested = False
+        self.start_alpha = None
+        """The optimisation's starting point (the last resort of the final evaluation)."""
 
     def iteration(self, alpha: np.ndarray, f_scaled: float, stationarity: float | None) -> bool:
         self.history.append(float(f_scaled))
@@ -245,7 +247,20 @@ def _finish(problem, method, evaluator_or_none, scale, monitor, status, success,
     alpha = np.clip(alpha, problem.lower, problem.upper)
     if evaluator_or_none is not None:
         evaluator_or_none._key = evaluator_or_none._ev = None  # free the cached movement first
-    ev = problem.evaluate(alpha, gradient=True)
+    # the implicit step near f_L's kinks under a sudden load can converge from one solver state and cycle from
+    # another: if the best point does not simulate again, the last iterate, then the start (nothing is lost)
+    ev = None
+    for candidate in (alpha, alpha_final, monitor.start_alpha):
+        if candidate is None:
+            continue
+        try:
+            alpha = np.clip(candidate, problem.lower, problem.upper)
+            ev = problem.evaluate(alpha, gradient=True)
+            break
+        except SimulationError as e:
+            status = f"{status} (best point did not simulate again: {e})"
+    if ev is None:
+        raise HydrostatError(f"no point of the optimisation simulates again ({status})")
     stat = problem.stationarity(alpha, ev.gradient * scale)
     objective = float(ev.objective)
     del ev
@@ -264,6 +279,7 @@ def _finish(problem, method, evaluator_or_none, scale, monitor, status, success,
 def _start(problem: TrajectoryProblem, alpha0, monitor: Monitor, scale: float | None):
     """The reduced solvers' start: α₀ clipped to the bounds, its evaluator, J(α₀) and the scale 1/J(α₀)."""
     alpha0 = np.clip(np.asarray(alpha0, dtype=float), problem.lower, problem.upper)
+    monitor.start_alpha = alpha0.copy()
     ev = _Evaluator(problem, 1.0, monitor)
     j0 = ev.value(alpha0)
     if not np.isfinite(j0):

@@ -253,9 +253,11 @@ class ImplicitStep:
         err = np.abs(r).max() / scale
         previous, it = np.inf, 0
         while not err <= self.tol:
-            if it == self.max_iterations:
+            if not robust and it == self.max_iterations // 2:  # slow from the predictor: start robustly
+                return None
+            if it == self.max_iterations * 2:  # K̂'s contraction is slower than Newton's
                 raise SimulationError(f"implicit step at t = {t:.4f} s: chord iterations reached "
-                                      f"{self.max_iterations} with relative residual {err:.2e} > {self.tol:g}",
+                                      f"{it} with relative residual {err:.2e} > {self.tol:g}",
                                       0, self._state(x, u, a, t))
             t0 = time.perf_counter()
             fresh = self._chord is None or err > self.refresh_rate * previous
@@ -264,7 +266,9 @@ class ImplicitStep:
                 self._chord = self._factorised(J)
                 self.newton_refreshes += 1
             t1 = time.perf_counter()
-            delta = self._chord.solve(-r, refine=False)
+            # refined: the regularised saddle-point solve alone errs by up to ~10⁻¹ in the pressure under a
+            # sudden load (measured: the first step from rest at a = 0.23 then never converges)
+            delta = self._chord.solve(-r, refine=True)
             t2 = time.perf_counter()
             # from a predictor a step must reduce ‖R‖∞; from the robust start Newton may raise it for a
             # while on the way (a saddle point has no monotone merit), but not explode
