@@ -53,7 +53,9 @@ def test_track_profile_prints_the_phase_medians(tmp_path, capsys):
     for phase in (*PHASES, "total"):
         line = next(ln for ln in text.splitlines() if ln.strip().startswith(LABELS[phase]))
         assert float(line[len(LABELS[phase]) + 2:].split()[0]) == pytest.approx(medians[phase], abs=0.006)
-    assert medians["total"] >= sum(medians[p] for p in PHASES) * 0.999
+    # the phases partition each step (medians are not additive, so compare step by step)
+    for t in RunRecord.load(out).timings[1:]:
+        assert t["total"] >= sum(t.get(p, 0.0) for p in PHASES) * 0.999
 
 
 def test_track_unknown_task_lists_the_valid_ones(capsys):
