@@ -266,8 +266,8 @@ class ImplicitStep:
                 self._chord = self._factorised(J)
                 self.newton_refreshes += 1
             t1 = time.perf_counter()
-            # refined: the regularised saddle-point solve alone errs by up to ~10⁻¹ in the pressure under a
-            # sudden load (measured: the first step from rest at a = 0.23 then never converges)
+            # refined: the regularised saddle-point solve alone has a small relative error of its own; a
+            # chord step needs no more accuracy than its contraction, but near f_L's kinks every digit helps
             delta = self._chord.solve(-r, refine=True)
             t2 = time.perf_counter()
             # from a predictor a step must reduce ‖R‖∞; from the robust start Newton may raise it for a
