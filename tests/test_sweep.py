@@ -40,13 +40,27 @@ def test_four_beam_cases_on_two_workers_equal_the_serial_run(tmp_path, client):
     for a, b in zip(serial, dist):
         assert a["key"] == b["key"] and a["result"].keys() == b["result"].keys()
         for k, v in a["result"].items():
-            if isinstance(v, (int, float, list, dict)):  # m, N/m (dicts: per exciter): far below any physics
-                assert b["result"][k] == pytest.approx(v, rel=1e-9, abs=1e-12), k
-            else:  # labels (status, model names) must agree exactly
-                assert b["result"][k] == v, k
+            _assert_close(b["result"][k], v, k)
     env = client.run(lambda: {k: os.environ.get(k) for k in WORKER_ENV})
     assert len(env) == 2 and all(e == WORKER_ENV for e in env.values())
     assert all(n == 1 for n in client.nthreads().values())
+
+
+def _assert_close(got, want, where):
+    """Numbers to rounding (m, N/m: far below any physics), labels exactly, lists and dicts item by item
+    (pytest.approx refuses strings inside containers in recent pytest)."""
+    if isinstance(want, dict):
+        assert isinstance(got, dict) and got.keys() == want.keys(), where
+        for k in want:
+            _assert_close(got[k], want[k], f"{where}.{k}")
+    elif isinstance(want, (list, tuple)):
+        assert isinstance(got, (list, tuple)) and len(got) == len(want), where
+        for i, (g, w) in enumerate(zip(got, want)):
+            _assert_close(g, w, f"{where}[{i}]")
+    elif isinstance(want, (int, float)) and not isinstance(want, bool):
+        assert got == pytest.approx(want, rel=1e-9, abs=1e-12), where
+    else:
+        assert got == want, where
 
 
 def _slow_case(config):
