@@ -251,15 +251,7 @@ class TrajectoryProblem:
     # -- simulation and objective -------------------------------------------------------------
     def simulate(self, A: np.ndarray) -> list[ImplicitSolution]:
         """The implicit map from the initial state with activations A (K, m)."""
-        x, u, t = self.x0, self.u0, self.t0
-        out = []
-        self.step.reset()
-        for j in range(self.n_steps):
-            # predictor: the last two steps' (u⁺, ν) extrapolated linearly
-            guess = None if j == 0 else out[-1].w if j == 1 else 2 * out[-1].w - out[-2].w
-            sol = self.step.solve(x, u, A[j], t, guess)
-            out.append(sol)
-            x, u, t = sol.x_next, sol.w[: self.disc.n], t + self.h
+        out = list(self.step.movement(self.x0, self.u0, self.t0, A[: self.n_steps]))
         self.forward_simulations += 1
         return out
 

@@ -142,8 +142,8 @@ class ImplicitStep:
         """Steps that fell back to the linearised step's solution as their start."""
         self._chord = None
         self._solvers: dict[str, object] = {}
-        self.seconds = {"residual": 0.0, "chord_solve": 0.0, "factorisation": 0.0, "adjoint": 0.0}
-        """Wall time by phase, summed over the steps (forward: residual, chord_solve, factorisation)."""
+        self.seconds = {"residual": 0.0, "chord_solve": 0.0, "factorisation": 0.0}
+        """Wall time of the forward steps by phase, summed over the steps."""
         self.max_halvings = 4
         """Halvings of a chord step that does not reduce the residual before the matrix is refreshed."""
         self.refresh_rate = 0.1
@@ -157,6 +157,12 @@ class ImplicitStep:
         Kv = np.einsum("eij,ej->ei", K_blocks.reshape(-1, 24, 24), ve)
         return disc.reduce(np.bincount(disc.el_dofs_full.ravel(), weights=Kv.ravel(), minlength=3 * disc.n_nodes))
 
+    def _Gt(self, dV: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """G(q)ᵀ v (n,) for one value per constraint: row e of G is ∂V_e/∂x (``dV``, (E, 24))."""
+        disc = self.disc
+        full = np.bincount(disc.el_dofs_full.ravel(), weights=(dV * v[:, None]).ravel(), minlength=3 * disc.n_nodes)
+        return disc.reduce(full)
+
     def _segment_product(self, seg_blocks: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Σ_s K_s v_s (n,) from segment blocks (S, 36)."""
         disc = self.disc
@@ -168,10 +174,8 @@ class ImplicitStep:
 
     def residual(self, x: np.ndarray, u: np.ndarray, w: np.ndarray, a: np.ndarray, K_q: np.ndarray,
                  ) -> tuple[np.ndarray, np.ndarray, TissueState, FibreState]:
-        """R(q, u, u⁺, λ, a) stacked (n + c,), with the tissue (forces only) and fibre states at q⁺.
-
-        ``K_q`` is K_t(q), as element blocks (E, 576) or as a sparse matrix (n × n).
-        """
+        """R(q, u, u⁺, λ, a) stacked (n + c,), with the tissue (forces only) and fibre states at q⁺;
+        ``K_q``: the element blocks (E, 576) of K_t(q)."""
         disc, h = self.disc, self.h
         n = disc.n
         un, nu = w[:n], w[n:]
@@ -180,13 +184,9 @@ class ImplicitStep:
         fib = disc.fibres(xn)
         f = disc.reduce(tis.f + disc.fibre_force(fib, a)) + self.f_ext
         Mun = disc.M @ un
-        Kun = self._Ku(K_q, un) if isinstance(K_q, np.ndarray) else K_q @ un
-        Ru = disc.M @ (un - u) - h * (f - self.alpha * Mun - self.beta * Kun)
+        Ru = disc.M @ (un - u) - h * (f - self.alpha * Mun - self.beta * self._Ku(K_q, un))
         if disc.n_constraints:
-            # −G(q⁺)ᵀλ = +G(q⁺)ᵀν
-            Gt = np.bincount(disc.el_dofs_full.ravel(), weights=(tis.dV * nu[:, None]).ravel(),
-                             minlength=3 * disc.n_nodes)
-            Ru = Ru + disc.reduce(Gt)
+            Ru = Ru + self._Gt(tis.dV, nu)  # −G(q⁺)ᵀλ = +G(q⁺)ᵀν
             Rl = (tis.V - disc.V0) / h
         else:
             Rl = np.zeros(0)
@@ -205,6 +205,21 @@ class ImplicitStep:
     def reset(self):
         """Forget the chord matrix (a movement starts afresh, so its result depends on its inputs only)."""
         self._chord = None
+
+    def movement(self, x: np.ndarray, u: np.ndarray, t: float, activations):
+        """The steps of a movement from (x, u) at t, one per row of ``activations``, as they are solved.
+
+        Starts afresh (:meth:`reset`); each step's predictor is the last two solutions (u⁺, ν)
+        extrapolated linearly.
+        """
+        self.reset()
+        w1 = w2 = None
+        for a in activations:
+            guess = None if w1 is None else w1 if w2 is None else 2 * w1 - w2
+            sol = self.solve(x, u, a, t, guess)
+            yield sol
+            w1, w2 = sol.w, w1
+            x, u, t = sol.x_next, sol.w[: self.disc.n], t + self.h
 
     def solve(self, x: np.ndarray, u: np.ndarray, a: np.ndarray, t: float = 0.0,
               guess: np.ndarray | None = None) -> ImplicitSolution:
@@ -367,9 +382,7 @@ class ImplicitStep:
 
     def jacobian(self, sol: ImplicitSolution, K_next: np.ndarray | None = None):
         """(J_w, C): the exact ∂R/∂(u⁺, ν) (module doc) and C (n × n) at a solved step."""
-        K_next = self.disc.tissue(sol.x_next).K if K_next is None else K_next
-        J, el, seg = self._jacobian(sol.x, sol.w, sol.a, sol.x_next, sol.tissue_next, sol.fibres_next,
-                                    sol.K_q, K_next)
+        J, el, seg = self.jacobian_blocks(sol, K_next)
         return J.tocsr(), self.disc.stiffness_matrix(el, seg).tocsr()
 
     def adjoint(self, sol: ImplicitSolution, b: np.ndarray, K_next: np.ndarray | None = None):
@@ -386,9 +399,7 @@ class ImplicitStep:
         norm = np.abs(rhs).max()
         if norm == 0.0:
             return np.zeros(n), np.zeros(n), np.zeros(disc.m)
-        K_next = disc.tissue(sol.x_next).K if K_next is None else K_next
-        J, el, seg = self._jacobian(sol.x, sol.w, sol.a, sol.x_next, sol.tissue_next, sol.fibres_next,
-                                    sol.K_q, K_next)
+        J, el, seg = self.jacobian_blocks(sol, K_next)
         pre = self._factorised(J, "adjoint")
         mu = pre.solve(rhs, refine=True)
         res = np.abs(J @ mu - rhs).max() / norm
@@ -416,10 +427,7 @@ class ImplicitStep:
         grad_u = -(disc.M @ mu_u)
         grad_q = self._Ku(el, mu_u) + self._segment_product(seg, mu_u)
         if disc.n_constraints:
-            # G(q⁺)ᵀ μ_λ: row e of G is ∂V_e/∂x
-            Gt = np.bincount(disc.el_dofs_full.ravel(), weights=(sol.tissue_next.dV * mu_l[:, None]).ravel(),
-                             minlength=3 * disc.n_nodes)
-            grad_q = grad_q + disc.reduce(Gt) / h
+            grad_q = grad_q + self._Gt(sol.tissue_next.dV, mu_l) / h
         if self.beta:
             E = disc.n_elements
             xe = sol.x[disc.mesh.elements].reshape(E, 24)

@@ -650,13 +650,10 @@ def _replay_implicit(sim: Simulator, activations, step_tol: float) -> list[State
 
     disc, h = sim.disc, sim.settings.h
     imp = ImplicitStep(disc, h, sim.settings.linear_solver, tol=step_tol, fibre_stiffness=sim.settings.fibre_stiffness)
-    x, u, t = sim.state.x, disc.reduce(sim.state.u.ravel()), sim.state.t
-    out, ws = [], []
-    for a in activations:
-        guess = None if not ws else ws[-1] if len(ws) == 1 else 2 * ws[-1] - ws[-2]  # as the optimiser's
-        sol = imp.solve(x, u, np.asarray(a, dtype=float), t, guess)
-        ws.append(sol.w)
-        x, u, t = sol.x_next, sol.w[: disc.n], t + h
-        sim.state = State(t, x, disc.expand(u).reshape(-1, 3), np.asarray(a, dtype=float).copy(), -sol.w[disc.n:])
+    out = []
+    A = (np.asarray(a, dtype=float) for a in activations)  # lazily: a progress bar advances per step
+    for sol in imp.movement(sim.state.x, disc.reduce(sim.state.u.ravel()), sim.state.t, A):
+        sim.state = State(sol.t + h, sol.x_next, disc.expand(sol.w[: disc.n]).reshape(-1, 3), sol.a.copy(),
+                          -sol.w[disc.n:])
         out.append(sim.state.copy())
     return out
