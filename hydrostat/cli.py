@@ -221,11 +221,12 @@ def cmd_track(args) -> int:
         args.model = args.model or "tongue"
         model = get_model_with_exciters(args.model, TASK_EXCITERS[args.task])
         task = get_task(args.task, model)
-    suffix = f"_N{horizon.n_stages}" if horizon is not None else ""
+    suffix = (f"_N{horizon.n_stages}" if horizon is not None else "") + \
+        ("_implicit" if args.integrator == "implicit" else "")
     out = _out_dir(args.out if args.out else Path("out") / f"{task.name}_{model.name}{suffix}")
     h = _opt_h(args.h, task.duration)
     _require_plausible(model, task, allow_free=args.allow_free)
-    sim = Simulator(model, StepSettings(h=h, linear_solver=args.linear_solver))
+    sim = Simulator(model, StepSettings(h=h, linear_solver=args.linear_solver, integrator=args.integrator))
     values = {**controller_defaults(model), **{k: x for k, x in chosen.items() if x is not None}}
     if feedback != "default":
         values["feedback_time"] = feedback
@@ -486,6 +487,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--h", default=0.01, help="time step, s (> 0, at most the task's duration)")
     s.add_argument("--steps", default=None, help="number of steps, ≥ 1 (default: the task's duration)")
     s.add_argument("--linear-solver", default="auto")
+    s.add_argument("--integrator", choices=("linearised", "implicit"), default="linearised",
+                   help="the plant's step: the paper's linearised step, or the implicit residual solved to "
+                        "tolerance (the map `hydrostat optimise` optimises, so the two score alike)")
     s.add_argument("--out", default=None, help="run directory (default out/TASK_MODEL)")
     s.add_argument("--horizon", default=None, metavar="N",
                    help="receding horizon of N steps (stage-wise position targets; default: the local controller)")

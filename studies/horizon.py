@@ -25,8 +25,13 @@ read back, not recomputed. Writes ``results/horizon/summary.json`` (list
 method) and the figures ``activations_<model>_<task>.png``,
 ``error_effort_<model>.png``, ``compute_<model>.png``.
 
+With ``--integrator implicit`` the local and horizon runs step on the implicit
+map (the root of the backward-Euler residual, to 1e-11) instead of the paper's
+linearised step, so they and whole-movement optimisation are scored on one
+discrete map; write those results to their own folder with ``--results``.
+
 Usage: python studies/horizon.py [--models artisynth tongue] [--tasks …] [--N 1 2 5 10 20]
-       [--no-trajectory] [--quick]
+       [--no-trajectory] [--quick] [--integrator implicit --results results/horizon/implicit]
 """
 from __future__ import annotations
 
@@ -43,7 +48,7 @@ from matplotlib.figure import Figure
 from hydrostat.control.controller import ControllerSettings
 from hydrostat.control.evaluate import score
 from hydrostat.control.horizon import HorizonController, HorizonSettings, default_horizon_terms
-from hydrostat.fe.step import Simulator
+from hydrostat.fe.step import Simulator, StepSettings
 from hydrostat.output import compare
 from hydrostat.output.figures import peak_activation_table
 from hydrostat.output.io import write_atomic, write_json
@@ -56,6 +61,9 @@ HORIZONS = (1, 2, 5, 10, 20)
 TRAJECTORY_GRID = 0.05
 TRAJECTORY_ITERATIONS = 30
 TRAJECTORY_WARM_START = "local"
+#: the plant of the local and horizon runs: the linearised step (the paper's), or the implicit map that
+#: whole-movement optimisation optimises (``--integrator implicit``), so that every case is on one map
+INTEGRATOR = "linearised"
 RESULTS = Path(__file__).resolve().parents[1] / "results" / "horizon"
 
 
@@ -83,8 +91,10 @@ def run_case(name, task_name, method, N, artisynth, runs: Path, steps=None):
     label = method if N is None else f"{method}_N{N}"
     if warm not in (None, "local"):
         label = f"{method}_from_N{warm}"
-    run = runs / name / task_name / label
-    sim = Simulator(model)
+    # whole-movement optimisation always runs on the implicit map: one cache for both integrators
+    plant = "implicit" if method == "trajectory" else INTEGRATOR
+    run = runs / (name if plant == "linearised" or method == "trajectory" else f"{name}-implicit") / task_name / label
+    sim = Simulator(model, StepSettings(integrator=plant))
     n_steps = steps or int(np.ceil(task.duration / sim.settings.h - 1e-9))
     rec = _finished(run, n_steps)
     if rec is not None:
@@ -108,6 +118,8 @@ def run_case(name, task_name, method, N, artisynth, runs: Path, steps=None):
             start, _ = run_case(name, task_name, "local" if warm == "local" else "horizon",
                                 None if warm == "local" else int(warm), artisynth, runs, steps)
             info["warm_start"] = "local" if warm == "local" else f"horizon N = {warm}"
+            if INTEGRATOR != "linearised":
+                info["warm_start"] += f" ({INTEGRATOR} map)"
             rec, result = optimise(sim, task, terms=default_horizon_terms(settings, HorizonSettings(), sim.settings.h),
                                    settings=TrajectorySettings(grid=TRAJECTORY_GRID, max_iter=TRAJECTORY_ITERATIONS,
                                                                tol=1e-4),
@@ -131,6 +143,7 @@ def case_row(name, task_name, method, N, rec, info, local, artisynth, one_stage=
     J = score(rec, terms, targets, max_force)
     row = {
         "model": name, "task": task_name, "method": method, "N": N,
+        "integrator": "implicit" if method == "trajectory" else INTEGRATOR,
         "rms_tip_error_m": rec.rms_tip_error, "max_tip_error_m": float(rec.node_errors().max()),
         "effort": compare.effort(rec), "objective": J["objective"], "objective_terms": J["terms"],
         "peak_activation": rec.peak_activation(),
@@ -298,12 +311,16 @@ def main():
                    help="start the whole-movement optimisation from the local run (default) or the horizon N run")
     p.add_argument("--trajectory-iterations", type=int, default=TRAJECTORY_ITERATIONS,
                    help=f"SQP iteration limit of the whole-movement optimisation (default {TRAJECTORY_ITERATIONS})")
+    p.add_argument("--integrator", choices=("linearised", "implicit"), default="linearised",
+                   help="the plant of the local and horizon runs (whole-movement optimisation is always on the "
+                        "implicit map); with implicit, every case is scored on one discrete map")
     p.add_argument("--quick", action="store_true", help="30 steps, N ∈ {1, 5}: a smoke run in minutes")
     p.add_argument("--runs", default="out/horizon")
     p.add_argument("--results", default=str(RESULTS))
     args = p.parse_args()
     globals()["TRAJECTORY_ITERATIONS"] = args.trajectory_iterations  # read by run_case
     globals()["TRAJECTORY_WARM_START"] = args.trajectory_warm_start
+    globals()["INTEGRATOR"] = args.integrator
     steps, Ns = (30, [1, 5]) if args.quick else (None, args.N)
     runs, results = Path(args.runs), Path(args.results)
     rows = []

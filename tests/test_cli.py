@@ -39,6 +39,19 @@ def test_track_and_replay_on_the_beam(tmp_path, capsys):
     assert json.loads((out / "replay.json").read_text())["max_deviation_m"] < 1e-6
 
 
+@pytest.mark.filterwarnings("ignore::hydrostat.output.run.TrackingWarning")  # 4 steps lag
+def test_track_on_the_implicit_integrator_records_it_and_replays_on_it(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["track", "upward-bending", "--model", "beam", "--steps", "4", "--quiet", "--out", str(out),
+                 "--no-figures", "--no-frames", "--integrator", "implicit"]) == 0
+    assert json.loads((out / "summary.json").read_text())["settings"]["step"]["integrator"] == "implicit"
+    assert main(["replay", str(out), "--quiet"]) == 0
+    assert json.loads((out / "replay.json").read_text())["max_deviation_m"] < 1e-9
+    with pytest.raises(SystemExit) as e:
+        main(["track", "upward-bending", "--model", "beam", "--integrator", "rk4"])
+    assert e.value.code == 2 and "invalid choice: 'rk4'" in capsys.readouterr().err
+
+
 def test_track_profile_prints_the_phase_medians(tmp_path, capsys):
     """--profile prints the per-phase medians the benchmark reports, from the run's own timings."""
     from hydrostat.output.run import RunRecord

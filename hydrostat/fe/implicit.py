@@ -173,9 +173,10 @@ class ImplicitStep:
         return disc.reduce(disc.scatter_full(Kv))
 
     def residual(self, x: np.ndarray, u: np.ndarray, w: np.ndarray, a: np.ndarray, K_q: np.ndarray,
-                 ) -> tuple[np.ndarray, np.ndarray, TissueState, FibreState]:
+                 load: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, TissueState, FibreState]:
         """R(q, u, u⁺, λ, a) stacked (n + c,), with the tissue (forces only) and fibre states at q⁺;
-        ``K_q``: the element blocks (E, 576) of K_t(q)."""
+        ``K_q``: the element blocks (E, 576) of K_t(q); ``load``: external forces on the free dofs (n,)
+        held over the step, besides gravity."""
         disc, h = self.disc, self.h
         n = disc.n
         un, nu = w[:n], w[n:]
@@ -183,6 +184,8 @@ class ImplicitStep:
         tis = disc.tissue_forces(xn)
         fib = disc.fibres(xn)
         f = disc.reduce(tis.f + disc.fibre_force(fib, a)) + self.f_ext
+        if load is not None:
+            f = f + load
         Mun = disc.M @ un
         Ru = disc.M @ (un - u) - h * (f - self.alpha * Mun - self.beta * self._Ku(K_q, un))
         if disc.n_constraints:
@@ -192,10 +195,12 @@ class ImplicitStep:
             Rl = np.zeros(0)
         return np.concatenate([Ru, Rl]), xn, tis, fib
 
-    def _scale(self, u, a, tis_q, fib_q) -> float:
+    def _scale(self, u, a, tis_q, fib_q, load=None) -> float:
         """‖rhs‖∞ of the linearised step at the start (the residual's natural size)."""
         disc, h = self.disc, self.h
         f = disc.reduce(tis_q.f + disc.fibre_force(fib_q, a)) + self.f_ext
+        if load is not None:
+            f = f + load
         r = np.abs(disc.M @ u + h * f).max(initial=0.0)
         if disc.n_constraints:
             r = max(r, np.abs(disc.V0 - tis_q.V).max() / h)
@@ -222,7 +227,7 @@ class ImplicitStep:
             x, u, t = sol.x_next, sol.w[: self.disc.n], t + self.h
 
     def solve(self, x: np.ndarray, u: np.ndarray, a: np.ndarray, t: float = 0.0,
-              guess: np.ndarray | None = None) -> ImplicitSolution:
+              guess: np.ndarray | None = None, f_ext: np.ndarray | None = None) -> ImplicitSolution:
         r"""Solve the step from positions x (N, 3), free velocities u (n,) with activations a.
 
         Chord iterations from the predictor ``guess`` = (u⁺, ν) (a movement passes its last
@@ -231,25 +236,27 @@ class ImplicitStep:
         many. J_w is factorised afresh at the iterate (a Newton step) when the iterations contract
         by less than ``refresh_rate`` per iteration. If even a fresh Newton step does not reduce
         the residual, the robust start: the linearised step's solution, then the same iterations
-        from there. Each iterate costs one force-only residual and one back-solve.
+        from there. Each iterate costs one force-only residual and one back-solve. ``f_ext`` (3N,):
+        external nodal forces held over the step (as :meth:`hydrostat.fe.step.Simulator.step` takes them).
         """
         disc = self.disc
         a = np.asarray(a, dtype=float)
         with np.errstate(divide="raise", over="raise", invalid="raise"):
             try:
+                load = None if f_ext is None else disc.reduce(np.asarray(f_ext, dtype=float).ravel())
                 tis_q = disc.tissue(x)
-                scale = self._scale(u, a, tis_q, disc.fibres(x))
+                scale = self._scale(u, a, tis_q, disc.fibres(x), load)
                 w0 = np.concatenate([u, np.zeros(disc.n_constraints)]) if guess is None else \
                     np.array(guess, dtype=float)
-                out = self._iterate(x, u, a, t, w0, tis_q.K, scale, robust=False)
+                out = self._iterate(x, u, a, t, w0, tis_q.K, scale, robust=False, load=load)
                 if out is None:
                     if "linearised" not in self._solvers:
                         self._solvers["linearised"] = make_solver(self.linear_solver, n=disc.n)
                     ls = LinearisedStep(disc, self._state(x, u, a, t), a, self.h, self._solvers["linearised"],
-                                        None, self.fibre_stiffness)
+                                        f_ext, self.fibre_stiffness)
                     self._chord = ls
                     self.robust_starts += 1
-                    out = self._iterate(x, u, a, t, ls.solve(ls.rhs(a)), tis_q.K, scale, robust=True)
+                    out = self._iterate(x, u, a, t, ls.solve(ls.rhs(a)), tis_q.K, scale, robust=True, load=load)
             except (FloatingPointError, ArithmeticError, np.linalg.LinAlgError, ValueError) as e:
                 raise SimulationError(f"implicit step at t = {t:.4f} s failed: {e}", 0,
                                       self._state(x, u, a, t)) from e
@@ -258,13 +265,13 @@ class ImplicitStep:
         self.chord_iterations += it
         return ImplicitSolution(x, u, a, w, xn, t, tis_q.K, tis, fib, it, err, scale)
 
-    def _iterate(self, x, u, a, t, w, K_q, scale, robust: bool):
+    def _iterate(self, x, u, a, t, w, K_q, scale, robust: bool, load=None):
         """Chord iterations from w, each step halved (up to ``max_halvings`` times) until it reduces
         ‖R‖∞ (from the robust start: until it keeps ‖R‖∞ below 10× its value). Where a step on a
         fresh J_w cannot: None from a predictor (the caller starts again from the linearised
         step), a SimulationError from the robust start."""
         disc = self.disc
-        r, xn, tis, fib = self.residual(x, u, w, a, K_q)
+        r, xn, tis, fib = self.residual(x, u, w, a, K_q, load)
         err = np.abs(r).max() / scale
         previous, it = np.inf, 0
         while not err <= self.tol:
@@ -290,7 +297,7 @@ class ImplicitStep:
             bound = 10.0 * err if robust else err
             step = 1.0
             for _ in range(self.max_halvings + 1):
-                trial = self.residual(x, u, w + step * delta, a, K_q)
+                trial = self.residual(x, u, w + step * delta, a, K_q, load)
                 e = np.abs(trial[0]).max() / scale
                 if e < bound:  # False for NaN
                     break

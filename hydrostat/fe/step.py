@@ -55,6 +55,14 @@ class StepSettings:
     the implicit residual). 'nonnegative': the negative axial stiffness of segments
     on a falling limb of f_L is left out of M̂ (a quasi-Newton step with the same
     right-hand side): stable when strongly activated fibres are stretched."""
+    integrator: str = "linearised"
+    """'linearised': the step above (the paper's: one Newton iteration of the implicit
+    residual, plus the volume iterations). 'implicit': that residual solved to
+    ``implicit_tol`` (:class:`hydrostat.fe.implicit.ImplicitStep`), from the linearised
+    step's solution: the discrete map whole-movement optimisation optimises, so a
+    controller run on it is scored on the same map. About 2–4× the cost of a step."""
+    implicit_tol: float = 1e-11
+    """With ``integrator='implicit'``: the relative residual ‖R‖∞/‖rhs‖∞ every step is solved to."""
 
     def __post_init__(self):
         from .. import validate as v
@@ -72,6 +80,10 @@ class StepSettings:
              "maximum chord iterations on the element volumes (0 disables them)", minimum=0, maximum=1000))
         v.choice("fibre_stiffness", self.fibre_stiffness, ("exact", "nonnegative"),
                  "fibre tangent in the step matrix")
+        v.choice("integrator", self.integrator, ("linearised", "implicit"),
+                 "time integrator: the linearised step, or the implicit residual solved to implicit_tol")
+        set_(self, "implicit_tol", v.positive("implicit_tol", self.implicit_tol,
+             "relative residual the implicit step is solved to", maximum=1e-3))
 
 
 @dataclass
@@ -108,7 +120,7 @@ class LinearisedStep:
     def __init__(self, disc: Discretisation, state: State, stiffness_activation: np.ndarray, h: float,
                  solver, f_ext: np.ndarray | None = None, fibre_stiffness: str = "exact"):
         t0 = time.perf_counter()
-        self.disc, self.state, self.h = disc, state, h
+        self.disc, self.state, self.h, self.f_ext = disc, state, h, f_ext
         model = disc.model
         alpha, beta = model.damping.alpha, model.damping.beta
         x = state.x
@@ -229,6 +241,7 @@ class Simulator:
         self.steps_taken = 0
         self.last_step: LinearisedStep | None = None
         self._gauss = gauss_points()[0]
+        self._implicit = None
 
     @property
     def m(self) -> int:
@@ -291,6 +304,8 @@ class Simulator:
             with np.errstate(divide="raise", over="raise", invalid="raise"):
                 ls, sol, a = solve()
                 sol = self._project_volumes(ls, sol, ls.rhs0 + ls.rhs_activation @ a if self.m else ls.rhs0)
+                if self.settings.integrator == "implicit":
+                    sol = self._solve_implicit(ls, sol, a)
             new = ls.advance(sol, a)
             self._check(new)
         except (FloatingPointError, ArithmeticError, RuntimeError, np.linalg.LinAlgError, ValueError) as e:
@@ -302,6 +317,21 @@ class Simulator:
         self.last_step = ls
         self.steps_taken += 1
         return new
+
+    def _solve_implicit(self, ls: LinearisedStep, sol: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """The implicit residual's root (u⁺, −λ) from the linearised step's solution ``sol``.
+
+        The implicit step keeps its factorisation from step to step (it is refreshed when
+        its iterations contract slowly), so a run's steps share it as a movement's do.
+        """
+        if self._implicit is None:
+            from .implicit import ImplicitStep
+
+            s = self.settings
+            self._implicit = ImplicitStep(self.disc, s.h, s.linear_solver, tol=s.implicit_tol,
+                                          fibre_stiffness=s.fibre_stiffness)
+        st = ls.state
+        return self._implicit.solve(st.x, self.disc.reduce(st.u.ravel()), a, st.t, guess=sol, f_ext=ls.f_ext).w
 
     def _project_volumes(self, ls: LinearisedStep, sol: np.ndarray, rhs: np.ndarray | None = None) -> np.ndarray:
         """Chord iterations on R_λ = (V(q + h u⁺) − V₀)/h = 0 with the step's factorisation.

@@ -621,9 +621,9 @@ def replay(sim: Simulator, record: RunRecord, progress: bool = False) -> list[St
 
     Each step uses the fibre stiffness at the previous step's activations,
     as the controller did, so the trajectory is reproduced to rounding. A
-    whole-movement optimisation's record is replayed on the map it was
-    optimised on, the fully implicit step (:class:`hydrostat.fe.implicit.ImplicitStep`,
-    to the run's ``step_tol``): the linearised step would stray from it by O(h²) per step.
+    whole-movement optimisation's record, and a run with ``integrator='implicit'``, are
+    replayed on the map they ran on, the fully implicit step (:class:`hydrostat.fe.implicit.ImplicitStep`,
+    to the run's tolerance): the linearised step would stray from it by O(h²) per step.
     """
     sim.state = State(record.times[0], np.asarray(record.positions[0]).copy(), np.zeros_like(record.positions[0]),
                       np.zeros(sim.m), np.zeros(sim.disc.n_constraints))
@@ -639,6 +639,9 @@ def replay(sim: Simulator, record: RunRecord, progress: bool = False) -> list[St
     method = record.settings.get("method") or {}
     if method.get("method") == "trajectory" or "optimiser" in method:  # (older records lack the first)
         return states + _replay_implicit(sim, it, float(method.get("step_tol", 1e-11)))
+    step = record.settings.get("step") or {}
+    if step.get("integrator") == "implicit":  # a controller run on the implicit map
+        return states + _replay_implicit(sim, it, float(step.get("implicit_tol", 1e-11)))
     for a in it:
         states.append(sim.step(a, stiffness_activation=a_prev).copy())
         a_prev = np.asarray(a, dtype=float)
