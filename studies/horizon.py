@@ -298,6 +298,26 @@ def tables(rows) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _best_start(rows, name, task_name, args, runs: Path, steps, local, one) -> str:
+    """The warm start "best": a finished whole-movement run of this task already at or below every
+    horizon's objective J, if the cache holds one (its optimum can only be lower still); otherwise the
+    horizon N with the lowest J among ``rows`` (the local run if no horizon ran)."""
+    hz = [r for r in rows if r["method"] == "horizon"]
+    if not hz:
+        return "local"
+    best = min(hz, key=lambda r: r["objective"])
+    for cached in sorted((runs / name / task_name).glob("trajectory_from_N*")):
+        start = cached.name.removeprefix("trajectory_from_N")
+        if _finished(cached, 1) is None or not start.isdigit():
+            continue
+        globals()["TRAJECTORY_WARM_START"] = start
+        rec, info = run_case(name, task_name, "trajectory", None, args.artisynth, runs, steps)
+        if case_row(name, task_name, "trajectory", None, rec, info, local, args.artisynth, one)["objective"] \
+                <= best["objective"]:
+            return start
+    return str(best["N"])
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
@@ -307,8 +327,10 @@ def main():
     p.add_argument("--no-trajectory", action="store_true", help="leave out whole-movement optimisation")
     p.add_argument("--trajectory-cases", nargs="*", default=None, metavar="MODEL/TASK",
                    help="whole-movement optimisation only for these cases, e.g. artisynth/protrusion (default all)")
-    p.add_argument("--trajectory-warm-start", default="local", metavar="local|N",
-                   help="start the whole-movement optimisation from the local run (default) or the horizon N run")
+    p.add_argument("--trajectory-warm-start", default="local", metavar="local|N|best",
+                   help="start the whole-movement optimisation from the local run (default), the horizon N run, "
+                        "or the horizon run with the lowest objective J on this task (best: the optimum can then "
+                        "only be at or below every horizon's J on the same map)")
     p.add_argument("--trajectory-iterations", type=int, default=TRAJECTORY_ITERATIONS,
                    help=f"SQP iteration limit of the whole-movement optimisation (default {TRAJECTORY_ITERATIONS})")
     p.add_argument("--integrator", choices=("linearised", "implicit"), default="linearised",
@@ -337,6 +359,9 @@ def main():
             local = one = None
             task_rows, task_records = [], []
             for method, N in methods:
+                if method == "trajectory" and args.trajectory_warm_start == "best":
+                    globals()["TRAJECTORY_WARM_START"] = _best_start(task_rows, name, task_name, args, runs, steps,
+                                                                     local, one)
                 try:
                     rec, info = run_case(name, task_name, method, N, args.artisynth, runs, steps)
                 except ImportError as e:

@@ -597,8 +597,13 @@ def solve_sqp(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
                     break
                 continue
             new = alpha + step * d
+            # ‖δ‖∞ is the change in activation the model still asks for, the predicted decrease what it expects
+            # to gain: the scaled measures of how far from stationary the iterate is (‖∇Ĵ‖ is dominated by
+            # the stiff directions, where a large gradient asks for a tiny move)
             accepted_steps.append({"step": step, "mu_over_max_diag": mu / top,
-                                   "actual_over_predicted": (f - f_new) / predicted if predicted > 0 else None})
+                                   "actual_over_predicted": (f - f_new) / predicted if predicted > 0 else None,
+                                   "step_inf_norm": float(np.abs(d).max(initial=0.0)),
+                                   "predicted_over_objective": predicted / f if f > 0 else None})
             g_new = ev.gradient(new)
             if kind == "gauss-newton" and f - f_new > GN_REFRESH_DECREASE * abs(f):
                 t = time.perf_counter()
