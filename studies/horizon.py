@@ -31,7 +31,7 @@ linearised step, so they and whole-movement optimisation are scored on one
 discrete map; write those results to their own folder with ``--results``.
 
 Usage: python studies/horizon.py [--models artisynth tongue] [--tasks …] [--N 1 2 5 10 20]
-       [--no-trajectory] [--quick] [--integrator implicit --results results/horizon/implicit]
+       [--no-trajectory] [--quick] [--integrator implicit] [--trajectory-warm-start best]
 """
 from __future__ import annotations
 

@@ -508,9 +508,9 @@ def solve_sqp(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
               scale: float | None = None) -> OptimisationResult:
     r"""Sequential QP on the reduced problem: Gauss–Newton Hessian, exact gradient, line search.
 
-    Each iteration solves the box QP  min_δ ∇Ĵᵀδ + ½ δᵀ(H + μI)δ,  lower ≤ α + δ ≤ upper  (qpOASES),
+    Each iteration solves the box QP  min_δ ∇Ĵᵀδ + ½ δᵀ(H + μ diag H)δ,  lower ≤ α + δ ≤ upper  (qpOASES),
     and backtracks on the true Ĵ (Armijo, c = 1e-4; at most ``LINE_SEARCH_TRIALS`` points) along δ.
-    μ (Levenberg–Marquardt) grows tenfold when no trial passes, when only a shortened step does, or
+    μ (Levenberg–Marquardt, scaled by H's diagonal) grows tenfold when no trial passes, when only a shortened step does, or
     when a full step achieves < ¼ of the decrease the QP predicted, and shrinks tenfold when it
     achieves > ¾. H is, by ``settings.sqp_hessian``:
 
@@ -546,9 +546,8 @@ def solve_sqp(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
         qp = ca.conic("sqp_step", "qpoases", {"h": ca.Sparsity.dense(n, n)}, dict(_OPTIONS["qpoases"],
                                                                                    error_on_fail=False))
     f, g = ev.value(alpha), ev.gradient(alpha)
-    top = max(np.abs(np.diag(H)).max(initial=0.0), 1e-300)
-    mu_min = 1e-10 * top
-    mu = mu_min
+    mu_min = 1e-10
+    mu = mu_min  # relative to H's diagonal (Marquardt's scaling, below)
     status, success, interrupted, it = "Maximum_Iterations_Exceeded", False, False, 0
     try:
         for it in range(s.max_iter + 1):
@@ -561,19 +560,22 @@ def solve_sqp(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
                 break
             if it == s.max_iter:
                 break
+            # Marquardt's scaling, μ·diag(H) rather than μ·I: the knots' curvatures span many decades (a prime
+            # mover's against a weak muscle's, held up by w_a alone), and a μ measured against the largest
+            # would freeze the weak ones
+            D = np.maximum(np.diag(H), 1e-10 * max(np.abs(np.diag(H)).max(initial=0.0), 1e-300))
             with _silenced_stdout():
-                sol = qp(h=H + mu * np.eye(n), g=g, lbx=problem.lower - alpha, ubx=problem.upper - alpha)
+                sol = qp(h=H + np.diag(mu * D), g=g, lbx=problem.lower - alpha, ubx=problem.upper - alpha)
             d = np.clip(np.asarray(sol["x"]).ravel(), problem.lower - alpha, problem.upper - alpha)
             slope = float(g @ d)
             if not qp.stats().get("success", True) or not np.isfinite(slope) or slope >= 0:
                 # the QP solver stopped short (e.g. its working-set limit on a dense, ill-conditioned H):
                 # a diagonally scaled projected-gradient step, a descent direction whenever not stationary
                 qp_failures += 1
-                dg = np.diag(H) + mu
-                d = np.clip(alpha - g / np.where(dg > 0, dg, top), problem.lower, problem.upper) - alpha
+                d = np.clip(alpha - g / ((1 + mu) * D), problem.lower, problem.upper) - alpha
                 slope = float(g @ d)
             if not np.isfinite(slope) or slope >= 0:
-                mu = max(10 * mu, 1e-6 * top)
+                mu = max(10 * mu, 1e-6)
                 continue
             # a few halvings only: each trial is a whole-movement simulation, and a step that needs many
             # says the model is poor here, which the Levenberg–Marquardt μ mends at the cost of one QP
@@ -589,10 +591,10 @@ def solve_sqp(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
                 ratio = (f - f_new) / predicted
                 mu = max(mu / 10, mu_min) if ratio > 0.75 else 10 * mu if ratio < 0.25 else mu
             elif accepted:
-                mu = max(10 * mu, 1e-6 * top)
+                mu = max(10 * mu, 1e-6)
             if not accepted:
-                mu = 10 * mu if mu > mu_min else 1e-4 * top
-                if mu > 1e6 * top:
+                mu = 10 * mu if mu > mu_min else 1e-4
+                if mu > 1e6:
                     status = "Line_Search_Failed"
                     break
                 continue
@@ -600,7 +602,7 @@ def solve_sqp(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
             # ‖δ‖∞ is the change in activation the model still asks for, the predicted decrease what it expects
             # to gain: the scaled measures of how far from stationary the iterate is (‖∇Ĵ‖ is dominated by
             # the stiff directions, where a large gradient asks for a tiny move)
-            accepted_steps.append({"step": step, "mu_over_max_diag": mu / top,
+            accepted_steps.append({"step": step, "mu_relative_to_diagonal": mu,
                                    "actual_over_predicted": (f - f_new) / predicted if predicted > 0 else None,
                                    "step_inf_norm": float(np.abs(d).max(initial=0.0)),
                                    "predicted_over_objective": predicted / f if f > 0 else None})
