@@ -10,7 +10,7 @@ import casadi as ca
 import numpy as np
 
 from .. import validate
-from .terms import Constraint, Term
+from .terms import VARIABLE_SCOPES, Constraint, Term
 
 
 class Cubic(Term):
@@ -37,20 +37,30 @@ class MinMax(Term):
     entry); the small L2 part ``regularisation`` ε picks the one of least
     norm among them (within O(ε/w) of the min–max optimum).
 
-    Local problem only: a horizon's condensed QP has no auxiliary variables
-    yet, and there the term raises a clear error.
+    In a receding horizon of N stages, ``over`` says what is minimised:
+    ``"stage"`` (default) gives each stage its own t_j, i.e. w Σ_j max_i a_ij
+    (like L2, a sum over the stages); ``"horizon"`` one t for the whole plan,
+    w max_ij a_ij (its w t counted once, at the terminal stage). In the local
+    problem the two are the same. The whole-movement problem does not carry
+    auxiliary variables and refuses the term.
     """
 
-    def __init__(self, weight: float = 1.0, regularisation: float = 1e-6):
+    def __init__(self, weight: float = 1.0, regularisation: float = 1e-6, over: str = "stage"):
         self.weight = validate.nonnegative("MinMax.weight", weight, "weight of the largest activation, w·max a")
         self.regularisation = validate.nonnegative("MinMax.regularisation", regularisation,
                                                    "weight ε of the tie-breaking (ε/2)‖a‖²")
+        self.over = validate.choice("MinMax.over", over, VARIABLE_SCOPES,
+                                    "the largest activation of each stage, or of the whole horizon")
 
     def variables(self, m, k):
-        return {"t": (1, 0.0, 1.0)}
+        return {"t": (1, 0.0, 1.0, self.over)}
 
     def _objective(self, ctx):
-        return self.weight * ctx.variable(self, "t") + 0.5 * self.regularisation * ca.dot(ctx.a, ctx.a)
+        own = self.weight * ctx.variable(self, "t") if self.over == "stage" else 0.0
+        return own + 0.5 * self.regularisation * ca.dot(ctx.a, ctx.a)
+
+    def _terminal(self, ctx):
+        return self.weight * ctx.variable(self, "t") if self.over == "horizon" else None
 
     def _constraints(self, ctx):
         t = ctx.variable(self, "t")

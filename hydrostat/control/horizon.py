@@ -11,7 +11,12 @@ the condensed QP
     Q = Σ_j T_jᵀ ∇²ℓ_j T_j,   c = Σ_j T_jᵀ ∇ℓ_j(t_j)
 
 in N·m activations, solved by the same QP solvers by name (warm-started);
-the first stage's activations are applied. With N = 1 this is exactly the
+the first stage's activations are applied. Terms with auxiliary decision
+variables (e.g. :class:`~hydrostat.control.criteria.MinMax`'s bound t) add
+them to the unknowns, A = (a_0 … a_{N−1}, w_0 … w_{N−1}, w_H): each stage's
+own copy of a stage-scoped variable and one copy of a horizon-scoped one
+(terms.py, "Auxiliary variables"); T_j picks stage j's from A like its
+activations. With N = 1 this is exactly the
 local controller's problem. ``stride`` re-plans every ``stride`` steps and
 applies the stored plan in between (open loop).
 
@@ -81,16 +86,22 @@ class CondensedQP:
         self.stages = stages
         L = stages.layout
         N = stages.n_stages
-        self.nx = N * L.m
-        self.lower, self.upper = stages.bounds()
+        self.n_activations = N * L.m
+        """The plan's activations, the first N·m unknowns."""
+        self.nx = self.n_activations + N * L.n_stage_aux + L.n_horizon_aux
+        """All unknowns: activations, then the terms' auxiliary variables (module doc)."""
+        bounds = stages.bounds(), stages.variable_bounds()
+        self.lower, self.upper = (np.concatenate([b[i] for b in bounds]) for i in (0, 1))
         self._obj = {kind: s.objective.map(N) for kind, s in (("interior", stages.interior),
                                                                  ("terminal", stages.terminal)) if s is not None}
         self.n_constraints = sum(stages.stage(j).n_constraints for j in range(N))
 
     def stage_maps(self, R: HorizonResponse, a_prev: np.ndarray):
-        """T (N, nz, N·m) and t (N, nz): z_j = T_j A + t_j."""
+        """T (N, nz, nx) and t (N, nz): z_j = T_j A + t_j."""
         L, N = self.stages.layout, self.stages.n_stages
         m, k = L.m, L.k
+        ns, nh = L.n_stage_aux, L.n_horizon_aux
+        own = self.n_activations  # stage j's own auxiliary variables start at own + j·ns
         v_free, Tv = R.condensed("velocity")
         p_free, Tp = R.condensed("position")
         T = np.zeros((N, L.nz, self.nx))
@@ -101,10 +112,13 @@ class CondensedQP:
                 T[j, m:2 * m, (j - 1) * m:j * m] = np.eye(m)
             else:
                 t[j, m:2 * m] = a_prev
-            T[j, 2 * m:2 * m + k] = Tv[j * k:(j + 1) * k]
-            T[j, 2 * m + k:] = Tp[j * k:(j + 1) * k]
+            T[j, 2 * m:2 * m + k, :self.n_activations] = Tv[j * k:(j + 1) * k]
+            T[j, 2 * m + k:2 * m + 2 * k, :self.n_activations] = Tp[j * k:(j + 1) * k]
             t[j, 2 * m:2 * m + k] = v_free[j * k:(j + 1) * k]
-            t[j, 2 * m + k:] = p_free[j * k:(j + 1) * k]
+            t[j, 2 * m + k:2 * m + 2 * k] = p_free[j * k:(j + 1) * k]
+            w = 2 * m + 2 * k
+            T[j, w:w + ns, own + j * ns:own + (j + 1) * ns] = np.eye(ns)
+            T[j, w + ns:, own + N * ns:] = np.eye(nh)
         return T, t
 
     def assemble(self, T: np.ndarray, t: np.ndarray, pi: np.ndarray):
@@ -173,7 +187,7 @@ class HorizonSolver(SolverChain):
     """Solves condensed horizon QPs (numeric Q, c, C) with a QP solver by name and its fallbacks."""
 
     def __init__(self, qp: CondensedQP, solver: str = "qpoases", fallbacks=("ipopt",)):
-        super().__init__(solver, fallbacks, qp.stages.nonquadratic)
+        super().__init__(solver, fallbacks, qp.stages.nonquadratic, qp.stages.flat)
         self.qp = qp
 
     def _build(self, name, opts):
@@ -200,9 +214,10 @@ class HorizonSolver(SolverChain):
         top = np.abs(np.diag(Q)).max(initial=0.0)
         s = 1.0 / top if top > 0 else 1.0  # as in the local QP: tolerances are absolute, units are not
         name, sol, status, failures = self._solve_chain(step, s * Q, s * c, C, lba, uba)
-        A = np.clip(np.asarray(sol["x"], dtype=float).ravel(), self.qp.lower, self.qp.upper)
-        obj = 0.5 * A @ Q @ A + c @ A + const
-        return QPResult(A, name, status, time.perf_counter() - t0, failures, float(obj))
+        X = np.clip(np.asarray(sol["x"], dtype=float).ravel(), self.qp.lower, self.qp.upper)
+        obj = 0.5 * X @ Q @ X + c @ X + const
+        na = self.qp.n_activations
+        return QPResult(X[:na], name, status, time.perf_counter() - t0, failures, float(obj), auxiliary=X[na:])
 
 
 class HorizonController(TrackingController):
@@ -288,7 +303,8 @@ class HorizonController(TrackingController):
         qp = solver.solve(*data, step=step_index)
         plan = qp.a.reshape(N, m)
         self._plan, self._plan_start = plan, (step_index if step_index is not None else 0)
-        result = QPResult(plan[0].copy(), qp.solver, qp.status, qp.seconds, qp.failures, qp.objective, plan)
+        result = QPResult(plan[0].copy(), qp.solver, qp.status, qp.seconds, qp.failures, qp.objective, plan,
+                          qp.auxiliary)
         x = R.first[:, 0] + R.first[:, 1:] @ plan[0]
         return result, x, self.J @ x[:n], t_response
 

@@ -22,7 +22,7 @@ import casadi as ca
 import numpy as np
 
 from ..errors import HydrostatError
-from .terms import StageContext, Term, checked_terms
+from .terms import StageContext, Term, checked_terms, declared_variables
 
 #: QP plugins that ship with casadi and solve this dense box-constrained QP,
 #: fastest first as measured (22 activations, 42 targets: daqp 0.14 ms,
@@ -31,6 +31,9 @@ from .terms import StageContext, Term, checked_terms
 #: returns a wrong point with one.
 QP_SOLVERS = ("qpoases", "daqp", "osqp", "proxqp", "highs")
 SOLVERS = QP_SOLVERS + ("ipopt",)
+#: solvers that need a positive definite Hessian: DAQP (as casadi calls it, without its proximal
+#: iterations) fails on a problem that is linear in some unknown, e.g. MinMax's bound t
+STRICTLY_CONVEX = ("daqp",)
 
 _OPTIONS = {
     "qpoases": {"printLevel": "none"},
@@ -61,7 +64,8 @@ class QPResult:
     plan: np.ndarray | None = None
     """A horizon's whole plan (N, m), whose first row is ``a``; None for the local QP."""
     auxiliary: np.ndarray | None = None
-    """The terms' auxiliary decision variables, in declaration order (local QP; empty when none)."""
+    """The terms' auxiliary decision variables (empty when none): in declaration order (local QP), or
+    each stage's own then the shared ones (horizon, :class:`~hydrostat.control.horizon.CondensedQP`)."""
 
 
 @contextlib.contextmanager
@@ -113,14 +117,11 @@ class ActivationProblem:
                 step_syms.append(sym)
                 step_data[(id(t), name)] = sym
         # auxiliary decision variables the terms declare (terms.py, "Auxiliary variables"), after a
-        aux, aux_vars, aux_lo, aux_hi = [], {}, [], []
-        for i, t in enumerate(self.terms):
-            for name, (size, lo, hi) in dict(t.variables(m, k)).items():
-                sym = ca.SX.sym(f"{type(t).__name__}{i}_{name}", int(size))
-                aux.append(sym)
-                aux_vars[(id(t), name)] = sym
-                aux_lo.append(np.broadcast_to(np.asarray(lo, dtype=float), (int(size),)))
-                aux_hi.append(np.broadcast_to(np.asarray(hi, dtype=float), (int(size),)))
+        # (one stage: a variable's scope, stage or horizon, makes no difference here)
+        declared = declared_variables(self.terms, m, k)
+        aux = [ca.SX.sym(f"{type(v.term).__name__}_{v.name}", v.size) for v in declared]
+        aux_vars = {(id(v.term), v.name): sym for v, sym in zip(declared, aux)}
+        aux_lo, aux_hi = [v.lower for v in declared], [v.upper for v in declared]
         x = ca.vertcat(a, *aux)
         self.ctx = StageContext(
             a=a, a_prev=a_prev, velocity=velocity, position=p0 + h * velocity, velocity_target=v0 + v_bar,
@@ -156,6 +157,8 @@ class ActivationProblem:
             raise HydrostatError(f"bounds of exciter {exciter_names[i]} are empty: {lower[i]} > {upper[i]} "
                                  "(the terms' Bounds contradict each other)")
         self.lower, self.upper = lower, upper
+        self.flat = flat_variables(declared, aux, ca.hessian(f, x)[0], m)
+        """Terms whose auxiliary variables the objective has no curvature in (refused by DAQP)."""
         self.n_x = x.numel()
         """Size of the decision vector x = (a, auxiliary variables)."""
         self.x_lower = np.concatenate([lower, *aux_lo])
@@ -225,6 +228,19 @@ class ActivationProblem:
         return 1.0 / top if top > 0 else 1.0
 
 
+def flat_variables(declared, symbols, hessian: ca.SX, offset: int) -> list[str]:
+    """Terms (repr) with an auxiliary variable whose Hessian diagonal is structurally zero; the variables
+    ``declared`` sit, as ``symbols``, in the decision vector from ``offset`` on."""
+    d = ca.diag(hessian)
+    out, i = [], offset
+    for v, sym in zip(declared, symbols):
+        n = sym.numel()
+        if any(d[j].is_zero() for j in range(i, i + n)):
+            out.append(repr(v.term))
+        i += n
+    return list(dict.fromkeys(out))
+
+
 class SolverChain:
     """A solver and its fallbacks, tried in order for each problem; every failure is logged.
 
@@ -232,11 +248,18 @@ class SolverChain:
     and warm-started (``_warm_start``); ``_solve_chain`` is the shared loop.
     """
 
-    def __init__(self, solver: str, fallbacks, nonquadratic: list[str]):
+    def __init__(self, solver: str, fallbacks, nonquadratic: list[str], flat: list[str] = ()):
         order = [solver] + [s for s in fallbacks if s != solver]
         for s in order:
             if s not in SOLVERS:
                 raise HydrostatError(f"unknown solver {s!r}; choose one of: {', '.join(SOLVERS)}")
+        strict = [s for s in order if s in STRICTLY_CONVEX]
+        if flat and strict:
+            others = ", ".join(s for s in SOLVERS if s not in STRICTLY_CONVEX)
+            raise HydrostatError(
+                f"the QP solver {strict[0]} needs an objective strictly convex in every unknown, but the auxiliary "
+                f"variables of {', '.join(flat)} enter it without curvature (an LP part): use another solver "
+                f"({others}), e.g. solver='qpoases', and leave {strict[0]} out of the fallbacks")
         if nonquadratic:
             qp = [s for s in order if s in QP_SOLVERS]
             if qp:
@@ -295,7 +318,7 @@ class ActivationSolver(SolverChain):
     """Solves an :class:`ActivationProblem` step after step with one solver and its fallbacks."""
 
     def __init__(self, problem: ActivationProblem, solver: str = "qpoases", fallbacks=("ipopt",)):
-        super().__init__(solver, fallbacks, problem.nonquadratic)
+        super().__init__(solver, fallbacks, problem.nonquadratic, problem.flat)
         self.problem = problem
 
     def _build(self, name, opts):

@@ -1,7 +1,10 @@
 r"""Terms over stages: one description, evaluated by the horizon and trajectory problems.
 
-A stage j is described by its quantities z_j = (a_j, a_{j−1}, v_j, p_{j+1})
-and its data π_j = (v*_j, p*(t_{j+1}), j, t_j). From the terms,
+A stage j is described by its quantities z_j = (a_j, a_{j−1}, v_j, p_{j+1}, w_j)
+and its data π_j = (v*_j, p*(t_{j+1}), j, t_j); w_j are the terms' auxiliary
+decision variables the stage sees (terms.py, "Auxiliary variables"): its own
+copy of each stage-scoped one, then the horizon-scoped ones all stages
+share (none in the whole-movement problem, which refuses them). From the terms,
 :class:`StageTerms` builds once (CasADi SX, then Functions):
 
 - the stage objective ℓ(z; π) of an interior and of the terminal stage,
@@ -24,33 +27,39 @@ import casadi as ca
 import numpy as np
 
 from ..errors import HydrostatError
-from .terms import StageContext, Term, checked_terms
+from .qp import flat_variables
+from .terms import StageContext, Term, checked_terms, declared_variables
 
 
 @dataclass
 class StageLayout:
-    """Sizes and slices of z = (a, a_prev, v, p) and π = (v*, p*, stage, t)."""
+    """Sizes and slices of z = (a, a_prev, v, p, w) and π = (v*, p*, stage, t)."""
 
     m: int
     k: int
+    n_stage_aux: int = 0
+    """Entries of w that belong to this stage (stage-scoped auxiliary variables)."""
+    n_horizon_aux: int = 0
+    """Entries of w shared by all stages (horizon-scoped auxiliary variables), after the stage's own."""
 
     @property
     def nz(self) -> int:
-        return 2 * self.m + 2 * self.k
+        return 2 * self.m + 2 * self.k + self.n_stage_aux + self.n_horizon_aux
 
     @property
     def npi(self) -> int:
         return 2 * self.k + 2
 
     def split(self, z):
+        """(a, a_prev, v, p, w) of z."""
         m, k = self.m, self.k
-        return z[:m], z[m:2 * m], z[2 * m:2 * m + k], z[2 * m + k:]
+        return z[:m], z[m:2 * m], z[2 * m:2 * m + k], z[2 * m + k:2 * m + 2 * k], z[2 * m + 2 * k:]
 
 
 class _StageFunctions:
     """Objective value/gradient/Hessian and constraints of one kind of stage (interior or terminal)."""
 
-    def __init__(self, terms, layout: StageLayout, ctx_of, terminal: bool):
+    def __init__(self, terms, layout: StageLayout, ctx_of, terminal: bool, variables=()):
         z = ca.SX.sym("z", layout.nz)
         pi = ca.SX.sym("pi", layout.npi)
         ctx = ctx_of(z, pi, terminal)
@@ -78,6 +87,9 @@ class _StageFunctions:
                 self.nonquadratic.append(repr(t))
         self.lower, self.upper = lower, upper
         H, grad = ca.hessian(f, z)
+        w = 2 * layout.m + 2 * layout.k
+        self.flat = flat_variables(variables, [z[w + o:w + o + v.size] for v, o in
+                                              zip(variables, np.cumsum([0] + [v.size for v in variables]))], H, w)
         self.objective = ca.Function("stage_objective", [z, pi], [f, grad, H])
         gz = ca.vertcat(*g) if g else ca.SX(0, 1)
         self.n_constraints = gz.numel()
@@ -92,16 +104,29 @@ class StageTerms:
     def __init__(self, terms: list[Term], exciter_names, max_force, targets, h: float, n_stages: int,
                  problem: str):
         self.terms = checked_terms(terms)
-        self.layout = StageLayout(len(exciter_names), len(targets))
+        m, k = len(exciter_names), len(targets)
+        self.variables = declared_variables(self.terms, m, k)
+        """The terms' auxiliary variables: stage-scoped ones first, then horizon-scoped (module doc)."""
+        if self.variables and problem == "trajectory":
+            names = ", ".join(dict.fromkeys(repr(v.term) for v in self.variables))
+            raise HydrostatError(
+                f"{names} declares auxiliary decision variables ({', '.join(v.name for v in self.variables)}), "
+                "which the whole-movement problem does not carry: use the term in the local controller "
+                "(TrackingController) or a receding horizon (HorizonController)")
+        self.variables.sort(key=lambda v: v.scope != "stage")  # stable: declaration order within a scope
+        self.layout = StageLayout(m, k, sum(v.size for v in self.variables if v.scope == "stage"),
+                                  sum(v.size for v in self.variables if v.scope == "horizon"))
         self.n_stages, self.h, self.problem = int(n_stages), float(h), problem
         self._static = dict(exciter_names=tuple(exciter_names), max_force=np.asarray(max_force, dtype=float),
                             target_labels=tuple(targets.labels), target_nodes=np.asarray(targets.nodes),
                             target_axes=np.asarray(targets.directions), h=float(h))
-        self.interior = _StageFunctions(self.terms, self.layout, self.context, terminal=False) \
+        self.interior = _StageFunctions(self.terms, self.layout, self.context, False, self.variables) \
             if n_stages > 1 else None
-        self.terminal = _StageFunctions(self.terms, self.layout, self.context, terminal=True)
+        self.terminal = _StageFunctions(self.terms, self.layout, self.context, True, self.variables)
         kinds = [s for s in (self.interior, self.terminal) if s is not None]
         self.nonquadratic = sorted({t for s in kinds for t in s.nonquadratic})
+        self.flat = sorted({t for s in kinds for t in s.flat})
+        """Terms whose auxiliary variables the objective has no curvature in (refused by DAQP)."""
         empty = self.terminal.lower > self.terminal.upper
         if self.interior is not None:
             empty |= self.interior.lower > self.interior.upper
@@ -112,11 +137,16 @@ class StageTerms:
         self.trajectory = self._trajectory_function()
 
     def context(self, z, pi, terminal: bool) -> StageContext:
-        a, a_prev, v, p = self.layout.split(z)
+        a, a_prev, v, p, w = self.layout.split(z)
         k = self.layout.k
+        variables, offset = {}, 0
+        for var in self.variables:  # w holds them in this order (stage-scoped, then horizon-scoped)
+            variables[(id(var.term), var.name)] = w[offset:offset + var.size]
+            offset += var.size
         return StageContext(a=a, a_prev=a_prev, velocity=v, position=p, velocity_target=pi[:k],
                             position_target=pi[k:2 * k], stage=pi[2 * k], time=pi[2 * k + 1],
-                            n_stages=self.n_stages, terminal=terminal, problem=self.problem, **self._static)
+                            n_stages=self.n_stages, terminal=terminal, problem=self.problem,
+                            _variables=variables if self.problem != "trajectory" else None, **self._static)
 
     def stage(self, j: int) -> _StageFunctions:
         return self.terminal if j == self.n_stages - 1 else self.interior
@@ -126,6 +156,15 @@ class StageTerms:
         lo = [self.stage(j).lower for j in range(self.n_stages)]
         up = [self.stage(j).upper for j in range(self.n_stages)]
         return np.concatenate(lo), np.concatenate(up)
+
+    def variable_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds of all auxiliary variables of the problem: each stage's own (N × n_stage_aux, stage by
+        stage), then the shared ones (n_horizon_aux,)."""
+        own = [v for v in self.variables if v.scope == "stage"]
+        shared = [v for v in self.variables if v.scope == "horizon"]
+        lo = [v.lower for v in own] * self.n_stages + [v.lower for v in shared]
+        up = [v.upper for v in own] * self.n_stages + [v.upper for v in shared]
+        return (np.concatenate(lo), np.concatenate(up)) if lo else (np.zeros(0), np.zeros(0))
 
     def _trajectory_function(self):
         N, L = self.n_stages, self.layout

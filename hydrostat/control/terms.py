@@ -49,11 +49,16 @@ trajectory problem ``ctx.step_data`` raises a clear error.
 Auxiliary variables. A term whose exact form needs decision variables
 besides the activations (e.g. the bound t of a min–max criterion,
 min t s.t. a_i ≤ t) declares them with ``variables(m, k) -> {name: (size,
-lower, upper)}``; the problem appends them to its decision vector, and the
-hooks reach them as ``ctx.variable(self, name)``. Objective and constraints
-stay quadratic/affine in (a, aux), so the problem stays a QP. Only the
-local problem provides them so far (the horizon's condensed QP is in the
-activations alone); elsewhere ``ctx.variable`` raises a clear error. For the QP solvers, objectives must be at most
+lower, upper)}`` or ``{name: (size, lower, upper, scope)}``; the problem
+appends them to its decision vector, and the hooks reach them as
+``ctx.variable(self, name)``. Objective and constraints stay
+quadratic/affine in (a, aux), so the problem stays a QP. ``scope`` says
+what a variable belongs to in a problem of several stages: ``"stage"``
+(the default) gives every stage its own copy, ``"horizon"`` one copy that
+all stages of the horizon share; the local problem's one stage has one
+copy either way. The local QP and the receding horizon's condensed QP
+carry them; the whole-movement problem does not, and refuses such a term
+by name. For the QP solvers, objectives must be at most
 quadratic and constraints affine in the stage quantities; a term that is not
 is refused by name. Ipopt accepts any smooth term.
 """
@@ -132,18 +137,19 @@ class StageContext:
     def variable(self, term: "Term", name: str) -> ca.SX:
         """The auxiliary decision variable ``name`` that ``term`` declared in ``variables`` (module doc)."""
         return self._declared(self._variables, term, name, "an auxiliary decision variable", "a variable",
-                              "variables")
+                              "variables", "the local problem and the receding horizon")
 
     def step_data(self, term: "Term", name: str) -> ca.SX:
         """The per-step parameter ``name`` that ``term`` declared in ``step_parameters`` (module doc)."""
-        return self._declared(self._step_data, term, name, "per-step data", "step data", "step_parameters")
+        return self._declared(self._step_data, term, name, "per-step data", "step data", "step_parameters",
+                              "only the local one-step problem")
 
-    def _declared(self, store, term, name, what, short, hook):
+    def _declared(self, store, term, name, what, short, hook, providers):
         """A symbol a term declared in ``hook``, from ``store`` (None: this problem provides none)."""
         if store is None:
             raise HydrostatError(
-                f"{type(term).__name__} needs {what} ({name!r}, declared in its {hook} hook), which only the local "
-                f"one-step problem provides so far, not a {self.problem} problem")
+                f"{type(term).__name__} needs {what} ({name!r}, declared in its {hook} hook), which {providers} "
+                f"provide so far, not a {self.problem} problem")
         try:
             return store[(id(term), name)]
         except KeyError:
@@ -297,13 +303,50 @@ class Term:
         """Values of the per-step data for the step factorised in ``ls`` (module doc)."""
         return {}
 
-    def variables(self, m: int, k: int) -> dict[str, tuple[int, float, float]]:
-        """Auxiliary decision variables {name: (size, lower, upper)} this term needs (module doc); none by default."""
+    def variables(self, m: int, k: int) -> dict[str, tuple]:
+        """Auxiliary decision variables {name: (size, lower, upper[, scope])} this term needs (module doc);
+        none by default."""
         return {}
 
     def __repr__(self) -> str:
         fields = ", ".join(f"{k}={v!r}" for k, v in vars(self).items())
         return f"{type(self).__name__}({fields})"
+
+
+VARIABLE_SCOPES = ("stage", "horizon")
+
+
+@dataclass(frozen=True)
+class Variable:
+    """One auxiliary decision variable a term declared (module doc, "Auxiliary variables")."""
+
+    term: "Term"
+    name: str
+    size: int
+    lower: np.ndarray
+    upper: np.ndarray
+    scope: str
+
+
+def declared_variables(terms: Sequence["Term"], m: int, k: int) -> list[Variable]:
+    """The auxiliary variables of ``terms``, in term and declaration order, checked."""
+    out = []
+    for t in terms:
+        for name, spec in dict(t.variables(m, k)).items():
+            spec = tuple(spec)
+            where = f"{type(t).__name__}.variables()[{name!r}]"
+            if len(spec) not in (3, 4):
+                raise HydrostatError(f"{where} = {spec!r}: expected (size, lower, upper) or (size, lower, upper, "
+                                     "scope)")
+            size = validate.integer(f"{where} size", spec[0], "number of entries of the variable", minimum=1)
+            scope = spec[3] if len(spec) == 4 else "stage"
+            validate.choice(f"{where} scope", scope, VARIABLE_SCOPES, "what the variable belongs to")
+            lo = np.broadcast_to(np.asarray(spec[1], dtype=float), (size,)).copy()
+            hi = np.broadcast_to(np.asarray(spec[2], dtype=float), (size,)).copy()
+            if (lo > hi).any():
+                raise HydrostatError(f"{where}: empty bounds, lower {lo.tolist()} > upper {hi.tolist()}")
+            out.append(Variable(t, name, size, lo, hi, scope))
+    return out
 
 
 class ResidualTerm(Term):

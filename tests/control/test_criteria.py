@@ -76,13 +76,16 @@ def test_two_muscles_closed_form():
     np.testing.assert_allclose(r.a, [0.3, 0.3], atol=1e-9)
 
 
-def test_min_max_in_a_horizon_is_refused_by_name():
-    """The horizon's condensed QP has no auxiliary variables: a clear error, not a wrong problem."""
-    with pytest.raises(HydrostatError, match="MinMax needs an auxiliary decision variable.*horizon"):
-        StageTerms([MotionTarget(), MinMax()], NAMES, np.ones(M), TARGETS, 0.01, 2, "horizon")
+def test_min_max_in_the_whole_movement_problem_is_refused_by_name():
+    """The whole-movement problem has no auxiliary variables: a clear error that says where the term works
+    (the local controller and the horizon carry them: tests/control/test_horizon.py)."""
+    with pytest.raises(HydrostatError, match=r"MinMax\(.*auxiliary decision variables \(t\).*whole-movement.*"
+                                             "TrackingController.*HorizonController"):
+        StageTerms([MotionTarget(), MinMax()], NAMES, np.ones(M), TARGETS, 0.01, 2, "trajectory")
 
 
-@pytest.mark.parametrize("bad", [dict(weight=-1.0), dict(regularisation=-1e-3), dict(weight=float("nan"))])
+@pytest.mark.parametrize("bad", [dict(weight=-1.0), dict(regularisation=-1e-3), dict(weight=float("nan")),
+                                 dict(over="movement")])
 def test_bad_min_max_weights_name_the_value(bad):
     with pytest.raises(HydrostatError, match=next(iter(bad))):
         MinMax(**bad)

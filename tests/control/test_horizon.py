@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from hydrostat.control.controller import ControllerSettings, TrackingController
-from hydrostat.control.horizon import CondensedQP, HorizonController, HorizonSettings
+from hydrostat.control.criteria import MinMax
+from hydrostat.control.horizon import CondensedQP, HorizonController, HorizonSettings, HorizonSolver
 from hydrostat.control.prediction import horizon_response
 from hydrostat.control.qp import SOLVERS
 from hydrostat.control.stages import StageTerms
@@ -271,3 +272,128 @@ def test_interrupted_horizon_run_continues_to_the_same_result(beam_case, tmp_pat
     assert resumed.n_steps == 20
     np.testing.assert_allclose(np.asarray(resumed.positions), np.asarray(full.positions), rtol=0, atol=1e-9)
     assert resumed.solvers == full.solvers  # the same steps were planned and the same applied the plan
+
+
+MINMAX = dict(weight=1e-2, regularisation=1e-5)  # the beam's activations reach ~2 %: w·max a matters
+
+
+# DAQP is refused (next test); HiGHS's QP solver cycles on the dense one-stage form of this problem
+# (step 3: 1217 iterations, "Optimal" with an invalid basis) where it solves the local form
+@pytest.mark.parametrize("solver", [s for s in SOLVERS if s not in ("daqp", "highs")])
+def test_one_stage_horizon_with_min_max_reproduces_the_local_controller(beam_case, solver):
+    """MinMax's auxiliary t carried by the condensed QP: with N = 1 the horizon solves the local problem
+    (MotionTarget + MinMax, an LP part in t) by another path, so activations agree step by step to 1e-8
+    (as for the quadratic terms above) and t is the largest activation."""
+    model, task, settings = beam_case
+    settings = ControllerSettings(**{**settings.__dict__, "solver": solver, "fallbacks": ()})
+    local = TrackingController.for_task(Simulator(model), task, settings=settings,
+                                        terms=[MotionTarget(settings.w_m), MinMax(**MINMAX)])
+    hz = HorizonController.for_task(Simulator(model), task, settings=settings,
+                                    terms=[MotionTarget(settings.w_m), MinMax(**MINMAX)],
+                                    horizon=HorizonSettings(n_stages=1))
+    for k in range(6):
+        a_local, step = local.step(k).a, hz.step(k)
+        assert step.qp.solver == solver
+        np.testing.assert_allclose(step.a, a_local, rtol=0, atol=1e-8, err_msg=f"step {k}")
+        assert step.qp.auxiliary == pytest.approx([step.a.max()], abs=1e-8)
+    assert a_local.max() > 1e-2  # muscles are active: the comparison is not trivial
+
+
+@pytest.mark.parametrize("n_stages", [1, 3])
+def test_min_max_is_refused_by_a_solver_that_needs_strict_convexity(beam_case, n_stages):
+    """t enters the objective linearly: DAQP fails on such a problem, so it is refused up front, by name,
+    with the solvers to use instead (locally and in the horizon alike)."""
+    model, task, settings = beam_case
+    settings = ControllerSettings(**{**settings.__dict__, "solver": "qpoases", "fallbacks": ("daqp",)})
+    with pytest.raises(HydrostatError, match=r"daqp needs an objective strictly convex.*MinMax\(.*"
+                                             r"solver='qpoases'"):
+        HorizonController.for_task(Simulator(model), task, settings=settings, terms=[MotionTarget(), MinMax()],
+                                   horizon=HorizonSettings(n_stages=n_stages))
+    with pytest.raises(HydrostatError, match="daqp needs an objective strictly convex"):
+        TrackingController.for_task(Simulator(model), task, settings=settings, terms=[MotionTarget(), MinMax()])
+
+
+def _stacked_min_max(R, P, w_p, weight, eps, over):
+    """min_x ½xᵀQx + cᵀx, x = (A, t), 0 ≤ x ≤ 1, a_ij ≤ t_j (or t), stacked by hand from the prediction
+    p_{j+1} = p_free_j + Σ_{i≤j} Hp[j−i] a_i (independent of stages/CondensedQP): SLSQP finds the active set,
+    then that active set's KKT system is solved directly and its multipliers checked (≥ 0), which makes
+    the point optimal to rounding rather than to SLSQP's ~1e-6."""
+    from scipy.optimize import minimize
+
+    N, k, m = R.Hp.shape
+    nt, na = (N if over == "stage" else 1), N * m
+    M = np.zeros((N * k, na))
+    for j in range(N):
+        for i in range(j + 1):
+            M[j * k:(j + 1) * k, i * m:(i + 1) * m] = R.Hp[j - i]
+    r = (P - R.p_free).ravel()
+    Q = np.zeros((na + nt, na + nt))
+    Q[:na, :na] = w_p * M.T @ M + eps * np.eye(na)
+    c = np.r_[-w_p * M.T @ r, np.full(nt, weight)]
+    const = 0.5 * w_p * r @ r
+    D = np.zeros((na, na + nt))  # rows a_ij − t_j(or t) ≤ 0
+    for j in range(N):
+        for i in range(m):
+            D[j * m + i, j * m + i] = 1.0
+            D[j * m + i, na + (j if over == "stage" else 0)] = -1.0
+    s = 1.0 / np.abs(np.diag(Q)).max()
+    res = minimize(lambda x: (s * (0.5 * x @ Q @ x + c @ x), s * (Q @ x + c)), np.full(na + nt, 0.5), jac=True,
+                   method="SLSQP", bounds=[(0.0, 1.0)] * (na + nt),
+                   constraints=[{"type": "ineq", "fun": lambda x: -D @ x, "jac": lambda x: -D}],
+                   options={"ftol": 1e-16, "maxiter": 2000})
+    assert res.success, res.message
+    x = res.x
+    active = np.vstack([-np.eye(na + nt)[x < 1e-5], D[D @ x > -1e-5]])  # ∇ of the active h(x) ≤ 0
+    n, q = len(x), len(active)
+    kkt = np.block([[Q, active.T], [active, np.zeros((q, q))]])
+    sol = np.linalg.lstsq(kkt, np.r_[-c, np.zeros(q)], rcond=None)[0]
+    x, nu = sol[:n], sol[n:]
+    assert (nu >= -1e-9 * np.abs(nu).max(initial=1.0)).all()  # a KKT point of the convex QP: its optimum
+    assert (x >= -1e-12).all() and (D @ x <= 1e-12).all()
+    return x, 0.5 * x @ Q @ x + c @ x + const
+
+
+@pytest.mark.parametrize("over", ["stage", "horizon"])
+def test_min_max_horizon_solves_the_stacked_problem(beam_case, over):
+    """N = 4 stages of position tracking with MinMax (each stage's own t_j, or one t for the plan): the
+    condensed QP's solution equals the optimum of the same problem stacked by hand (:func:`_stacked_min_max`),
+    to qpOASES' tolerance (1e-10 on the unit-Hessian scaled problem: objective 1e-9 relative, activations
+    1e-8), and t is the largest activation of its stage (or of the plan)."""
+    model, task, settings = beam_case
+    sim = Simulator(model)
+    ctl = TrackingController.for_task(sim, task, settings=settings)
+    for k in range(4):  # a moving, loaded state
+        ctl.step(k)
+    N, m, h = 4, sim.m, sim.settings.h
+    w_p = settings.w_m / h ** 2
+    weight, eps = MINMAX["weight"], MINMAX["regularisation"]
+    term = MinMax(weight, regularisation=eps, over=over)
+    stages = StageTerms([MotionTarget(w_p, quantity="position"), term], model.exciter_names,
+                        ctl.exciter_max_force(), ctl.targets, h, N, "horizon")
+    cqp = CondensedQP(stages)
+    assert cqp.nx == N * m + (N if over == "stage" else 1)
+    ls = sim.linearise(stiffness_activation=sim.state.a)
+    R = horizon_response(ls, ctl.J, ctl.targets.measure(sim.state.x), N)
+    T, t = cqp.stage_maps(R, sim.state.a)
+    P = np.array([ctl.reference(sim.state.t + (j + 1) * h) for j in range(N)])
+    pi = stages.stage_data(np.zeros_like(P), P, sim.state.t)
+    qp = HorizonSolver(cqp, "qpoases", ()).solve(*cqp.assemble(T, t, pi))
+    x_ref, f_ref = _stacked_min_max(R, P, w_p, weight, eps, over)
+    plan = qp.a.reshape(N, m)
+    assert qp.objective == pytest.approx(f_ref, rel=1e-9)
+    np.testing.assert_allclose(qp.a, x_ref[:N * m], rtol=0, atol=1e-8)
+    np.testing.assert_allclose(qp.auxiliary, x_ref[N * m:], rtol=0, atol=1e-8)
+    top = plan.max(axis=1) if over == "stage" else [plan.max()]
+    np.testing.assert_allclose(qp.auxiliary, top, rtol=0, atol=1e-9)
+    assert plan.max() > 1e-2  # active: the criterion binds
+
+
+def test_horizon_run_with_min_max_keeps_t_at_the_stage_maximum(beam_case):
+    """A receding N = 3 run: every plan's t_j is its stage's largest activation (re-planned each step)."""
+    model, task, settings = beam_case
+    hz = HorizonController.for_task(Simulator(model), task, settings=settings,
+                                    terms=[MotionTarget(settings.w_m / 0.01 ** 2, quantity="position"),
+                                           MinMax(**MINMAX)], horizon=HorizonSettings(n_stages=3))
+    for k in range(5):
+        step = hz.step(k)
+        np.testing.assert_allclose(step.qp.auxiliary, step.qp.plan.max(axis=1), rtol=0, atol=1e-9)
