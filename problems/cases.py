@@ -197,7 +197,7 @@ def hemiparesis_case(config: dict) -> dict:
 def stiffness_case(config: dict) -> dict:
     """Posture holding with a stiffness target: the tip nodes' stiffness along ``axis`` ('x' or 'z').
 
-    config: ``model`` (default tongue), ``axis``, the target as ``ratio`` (k*/k_passive) or as
+    config: ``model`` (default tongue; ``artisynth`` reads ``$HYDROSTAT_ARTISYNTH_DIR``), ``axis``, the target as ``ratio`` (k*/k_passive) or as
     ``fraction`` of the posture-holding maximum (:func:`hydrostat.fe.stiffness.max_stiffness`, tip within
     ``tolerance`` = 0.5 mm), ``steps`` (default 30), ``ramp_time`` (default 0.1 s). Zero-velocity targets on
     the tip nodes, MotionTarget + L2(1e-4) + ActivationRate(1e-2) + StiffnessTarget(as_constraint). Returns
@@ -212,9 +212,10 @@ def stiffness_case(config: dict) -> dict:
     from hydrostat.fe.step import Simulator
     from hydrostat.fe.stiffness import max_stiffness, stiffness
 
-    from . import get_model_with_exciters
+    from . import get_model_with_exciters, model_spec
 
-    model = get_model_with_exciters(config.get("model", "tongue"), "bilateral")
+    spec = config.get("model", "tongue")
+    model = get_model_with_exciters(model_spec(spec, os.environ.get("HYDROSTAT_ARTISYNTH_DIR")), "bilateral")
     sim = Simulator(model)
     tip = model.node_sets["tip"]
     d = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}[config["axis"]]

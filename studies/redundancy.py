@@ -7,7 +7,7 @@ Cases (each a run, cached per configuration and code version under results/redun
 - lesions: each bilateral exciter removed with Paralysis; one whole side removed (all _L, then all _R
   unilateral exciters) against the intact unilateral run;
 - hemiparesis: the bilateral protrusion activations replayed with the left or the right side off;
-- stiffness (built-in tongue only): posture holding with the tip stiffness along x and z at 2×, 4×, 8×
+- stiffness: posture holding with the tip stiffness along x and z at 2×, 4×, 8×
   passive and at a reachable fraction of the computed posture-holding maximum.
 
 Writes results/redundancy/<model>[-quick]/{criteria,ranges,effectiveness,lesions,hemiparesis,stiffness}.json, tables.md and
@@ -98,7 +98,7 @@ def main(argv=None):
     if "hemiparesis" in only:
         hemi = [{**base, "task": "protrusion", "side": s} for s in ("L", "R")]
     if "stiffness" in only:
-        scases = [{"model": "tongue", "axis": ax, **target, "steps": 30, "study": "stiffness"} for ax, target in STIFFNESS]
+        scases = [{"model": model, "axis": ax, **target, "steps": 30, "study": "stiffness"} for ax, target in STIFFNESS]
     sched = "serial" if args.serial else args.scheduler
     out = Path(args.out or ROOT / "results" / "redundancy" / (model + ("-quick" if args.quick else "")))
     kw = dict(scheduler=sched, workers=args.workers)
@@ -166,7 +166,7 @@ def report(out: Path, model: str, tasks, quick: bool, recs, rrecs, hrecs, srecs,
                           "along the task direction (mean tip displacement at 0.5 s) and its size across it"})
     if "stiffness" in only:
         write_json(out / "stiffness.json", {
-            "model": "tongue (built-in)", "posture_tolerance_m": 5e-4, "steps": 30,
+            "model": "tongue (built-in)" if model == "tongue" else model, "posture_tolerance_m": 5e-4, "steps": 30,
             "cases": [{**{k: r["config"].get(k) for k in ("axis", "ratio", "fraction")},
                        **(r["result"] if r["status"] == "ok" else {"error": r.get("error")})} for r in srecs]})
     tables(out, model, quick)
@@ -261,7 +261,7 @@ def tables(out: Path, model: str, quick: bool):
                   f"- right paralysed: tip Δy = {1e3 * h['right_paralysed_tip_dy_m']:+.2f} mm",
                   "(+y: the model's +y axis, the right side)"]
     if st:
-        lines += ["", "## Stiffness targets, posture held (built-in tongue, tip nodes, 30 steps)", "",
+        lines += ["", f"## Stiffness targets, posture held ({st['model']}, tip nodes, 30 steps)", "",
                   "| axis | k*/k_passive | k_final/k_passive | mean last 10 / k_passive | posture-holding max | "
                   "a = 1 at rest | tip moved (mm) | stopped |", "|---|---:|---:|---:|---:|---:|---:|---|"]
         for c in st["cases"]:
@@ -282,6 +282,7 @@ def _short(error: str) -> str:
     """'step 15: SimulationError: step 15 (t = …) failed: element 638 inverted (…)…' → 'step 15: element 638 inverted'."""
     step = error.split(":", 1)[0]
     what = error.split("failed: ", 1)[-1].split(" (", 1)[0]
+    what = what[len(step) + 2:] if what.startswith(step + ": ") else what  # a solver failure names its step too
     return f"{step}: {what}"
 
 
