@@ -11,7 +11,8 @@ Measures, on the paper's protrusion task with the bilateral exciters:
 - the controller: the L2 run as in results/redundancy (MotionTarget + L2(0.3), τ = 0.05 s), then with
   ArtiSynth's defaults one at a time: the chase time τ = h = 0.01 s; its normalised cost (the motion term
   divided by ‖H_m‖_F², i.e. here the L2 and damping terms multiplied by ‖H_m‖_F²; L2 weight 0.1 and damping
-  0.1 as its tongue inverse demo sets them, each divided by the number of exciters); and both.
+  0.1 as its tongue inverse demo sets them, each divided by the number of exciters); both; and both with u₀
+  and H_m from the step system without fibre stiffness (as its non-incremental response is computed).
 
 Writes results/redundancy/artisynth/ggp.json. Usage: python studies/ggp.py (HYDROSTAT_ARTISYNTH_DIR set).
 """
@@ -51,9 +52,23 @@ class NormalisedRegulariser(Term):
         return 0.5 * self.weight * ca.sumsqr(ctx.H_m) * ca.dot(d, d)
 
 
-def run(sim, task, terms, feedback_time):
+class PassiveResponseController(TrackingController):
+    """Chooses a from u₀ and H_m of the step system with all fibre stiffness off (ArtiSynth's
+    non-incremental ExcitationResponse factorises the step at zero excitations); the step itself is
+    taken with the controller's own linearisation (fibre stiffness at a_prev), as before."""
+
+    def _choose(self, ls, a_prev, step_index):
+        sim, s0 = self.sim, self.sim.state
+        _, _, H_m, v0, v_bar = self.response(sim.linearise(stiffness_activation=np.zeros(sim.m)))
+        qp = self.solver.solve(H_m, v_bar, a_prev, step_index, v0=v0, p0=self.targets.measure(s0.x),
+                               p_star=self.reference(s0.t + sim.settings.h), t=s0.t)
+        x0, H = ls.activation_response()
+        return qp, x0 + H @ qp.a, self.J @ (x0 + H @ qp.a)[:sim.disc.n], 0.0
+
+
+def run(sim, task, terms, feedback_time, controller=TrackingController):
     settings = ControllerSettings(feedback_time=feedback_time)
-    ctl = TrackingController.for_task(sim, task, settings=settings, terms=terms)
+    ctl = controller.for_task(sim, task, settings=settings, terms=terms)
     X, A, err = [sim.state.x.copy()], [], []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -109,12 +124,13 @@ def main():
     artisynth = [MotionTarget(1.0), NormalisedRegulariser(0.1 / m), NormalisedRegulariser(0.1 / m, damping=True)]
     variants = {"L2 0.3, tau 0.05 s (ours)": (base, 0.05), "L2 0.3, tau 0.01 s": (base, h),
                 "normalised L2 0.1 + damping 0.1, tau 0.05 s": (artisynth, 0.05),
-                "normalised L2 0.1 + damping 0.1, tau 0.01 s (ArtiSynth defaults)": (artisynth, h)}
+                "normalised L2 0.1 + damping 0.1, tau 0.01 s (ArtiSynth defaults)": (artisynth, h),
+                "ArtiSynth defaults, H from the passive step matrix": (artisynth, h, PassiveResponseController)}
     out["controller"] = {}
     X0 = None
-    for label, (terms, tau) in variants.items():
+    for label, (terms, tau, *controller) in variants.items():
         sim = Simulator(model)
-        X, A, err = run(sim, task, terms, tau)
+        X, A, err = run(sim, task, terms, tau, *controller)
         if X0 is None:
             X0 = X
         peak = A.max(axis=0)
