@@ -20,6 +20,18 @@ activations. With N = 1 this is exactly the
 local controller's problem. ``stride`` re-plans every ``stride`` steps and
 applies the stored plan in between (open loop).
 
+Terms with per-step data (terms.py, "Per-step data"; e.g.
+:class:`~hydrostat.control.stiffness.StiffnessTarget`) get them from the same
+factorised step, prepared once per re-plan by the local problem's code path
+and given to every stage as parameters. Their models are thus first-order
+about the current state and frozen over the horizon, like the motion
+prediction: a stiffness at stage j is k_j ≈ k₀ + ∂k/∂a·(a_j − a_prev), with
+k₀ and ∂k/∂a at the current state and a_prev its activations. Its error
+grows along the horizon: the state moves (and the activations drift from
+a_prev) over the plan, the model does not follow, so the later stages'
+stiffness is the less exact; only the first stage's, which is applied, is
+the local controller's model.
+
 Near the end of the movement the horizon *holds* the final target by default
 (stages past the end track the last target position, the QP keeps its size);
 ``end="shrink"`` shortens the horizon to the steps left instead.
@@ -298,7 +310,10 @@ class HorizonController(TrackingController):
         R = horizon_response(ls, self.J, self.targets.measure(s0.x), N)
         V, P = self.stage_targets(s0.t, s0.x, N)
         T, t = cqp.stage_maps(R, a_prev)
-        data = cqp.assemble(T, t, cqp.stages.stage_data(V, P, s0.t))
+        stages = cqp.stages
+        # per-step data from the step the prediction is frozen at: one model about the current state
+        step = (stages.prepare(ls, a_prev), a_prev) if stages.step else ()
+        data = cqp.assemble(T, t, stages.stage_data(V, P, s0.t, *step))
         t_response = time.perf_counter() - t1
         qp = solver.solve(*data, step=step_index)
         plan = qp.a.reshape(N, m)

@@ -22,7 +22,7 @@ import casadi as ca
 import numpy as np
 
 from ..errors import HydrostatError
-from .terms import StageContext, Term, checked_terms, declared_variables
+from .terms import StageContext, StepData, Term, checked_terms, declared_variables
 
 #: QP plugins that ship with casadi and solve this dense box-constrained QP,
 #: fastest first as measured (22 activations, 42 targets: daqp 0.14 ms,
@@ -108,14 +108,8 @@ class ActivationProblem:
         time = ca.SX.sym("t")
         velocity = v0 + ca.mtimes(H_m, a)
         # per-step data the terms declare (terms.py, "Per-step data"), appended to p in term order
-        self.step_layout: list[tuple[Term, str, int]] = []
-        step_syms, step_data = [], {}
-        for i, t in enumerate(self.terms):
-            for name, size in dict(t.step_parameters(m, k)).items():
-                sym = ca.SX.sym(f"{type(t).__name__}{i}_{name}", int(size))
-                self.step_layout.append((t, name, int(size)))
-                step_syms.append(sym)
-                step_data[(id(t), name)] = sym
+        self.step = StepData(self.terms, m, k)
+        step_sym = ca.SX.sym("step_data", self.step.size)
         # auxiliary decision variables the terms declare (terms.py, "Auxiliary variables"), after a
         # (one stage: a variable's scope, stage or horizon, makes no difference here)
         declared = declared_variables(self.terms, m, k)
@@ -128,7 +122,8 @@ class ActivationProblem:
             position_target=p_star, exciter_names=tuple(exciter_names), max_force=np.asarray(max_force, dtype=float),
             target_labels=tuple(targets.labels), target_nodes=np.asarray(targets.nodes),
             target_axes=np.asarray(targets.directions), h=h, stage=0, time=time, n_stages=1, terminal=True,
-            problem="local", _H_m=H_m, _v_bar=v_bar, _step_data=step_data, _variables=aux_vars)
+            problem="local", _H_m=H_m, _v_bar=v_bar, _step_data=self.step.symbols(step_sym),
+            _step_activations=a_prev, _variables=aux_vars)
         f = ca.SX(0)
         lower, upper = np.zeros(m), np.ones(m)
         g, lbg, ubg = [], [], []
@@ -166,7 +161,7 @@ class ActivationProblem:
         # the objective is scaled per step so that its Hessian's largest diagonal
         # entry is 1: solver tolerances are absolute, the data's units are not
         scale = ca.SX.sym("scale")
-        p = ca.vertcat(ca.vec(H_m), v0, v_bar, a_prev, p0, p_star, time, *step_syms)
+        p = ca.vertcat(ca.vec(H_m), v0, v_bar, a_prev, p0, p_star, time, step_sym)
         self.n_parameters = p.numel()
         self.hessian_diagonal = ca.Function("hessian_diagonal", [x, p], [ca.diag(ca.hessian(f, x)[0])])
         self.nlp = {"x": x, "p": ca.vertcat(p, scale), "f": scale * f}
@@ -179,14 +174,11 @@ class ActivationProblem:
 
     @property
     def needs_step_data(self) -> bool:
-        return bool(self.step_layout)
+        return bool(self.step)
 
     def prepare(self, ls, a_prev: np.ndarray) -> dict:
         """Every term's per-step data for the step factorised in ``ls``: {term: {name: values}}."""
-        out = {}
-        for t in dict.fromkeys(t for t, _, _ in self.step_layout):
-            out[t] = dict(t.prepare(ls, np.asarray(a_prev, dtype=float)))
-        return out
+        return self.step.prepare(ls, a_prev)
 
     def parameters(self, H_m: np.ndarray, v_bar: np.ndarray, a_prev: np.ndarray, v0=None, p0=None, p_star=None,
                    t: float = 0.0, step_data: dict | None = None) -> np.ndarray:
@@ -203,18 +195,7 @@ class ActivationProblem:
         for name, x, n in zip(("v0", "v_bar", "a_prev", "p0", "p_star"), parts, (self.k, self.k, self.m, self.k, self.k)):
             if x.shape != (n,):
                 raise HydrostatError(f"{name} has {x.size} entries, the problem expects {n}")
-        extra = []
-        for term, name, size in self.step_layout:
-            values = (step_data or {}).get(term, {}).get(name)
-            if values is None:
-                raise HydrostatError(f"no step data {name!r} for {type(term).__name__}: pass step_data="
-                                     "problem.prepare(ls, a_prev) (the tracking controller does)")
-            values = np.ravel(np.asarray(values, dtype=float))
-            if values.shape != (size,):
-                raise HydrostatError(f"step data {name!r} of {type(term).__name__} has {values.size} entries, "
-                                     f"declared {size}")
-            extra.append(values)
-        p = np.concatenate([H_m.ravel(order="F"), *parts, [float(t)], *extra])
+        p = np.concatenate([H_m.ravel(order="F"), *parts, [float(t)], self.step.values(step_data)])
         if not np.isfinite(p).all():
             raise HydrostatError("non-finite data in the activation problem (response, targets or previous "
                                  "activations): the simulation or the reference produced NaN/inf")

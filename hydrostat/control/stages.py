@@ -1,10 +1,14 @@
 r"""Terms over stages: one description, evaluated by the horizon and trajectory problems.
 
 A stage j is described by its quantities z_j = (a_j, a_{j−1}, v_j, p_{j+1}, w_j)
-and its data π_j = (v*_j, p*(t_{j+1}), j, t_j); w_j are the terms' auxiliary
+and its data π_j = (v*_j, p*(t_{j+1}), j, t_j, a_s, d); w_j are the terms' auxiliary
 decision variables the stage sees (terms.py, "Auxiliary variables"): its own
 copy of each stage-scoped one, then the horizon-scoped ones all stages
-share (none in the whole-movement problem, which refuses them). From the terms,
+share (none in the whole-movement problem, which refuses them). d are the
+terms' per-step data (terms.py, "Per-step data") prepared about the
+activations a_s from one factorised step, the same at every stage (a
+horizon's data are those of its current state); both are absent when no
+term declares step data, and the whole-movement problem refuses such terms. From the terms,
 :class:`StageTerms` builds once (CasADi SX, then Functions):
 
 - the stage objective ℓ(z; π) of an interior and of the terminal stage,
@@ -28,12 +32,12 @@ import numpy as np
 
 from ..errors import HydrostatError
 from .qp import flat_variables
-from .terms import StageContext, Term, checked_terms, declared_variables
+from .terms import STEP_DATA_PROVIDERS, StageContext, StepData, Term, checked_terms, declared_variables
 
 
 @dataclass
 class StageLayout:
-    """Sizes and slices of z = (a, a_prev, v, p, w) and π = (v*, p*, stage, t)."""
+    """Sizes and slices of z = (a, a_prev, v, p, w) and π = (v*, p*, stage, t[, a_s, d])."""
 
     m: int
     k: int
@@ -41,6 +45,8 @@ class StageLayout:
     """Entries of w that belong to this stage (stage-scoped auxiliary variables)."""
     n_horizon_aux: int = 0
     """Entries of w shared by all stages (horizon-scoped auxiliary variables), after the stage's own."""
+    n_step_data: int = 0
+    """Entries of the terms' per-step data d in π; when nonzero, π also holds a_s (m,) before them."""
 
     @property
     def nz(self) -> int:
@@ -48,7 +54,7 @@ class StageLayout:
 
     @property
     def npi(self) -> int:
-        return 2 * self.k + 2
+        return 2 * self.k + 2 + (self.m + self.n_step_data if self.n_step_data else 0)
 
     def split(self, z):
         """(a, a_prev, v, p, w) of z."""
@@ -105,6 +111,14 @@ class StageTerms:
                  problem: str):
         self.terms = checked_terms(terms)
         m, k = len(exciter_names), len(targets)
+        self.step = StepData(self.terms, m, k)
+        """The terms' per-step data (module doc)."""
+        if self.step and problem == "trajectory":
+            names = ", ".join(dict.fromkeys(f"{type(t).__name__} ({name!r})" for t, name, _ in self.step.layout))
+            raise HydrostatError(
+                f"{names} needs per-step data prepared from one factorised step (a first-order model about the "
+                "current state), which the whole-movement problem does not have at each of its steps: use the "
+                f"term in {STEP_DATA_PROVIDERS}")
         self.variables = declared_variables(self.terms, m, k)
         """The terms' auxiliary variables: stage-scoped ones first, then horizon-scoped (module doc)."""
         if self.variables and problem == "trajectory":
@@ -115,7 +129,7 @@ class StageTerms:
                 "(TrackingController) or a receding horizon (HorizonController)")
         self.variables.sort(key=lambda v: v.scope != "stage")  # stable: declaration order within a scope
         self.layout = StageLayout(m, k, sum(v.size for v in self.variables if v.scope == "stage"),
-                                  sum(v.size for v in self.variables if v.scope == "horizon"))
+                                  sum(v.size for v in self.variables if v.scope == "horizon"), self.step.size)
         self.n_stages, self.h, self.problem = int(n_stages), float(h), problem
         self._static = dict(exciter_names=tuple(exciter_names), max_force=np.asarray(max_force, dtype=float),
                             target_labels=tuple(targets.labels), target_nodes=np.asarray(targets.nodes),
@@ -138,15 +152,19 @@ class StageTerms:
 
     def context(self, z, pi, terminal: bool) -> StageContext:
         a, a_prev, v, p, w = self.layout.split(z)
-        k = self.layout.k
+        m, k = self.layout.m, self.layout.k
         variables, offset = {}, 0
         for var in self.variables:  # w holds them in this order (stage-scoped, then horizon-scoped)
             variables[(id(var.term), var.name)] = w[offset:offset + var.size]
             offset += var.size
+        step = {}
+        if self.step:
+            s = 2 * k + 2
+            step = dict(_step_activations=pi[s:s + m], _step_data=self.step.symbols(pi[s + m:]))
         return StageContext(a=a, a_prev=a_prev, velocity=v, position=p, velocity_target=pi[:k],
                             position_target=pi[k:2 * k], stage=pi[2 * k], time=pi[2 * k + 1],
                             n_stages=self.n_stages, terminal=terminal, problem=self.problem,
-                            _variables=variables if self.problem != "trajectory" else None, **self._static)
+                            _variables=variables if self.problem != "trajectory" else None, **step, **self._static)
 
     def stage(self, j: int) -> _StageFunctions:
         return self.terminal if j == self.n_stages - 1 else self.interior
@@ -183,7 +201,26 @@ class StageTerms:
         H, g = ca.hessian(f, ca.vec(Z))
         return ca.Function("trajectory_objective", [ca.vec(Z), ca.vec(P)], [f, g, H])
 
-    def stage_data(self, v_target: np.ndarray, p_target: np.ndarray, t0: float) -> np.ndarray:
-        """π_j for all stages (N, npi) from target velocities and positions (N, k)."""
+    def prepare(self, ls, a_prev: np.ndarray) -> dict:
+        """The terms' per-step data for the step factorised in ``ls`` about ``a_prev`` (module doc), as the
+        local problem prepares them: {term: {name: values}}."""
+        return self.step.prepare(ls, a_prev)
+
+    def stage_data(self, v_target: np.ndarray, p_target: np.ndarray, t0: float, step_data: dict | None = None,
+                   step_activations: np.ndarray | None = None) -> np.ndarray:
+        """π_j for all stages (N, npi) from target velocities and positions (N, k); with terms that declare
+        per-step data, also ``step_data`` (from :meth:`prepare`) and the ``step_activations`` a_s it was
+        prepared about, given to every stage (module doc)."""
         N, h = self.n_stages, self.h
-        return np.column_stack([v_target, p_target, np.arange(N), t0 + h * np.arange(N)])
+        pi = [v_target, p_target, np.arange(N), t0 + h * np.arange(N)]
+        if self.step:
+            if step_activations is None:
+                raise HydrostatError("stage data of terms with per-step data need the activations they were "
+                                     "prepared about: pass step_activations=a_prev with step_data="
+                                     "stages.prepare(ls, a_prev)")
+            a_s = np.ravel(np.asarray(step_activations, dtype=float))
+            if a_s.shape != (self.layout.m,):
+                raise HydrostatError(f"step_activations has {a_s.size} entries, the problem has {self.layout.m} "
+                                     "exciters")
+            pi.append(np.tile(np.r_[a_s, self.step.values(step_data)], (N, 1)))
+        return np.column_stack(pi)

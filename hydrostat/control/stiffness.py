@@ -30,6 +30,10 @@ an 8× target is not reachable there.
 The model is also evaluated
 at the current state q_k: motion over the step changes K, a second source of
 error that the zero-velocity posture keeps small.
+
+The same term works in the local QP and in receding horizons, where every
+stage uses the model about the current state (frozen over the horizon, see
+:class:`StiffnessTarget`); the whole-movement problem refuses it.
 """
 from __future__ import annotations
 
@@ -93,6 +97,16 @@ class StiffnessTarget(ResidualTerm):
     A QP term with per-step data (terms.py, "Per-step data"): ``prepare``
     measures k and ∇k at the current state and a_prev with one solve (and,
     for the pressure response, the step's m + 1 back-solves).
+
+    In a receding horizon (:class:`~hydrostat.control.horizon.HorizonController`)
+    the data are prepared once per re-plan at the current state and every
+    stage j the term acts at (all, or the terminal one with
+    ``stages="terminal"``) uses the same model, k_j ≈ k₀ + ∇k·(a_j − a_prev):
+    frozen over the horizon like the motion prediction. Besides the error
+    above (now of a_j − a_prev, which grows along the plan), it ignores that
+    the state moves over the horizon (K, the fibres' lengths and the
+    pressures change) while k's model does not. The whole-movement problem
+    refuses the term (it has no factorised step per stage).
     """
 
     def __init__(self, nodes, direction, k_target: float, weight: float = 1.0, as_constraint: bool = False,
@@ -126,9 +140,10 @@ class StiffnessTarget(ResidualTerm):
         return {"k": [meas.k], "gradient": gradient}
 
     def linear_stiffness(self, ctx) -> ca.SX:
-        """k_lin(a) as an expression of the stage's activations."""
+        """k_lin(a) as an expression of the stage's activations, about the activations its data were prepared
+        at (the step's a_prev; in a horizon, the current state's at every stage)."""
         k0, g = ctx.step_data(self, "k"), ctx.step_data(self, "gradient")
-        return k0 + ca.dot(g, ctx.a - ctx.a_prev)
+        return k0 + ca.dot(g, ctx.a - ctx.step_activations)
 
     def target(self, ctx):
         """k* at the end of the stage: k_target, or its linear ramp from 0 over ``ramp_time``."""

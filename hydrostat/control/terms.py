@@ -37,14 +37,22 @@ declares them and fills them each step, and stays a QP term:
 - ``step_parameters(m, k) -> {name: size}`` names the data and their sizes;
   the problem makes a parameter symbol of each, reachable in the hooks as
   ``ctx.step_data(self, name)`` (an SX column of that size);
-- ``prepare(ls, a_prev) -> {name: values}`` is called by the tracking
-  controller once per step, before the QP, with the factorised step ``ls``
+- ``prepare(ls, a_prev) -> {name: values}`` is called once per step,
+  before the QP, with the factorised step ``ls``
   (:class:`~hydrostat.fe.step.LinearisedStep`, its ``state``, ``disc`` and
   ``solve``) and the previous activations; whatever it returns becomes the
-  parameters' values for that step.
+  parameters' values for that step. ``ctx.step_activations`` is that
+  a_prev, the point the data were prepared about.
 
-Only the local problem provides step data so far; in a horizon or
-trajectory problem ``ctx.step_data`` raises a clear error.
+The local problem prepares them every step (:class:`StepData` does it for
+every problem). A receding horizon prepares them once per re-plan from the
+step it factorises at the current state, the same one its frozen
+linearisation comes from, and gives every stage the same values and the
+same ``ctx.step_activations`` (the re-plan's a_prev, not the stage's
+``ctx.a_prev`` = a_{j−1}): a term's model at stage j is its first-order
+model about the current state, frozen over the horizon like the motion
+prediction. The whole-movement problem has no factorised step per stage
+and refuses such a term by name.
 
 Auxiliary variables. A term whose exact form needs decision variables
 besides the activations (e.g. the bound t of a min–max criterion,
@@ -132,6 +140,7 @@ class StageContext:
     _H_m: ca.SX | None = field(default=None, repr=False)
     _v_bar: ca.SX | None = field(default=None, repr=False)
     _step_data: dict | None = field(default=None, repr=False)
+    _step_activations: ca.SX | None = field(default=None, repr=False)
     _variables: dict | None = field(default=None, repr=False)
 
     def variable(self, term: "Term", name: str) -> ca.SX:
@@ -142,7 +151,16 @@ class StageContext:
     def step_data(self, term: "Term", name: str) -> ca.SX:
         """The per-step parameter ``name`` that ``term`` declared in ``step_parameters`` (module doc)."""
         return self._declared(self._step_data, term, name, "per-step data", "step data", "step_parameters",
-                              "only the local one-step problem")
+                              STEP_DATA_PROVIDERS)
+
+    @property
+    def step_activations(self) -> ca.SX:
+        """The activations the per-step data were prepared about (m,) (parameter): the step's a_prev, at
+        every stage of a horizon (module doc, "Per-step data")."""
+        if self._step_activations is None:
+            raise HydrostatError(f"ctx.step_activations belongs to per-step data, which {STEP_DATA_PROVIDERS} "
+                                 f"provide, not a {self.problem} problem")
+        return self._step_activations
 
     def _declared(self, store, term, name, what, short, hook, providers):
         """A symbol a term declared in ``hook``, from ``store`` (None: this problem provides none)."""
@@ -219,6 +237,62 @@ class StageContext:
 
 #: the name terms have used since 0.1
 TermContext = StageContext
+
+STEP_DATA_PROVIDERS = "the local controller (TrackingController) and the receding horizon (HorizonController)"
+"""The problems that provide per-step data (module doc), named in the refusals of the others."""
+
+
+class StepData:
+    """The per-step data of a problem's terms (module doc, "Per-step data"): what they declared, how to
+    prepare it from a factorised step, and its values as one parameter vector.
+
+    The one place both the local problem and the receding horizon go through, so that a term's data are
+    prepared alike in both.
+    """
+
+    def __init__(self, terms: Sequence["Term"], m: int, k: int):
+        self.layout: list[tuple[Term, str, int]] = []
+        """(term, name, size) of every declared datum, in term and declaration order."""
+        for t in terms:
+            for name, size in dict(t.step_parameters(m, k)).items():
+                size = validate.integer(f"{type(t).__name__}.step_parameters()[{name!r}]", size,
+                                        "number of entries of the step datum", minimum=1)
+                self.layout.append((t, name, size))
+        self.size = sum(size for _, _, size in self.layout)
+        """Entries of the parameter vector :meth:`values` gives."""
+
+    def __bool__(self) -> bool:
+        return bool(self.layout)
+
+    def symbols(self, vector: ca.SX) -> dict:
+        """{(id(term), name): the datum's entries of ``vector``}, a symbol of :attr:`size` entries laid out as
+        :meth:`values` fills it (what :meth:`StageContext.step_data` looks up)."""
+        out, i = {}, 0
+        for t, name, size in self.layout:
+            out[(id(t), name)] = vector[i:i + size]
+            i += size
+        return out
+
+    def prepare(self, ls, a_prev: np.ndarray) -> dict:
+        """Every term's data for the step factorised in ``ls`` about ``a_prev``: {term: {name: values}}."""
+        a_prev = np.asarray(a_prev, dtype=float)
+        return {t: dict(t.prepare(ls, a_prev)) for t in dict.fromkeys(t for t, _, _ in self.layout)}
+
+    def values(self, step_data: dict | None) -> np.ndarray:
+        """The parameter vector (:attr:`size`,) of ``step_data`` ({term: {name: values}}, from :meth:`prepare`),
+        checked against the declarations."""
+        out = []
+        for term, name, size in self.layout:
+            values = (step_data or {}).get(term, {}).get(name)
+            if values is None:
+                raise HydrostatError(f"no step data {name!r} for {type(term).__name__}: pass step_data="
+                                     "problem.prepare(ls, a_prev) (the controllers do)")
+            values = np.ravel(np.asarray(values, dtype=float))
+            if values.shape != (size,):
+                raise HydrostatError(f"step data {name!r} of {type(term).__name__} has {values.size} entries, "
+                                     f"declared {size}")
+            out.append(values)
+        return np.concatenate(out) if out else np.zeros(0)
 
 
 @dataclass
