@@ -2,8 +2,9 @@ r"""The per-step activation problem, built once from terms, solved by name.
 
     min_a  Σ_terms objective(a; p)   s.t.  lower ≤ a ≤ upper,  constraints(a; p)
 
-with parameters p = (vec H_m, J_m u₀, v̄, a_prev, p_k, p*(t_{k+1}), t_k) that change
-every step (the stage of :class:`~hydrostat.control.terms.StageContext`). The problem
+with parameters p = (vec H_m, J_m u₀, v̄, a_prev, p_k, p*(t_{k+1}), t_k, d) that change
+every step (the stage of :class:`~hydrostat.control.terms.StageContext`; d the
+terms' per-step data, :class:`~hydrostat.control.terms.StepData`). The problem
 is built symbolically once and handed to a CasADi solver once; each step
 only passes new parameter values (and the previous solution as a warm
 start). Solvers are chosen by name; when one fails, the next in the

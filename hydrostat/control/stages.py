@@ -32,7 +32,7 @@ import numpy as np
 
 from ..errors import HydrostatError
 from .qp import flat_variables
-from .terms import STEP_DATA_PROVIDERS, StageContext, StepData, Term, checked_terms, declared_variables
+from .terms import STEP_DATA_PROBLEMS, StageContext, StepData, Term, checked_terms, declared_variables
 
 
 @dataclass
@@ -114,11 +114,14 @@ class StageTerms:
         self.step = StepData(self.terms, m, k)
         """The terms' per-step data (module doc)."""
         if self.step and problem == "trajectory":
-            names = ", ".join(dict.fromkeys(f"{type(t).__name__} ({name!r})" for t, name, _ in self.step.layout))
+            needs = {}
+            for t, name, _ in self.step.layout:
+                needs.setdefault(t, []).append(repr(name))
+            names = "; ".join(f"{type(t).__name__} needs per-step data ({', '.join(n)})" for t, n in needs.items())
             raise HydrostatError(
-                f"{names} needs per-step data prepared from one factorised step (a first-order model about the "
-                "current state), which the whole-movement problem does not have at each of its steps: use the "
-                f"term in {STEP_DATA_PROVIDERS}")
+                f"{names}, prepared from the factorised step at the current state (a first-order model about "
+                "it), which the whole-movement problem does not have at each of its steps: use the term in "
+                f"{' or '.join(STEP_DATA_PROBLEMS)}")
         self.variables = declared_variables(self.terms, m, k)
         """The terms' auxiliary variables: stage-scoped ones first, then horizon-scoped (module doc)."""
         if self.variables and problem == "trajectory":

@@ -238,8 +238,9 @@ class StageContext:
 #: the name terms have used since 0.1
 TermContext = StageContext
 
-STEP_DATA_PROVIDERS = "the local controller (TrackingController) and the receding horizon (HorizonController)"
+STEP_DATA_PROBLEMS = ("the local controller (TrackingController)", "a receding horizon (HorizonController)")
 """The problems that provide per-step data (module doc), named in the refusals of the others."""
+STEP_DATA_PROVIDERS = " and ".join(STEP_DATA_PROBLEMS)
 
 
 class StepData:

@@ -397,3 +397,78 @@ def test_horizon_run_with_min_max_keeps_t_at_the_stage_maximum(beam_case):
     for k in range(5):
         step = hz.step(k)
         np.testing.assert_allclose(step.qp.auxiliary, step.qp.plan.max(axis=1), rtol=0, atol=1e-9)
+
+
+def _stiffness_case(beam_case, as_constraint, stages="all"):
+    """The beam's tip stiffness along x held at 1.1× its passive value: as a constraint it binds from the
+    first step (activations up to ~0.2 where the plain task needs < 0.01), as a cost (weight 0.1) it moves
+    the activations by ~0.03."""
+    from hydrostat.control.stiffness import StiffnessTarget
+    from hydrostat.fe.stiffness import stiffness
+
+    model, task, settings = beam_case
+    tip, d = model.node_sets["tip"], (1.0, 0.0, 0.0)
+    k_target = 1.1 * stiffness(Simulator(model), tip, d)
+    return StiffnessTarget(tip, d, k_target, weight=0.1, as_constraint=as_constraint, stages=stages)
+
+
+@pytest.mark.parametrize("solver", ["qpoases", "osqp", "ipopt"])
+@pytest.mark.parametrize("as_constraint", [False, True])
+def test_one_stage_horizon_with_a_stiffness_target_reproduces_the_local_controller(beam_case, as_constraint,
+                                                                                    solver):
+    """Per-step data in the horizon: with N = 1 it prepares the stiffness and its gradient from the same
+    factorised step as the local controller and solves the same QP by another path, so activations agree
+    step by step to 1e-8 as for the quadratic terms above (measured: ≤ 4e-10 for all three, from the
+    solvers' 1e-10 tolerances on the scaled problem; the constraint row is not scaled)."""
+    model, task, settings = beam_case
+    settings = ControllerSettings(**{**settings.__dict__, "solver": solver, "fallbacks": ()})
+
+    def terms():
+        return [MotionTarget(settings.w_m), L2(settings.w_a), ActivationRate(1e-3),
+                _stiffness_case(beam_case, as_constraint)]
+
+    local = TrackingController.for_task(Simulator(model), task, settings=settings, terms=terms())
+    plain = TrackingController.for_task(Simulator(model), task, settings=settings, terms=terms()[:-1])
+    hz = HorizonController.for_task(Simulator(model), task, settings=settings, terms=terms(),
+                                    horizon=HorizonSettings(n_stages=1))
+    moved = 0.0
+    for k in range(6):
+        a_local, step = local.step(k).a, hz.step(k)
+        assert step.qp.solver == solver
+        np.testing.assert_allclose(step.a, a_local, rtol=0, atol=1e-8, err_msg=f"step {k}")
+        moved = max(moved, np.abs(a_local - plain.step(k).a).max())
+    assert moved > 1e-2  # the stiffness target changes the activations: the comparison is not trivial
+
+
+@pytest.mark.parametrize("stages", ["all", "terminal"])
+def test_horizon_stiffness_constraint_holds_the_frozen_linear_model_at_its_stages(beam_case, stages):
+    """N = 3, k_lin ≥ k* as a constraint: at every re-plan each stage j the term acts at satisfies the model
+    about the current state, k₀ + g·(a_j − a_prev) ≥ k*, to solver tolerance (1e-8 of k*, the residual's
+    unit; qpOASES's feasibility is ~1e-10), evaluated independently of the horizon's stage functions: k₀ and
+    g prepared from a fresh factorisation of the step (k₀ checked against the measurement API), a_j from
+    the plan. The constraint binds (the activations are its price); with ``stages="terminal"`` only the
+    last stage carries it and the earlier ones fall below the target."""
+    from hydrostat.fe.stiffness import stiffness
+
+    model, task, settings = beam_case
+    term = _stiffness_case(beam_case, as_constraint=True, stages=stages)
+    N = 3
+    hz = HorizonController.for_task(Simulator(model), task, settings=settings, horizon=HorizonSettings(n_stages=N),
+                                    terms=[MotionTarget(settings.w_m / 0.01 ** 2, quantity="position"),
+                                           L2(settings.w_a), ActivationRate(1e-3), term])
+    assert hz.problem_for(N)[0].n_constraints == (N if stages == "all" else 1)
+    sim, acting = hz.sim, range(N) if stages == "all" else [N - 1]
+    tightest, interior = np.inf, np.inf
+    for k in range(6):
+        a_prev = sim.state.a.copy() if len(sim.state.a) == sim.m else np.zeros(sim.m)
+        data = term.prepare(sim.linearise(stiffness_activation=a_prev), a_prev)
+        k0, g = float(data["k"][0]), np.asarray(data["gradient"])
+        assert k0 == pytest.approx(stiffness(sim, term.nodes, term.direction, a_prev), rel=1e-10)
+        plan = hz.step(k).qp.plan
+        r = (k0 + (plan - a_prev) @ g - term.k_target) / term.k_target
+        assert (r[list(acting)] >= -1e-8).all(), (k, r)
+        tightest = min(tightest, np.abs(r[list(acting)]).min())
+        interior = min(interior, r[:N - 1].min())
+    assert tightest < 1e-8  # it binds
+    if stages == "terminal":
+        assert interior < -1e-3

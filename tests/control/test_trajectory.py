@@ -151,6 +151,17 @@ def test_infeasible_bounds_name_the_exciter_and_values(small):
         TrajectoryProblem(Simulator(model), task, terms=terms, controller=BEAM, steps=4)
 
 
+def test_terms_with_per_step_data_are_refused_with_the_controllers_to_use(small):
+    """A stiffness target is a first-order model about one factorised step; the whole movement has none per
+    stage, so the problem refuses the term by name and says where it works."""
+    from hydrostat.control.stiffness import StiffnessTarget
+
+    model, task = small
+    terms = [MotionTarget(1.0, quantity="position"), StiffnessTarget(model.node_sets["tip"], (0, 0, 1), 1.0)]
+    with pytest.raises(HydrostatError, match=r"StiffnessTarget .*TrackingController.*HorizonController"):
+        TrajectoryProblem(Simulator(model), task, terms=terms, controller=BEAM, steps=4)
+
+
 def test_reduced_method_refuses_constraint_terms(small):
     model, task = small
     terms = [MotionTarget(1.0, quantity="position", mode="constraint", stages="terminal")]
