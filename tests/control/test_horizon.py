@@ -472,3 +472,37 @@ def test_horizon_stiffness_constraint_holds_the_frozen_linear_model_at_its_stage
     assert tightest < 1e-8  # it binds
     if stages == "terminal":
         assert interior < -1e-3
+
+
+def test_stiffness_cost_over_a_horizon_is_the_frozen_model_at_every_stage(beam_case):
+    """Identity: the condensed QP of a StiffnessTarget cost alone equals, at random plans, Σ_j (w/2)
+    ((k₀ + g·(a_j − a_prev) − k*)/k*)² by hand with the data prepared once (to rounding, 1e-10); stage
+    data without the step data, or with step activations of the wrong size, are refused by name."""
+    model, task, settings = beam_case
+    sim = Simulator(model)
+    ctl = HorizonController.for_task(sim, task, settings=settings, horizon=HorizonSettings(n_stages=3))
+    for k in range(3):
+        ctl.step(k)
+    term, N = _stiffness_case(beam_case, as_constraint=False), 4
+    stages = StageTerms([term], model.exciter_names, ctl.exciter_max_force(), ctl.targets, sim.settings.h, N,
+                        "horizon")
+    cqp = CondensedQP(stages)
+    a_prev = sim.state.a.copy()
+    ls = sim.linearise(stiffness_activation=a_prev)
+    R = horizon_response(ls, ctl.J, ctl.targets.measure(sim.state.x), N)
+    T, t = cqp.stage_maps(R, a_prev)
+    V, P = ctl.stage_targets(sim.state.t, sim.state.x, N)
+    data = stages.prepare(ls, a_prev)
+    Q, c, const, *_ = cqp.assemble(T, t, stages.stage_data(V, P, sim.state.t, data, a_prev))
+    k0, g = float(data[term]["k"][0]), np.asarray(data[term]["gradient"])
+    rng = np.random.default_rng(5)
+    for _ in range(3):
+        A = rng.uniform(0, 1, cqp.nx)
+        r = (k0 + (A.reshape(N, sim.m) - a_prev) @ g - term.k_target) / term.k_target
+        assert 0.5 * A @ Q @ A + c @ A + const == pytest.approx(0.5 * term.weight * r @ r, rel=1e-10)
+    with pytest.raises(HydrostatError, match="step_activations"):
+        stages.stage_data(V, P, sim.state.t, data)
+    with pytest.raises(HydrostatError, match="no step data 'k' for StiffnessTarget"):
+        stages.stage_data(V, P, sim.state.t, None, a_prev)
+    with pytest.raises(HydrostatError, match=f"step_activations has {sim.m - 1} entries"):
+        stages.stage_data(V, P, sim.state.t, data, a_prev[1:])
