@@ -415,6 +415,8 @@ def cmd_optimise(args) -> int:
     max_iter = _opt_int("--max-iter", args.max_iter, "iteration limit of the optimiser", minimum=0)
     tol = _opt_real("--tol", args.tol, "stationarity tolerance (relative objective)", minimum=0.0,
                     strict_minimum=True, maximum=1.0)
+    decrease_tol = _opt_real("--decrease-tol", args.decrease_tol, "relative model decrease at which the SQP stops",
+                             minimum=0.0, maximum=1.0)
     steps = _opt_steps(args.steps)
     _opt_h(args.h)
     if args.out:
@@ -429,7 +431,7 @@ def cmd_optimise(args) -> int:
     controller = ControllerSettings(**{**controller_defaults(model), **{k: v for k, v in chosen.items()
                                                                         if v is not None}})
     settings = TrajectorySettings(grid=grid, method=args.method, optimiser=args.optimiser, max_iter=max_iter,
-                                  tol=tol, hessian=args.hessian)
+                                  tol=tol, hessian=args.hessian, decrease_tol=decrease_tol)
     out = _out_dir(args.out if args.out else Path("out") / f"optimise_{args.task}_{model.name}")
     record, result = optimise(sim, task, settings=settings, controller=controller, out=out, steps=steps,
                               progress=not args.quiet, resume=args.resume,
@@ -538,6 +540,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "otherwise, exact for --method full)")
     s.add_argument("--max-iter", default=200, help="iteration limit (≥ 0)")
     s.add_argument("--tol", default=1e-6, help="stationarity tolerance (relative objective, > 0)")
+    s.add_argument("--decrease-tol", default=0.0, help="SQP: also stop when its QP model predicts a decrease "
+                   "≤ this × J, the scale-invariant test (e.g. 1e-4; 0: off)")
     s.add_argument("--wm", default=None, help="weight of the motion target (as for track)")
     s.add_argument("--wa", default=None, help="weight of the L2 regulariser (as for track)")
     s.add_argument("--h", default=0.01, help="time step, s")

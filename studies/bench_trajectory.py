@@ -10,6 +10,7 @@ local run's (the issue's targets: ≤ 15 min, aim ≤ 5 min on the ArtiSynth ton
 
 Writes results/bench_trajectory.json. Usage:
 python studies/bench_trajectory.py [--models artisynth tongue] [--grid 0.05] [--max-iter 30] [--tol 1e-4]
+       [--decrease-tol 1e-4]
 """
 from __future__ import annotations
 
@@ -27,7 +28,7 @@ from hydrostat.output.io import write_json
 from hydrostat.output.optimise import optimise
 
 
-def run(name, artisynth, grid, max_iter, tol, out: Path | None) -> dict:
+def run(name, artisynth, grid, max_iter, tol, out: Path | None, decrease_tol: float = 0.0) -> dict:
     from problems import get_model_with_exciters, model_spec
     from problems.tasks import controller_defaults, get_task
 
@@ -38,13 +39,15 @@ def run(name, artisynth, grid, max_iter, tol, out: Path | None) -> dict:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         record, res = optimise(Simulator(model), task, controller=controller, out=out, frames=False,
-                               settings=TrajectorySettings(grid=grid, max_iter=max_iter, tol=tol))
+                               settings=TrajectorySettings(grid=grid, max_iter=max_iter, tol=tol,
+                                                           decrease_tol=decrease_tol))
     return {"model": name, "model_name": model.name, "task": "protrusion", "steps": record.n_steps,
             "grid_s": grid, "variables": len(res.alpha), "status": res.status, "iterations": res.iterations,
             "wall_time_s": time.perf_counter() - t0, "optimisation_s": res.wall_time_s,
             "objective": res.objective, "objective_local": res.objective_start,
             "objective_over_local": res.objective / res.objective_start, "stationarity": res.stationarity,
-            "tol": res.tol, "forward_simulations": res.forward_simulations,
+            "tol": res.tol, "decrease_tol": decrease_tol, "model_decrease": res.model_decrease,
+            "forward_simulations": res.forward_simulations,
             "adjoint_simulations": res.adjoint_simulations, "timings_s": res.timings_s,
             "rms_tip_error_m": record.rms_tip_error, "objective_history": res.objective_history,
             "seconds_to_within_1pct_of_final": _time_to(res, 0.01)}
@@ -67,6 +70,8 @@ def main():
     p.add_argument("--grid", type=float, default=0.05)
     p.add_argument("--max-iter", type=int, default=30)
     p.add_argument("--tol", type=float, default=1e-4)
+    p.add_argument("--decrease-tol", type=float, default=1e-4,
+                   help="stop when the SQP's QP model predicts a decrease ≤ this × J (0: projected gradient only)")
     p.add_argument("--runs", default="out/bench_trajectory")
     p.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results" / "bench_trajectory.json"))
     args = p.parse_args()
@@ -75,7 +80,7 @@ def main():
         if name == "artisynth" and not args.artisynth:
             print("skipping the ArtiSynth tongue: pass --artisynth PATH or set HYDROSTAT_ARTISYNTH_DIR")
             continue
-        r = run(name, args.artisynth, args.grid, args.max_iter, args.tol, Path(args.runs) / name)
+        r = run(name, args.artisynth, args.grid, args.max_iter, args.tol, Path(args.runs) / name, args.decrease_tol)
         rows.append(r)
         print(f"{r['model_name']}: {r['status']} after {r['iterations']} iterations, {r['wall_time_s']:.0f} s, "
               f"J/J_local {r['objective_over_local']:.3f}, stationarity {r['stationarity']:.1e}", flush=True)

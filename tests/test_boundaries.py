@@ -93,7 +93,8 @@ def test_cli_junk_is_refused_with_the_option_named(value, tmp_path_factory, caps
 @pytest.mark.parametrize("option, value", [("--grid", "0"), ("--grid", "-0.05"), ("--grid", "nan"),
                                            ("--tol", "0"), ("--tol", "inf"), ("--max-iter", "-1"),
                                            ("--max-iter", "2.5"), ("--steps", "0"), ("--wa", "-1"), ("--wm", "0"),
-                                           ("--h", "1e-9"), ("--grid", "0.03")])
+                                           ("--h", "1e-9"), ("--grid", "0.03"),
+                                           ("--decrease-tol", "-1e-4"), ("--decrease-tol", "nan")])
 def test_cli_optimise_refuses_bad_numbers_naming_the_option(option, value, tmp_path, capsys):
     """Every numeric option of ``hydrostat optimise`` is checked before any simulation: exit 2, the option
     (or, for a grid that does not divide the movement, the parameter 'grid') named, no traceback."""
@@ -116,7 +117,7 @@ def test_feedback_off_is_explicit(tmp_path, capsys):
 # -- numbers through the API ------------------------------------------------------------------
 SETTINGS = [
     (ControllerSettings, ("w_m", "w_a", "feedback_time")),
-    (StepSettings, ("h", "max_speed", "volume_tolerance", "constraint_iterations")),
+    (StepSettings, ("h", "max_speed", "volume_tolerance", "constraint_iterations", "implicit_tol")),
     (RayleighDamping, ("alpha", "beta")),
 ]
 

@@ -80,6 +80,13 @@ class TrajectorySettings:
     tol: float = 1e-6
     """Stationarity tolerance: ‖α − Π(α − ∇Ĵ(α))‖∞ with Ĵ = J / J(warm start) and Π the projection
     onto the bounds (the reported ``stationarity``); also Ipopt's ``tol``."""
+    decrease_tol: float = 0.0
+    """SQP only: also stop (converged) when the QP model at the iterate, with its Levenberg–Marquardt
+    damping at most 1e-2 of H's diagonal, predicts a decrease of at most ``decrease_tol``·J (the reported
+    ``model_decrease``). It is the Newton decrement of the box-constrained problem: it is
+    scale-invariant where the projected gradient is not. On the tongues' tracking problems, stiff
+    directions keep ‖α − Π(α − ∇Ĵ)‖∞ near 0.1 while the activations move by < 1 % per iteration.
+    0 disables it."""
     hessian: str | None = None
     """'gauss-newton' (SQP only: Σ_j T_jᵀ∇²ℓ_j T_j from the tangents of the movement simulated at
     each iterate, :meth:`TrajectoryProblem.gauss_newton`), 'limited-memory' (SQP: the frozen
@@ -99,6 +106,8 @@ class TrajectorySettings:
         validate.choice("optimiser", self.optimiser, OPTIMISERS, "optimiser of the reduced method")
         validate.integer("max_iter", self.max_iter, "Ipopt iteration limit", minimum=0)
         validate.positive("tol", self.tol, "stationarity tolerance", maximum=1.0)
+        validate.real("decrease_tol", self.decrease_tol, "relative model decrease at which the SQP stops (0: off)",
+                      minimum=0.0, maximum=1.0)
         if self.hessian is not None:
             validate.choice("hessian", self.hessian, HESSIANS, "Hessian approximation")
             if self.method == "reduced" and self.hessian == "exact":

@@ -52,6 +52,8 @@ class OptimisationResult:
     timings_s: dict = field(default_factory=dict)
     ipopt_inf_du: float | None = None
     interrupted: bool = False
+    model_decrease: float | None = None
+    """SQP: the decrease its last QP model predicted, relative to J (``TrajectorySettings.decrease_tol``)."""
 
     def as_dict(self) -> dict:
         out = {k: v for k, v in self.__dict__.items() if k != "alpha"}
@@ -524,8 +526,9 @@ def solve_sqp(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
       (:func:`gauss_newton_hessian`), corrected by Powell-damped BFGS updates from the exact
       adjoint gradients (positive definite, tends to the true Hessian; cheap per iteration).
 
-    It stops when the projected gradient ‖α − Π(α − ∇Ĵ)‖∞ ≤ tol (the reported ``stationarity``) or
-    at ``max_iter``.
+    It stops when the projected gradient ‖α − Π(α − ∇Ĵ)‖∞ ≤ tol (the reported ``stationarity``), when
+    the (barely damped) QP model predicts a decrease ≤ ``decrease_tol``·J (``model_decrease``, the
+    scale-invariant test; off by default), or at ``max_iter``.
     """
     t_start = time.perf_counter()
     s = problem.settings
@@ -549,6 +552,7 @@ def solve_sqp(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
     mu_min = 1e-10
     mu = mu_min  # relative to H's diagonal (Marquardt's scaling, below)
     status, success, interrupted, it = "Maximum_Iterations_Exceeded", False, False, 0
+    model_decrease = None
     try:
         for it in range(s.max_iter + 1):
             stat = problem.stationarity(alpha, g)
@@ -568,6 +572,11 @@ def solve_sqp(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
                 sol = qp(h=H + np.diag(mu * D), g=g, lbx=problem.lower - alpha, ubx=problem.upper - alpha)
             d = np.clip(np.asarray(sol["x"]).ravel(), problem.lower - alpha, problem.upper - alpha)
             slope = float(g @ d)
+            model_decrease = -(slope + 0.5 * float(d @ (H @ d))) / f if f > 0 else None
+            if s.decrease_tol > 0 and qp.stats().get("success", True) and mu <= 1e-2 and model_decrease is not None \
+                    and model_decrease <= s.decrease_tol:
+                status, success = "Solve_Succeeded", True
+                break
             if not qp.stats().get("success", True) or not np.isfinite(slope) or slope >= 0:
                 # the QP solver stopped short (e.g. its working-set limit on a dense, ill-conditioned H):
                 # a diagonally scaled projected-gradient step, a descent direction whenever not stationary
@@ -620,5 +629,7 @@ def solve_sqp(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monitor,
     interrupted |= monitor.stop_requested
     timings = {"hessian": kind, "hessians": n_hessians, "gauss_newton_hessian_s": t_h, "forward_s": ev.t_forward,
                "adjoint_s": ev.t_adjoint, "accepted_steps": accepted_steps, "qp_failures": qp_failures}
-    return _finish(problem, "reduced", ev, scale, monitor, status, success, {"iter_count": it}, t_start, j0,
-                   alpha, interrupted, timings)
+    out = _finish(problem, "reduced", ev, scale, monitor, status, success, {"iter_count": it}, t_start, j0,
+                  alpha, interrupted, timings)
+    out.model_decrease = model_decrease
+    return out

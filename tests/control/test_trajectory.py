@@ -134,7 +134,7 @@ def test_grid_not_dividing_the_movement_is_refused_by_the_problem(small):
         TrajectoryProblem(Simulator(model), task, settings=TrajectorySettings(grid=0.04), controller=BEAM, steps=10)
 
 
-@pytest.mark.parametrize("kw, name", [(dict(method="sqp"), "method"), (dict(tol=-1.0), "tol"),
+@pytest.mark.parametrize("kw, name", [(dict(method="sqp"), "method"), (dict(tol=-1.0), "tol"), (dict(decrease_tol=-1e-6), "decrease_tol"),
                                       (dict(max_iter=-3), "max_iter"), (dict(grid=0.0), "grid"),
                                       (dict(hessian="exact"), "hessian"), (dict(warm_start="best"), "warm_start"),
                                       (dict(hessian="bfgs", method="full"), "hessian"),
@@ -232,6 +232,18 @@ def test_replay_of_an_optimised_run_follows_the_implicit_map(optimised, small):
     states = replay(Simulator(model), record)
     got = np.array([s.x for s in states])
     np.testing.assert_allclose(got, np.asarray(record.positions), rtol=0, atol=1e-10)
+
+
+def test_model_decrease_stop_is_near_the_optimum(optimised, small):
+    """The Newton-decrement stop: where the QP model predicts a decrease ≤ δ·J, J − J* ≈ that decrease for
+    a model exact to second order, and Gauss–Newton's is close to it on this small-residual problem; checked
+    at δ = 1e-6 against the projected-gradient optimum (tol 1e-7), with a factor 10 for the model's error."""
+    model, task = small
+    _, ref, _ = optimised
+    _, res = _optimise(model, task, 5, tol=1e-12, decrease_tol=1e-6)
+    assert res.status == "Solve_Succeeded" and res.model_decrease <= 1e-6
+    assert res.iterations < ref.iterations
+    assert ref.objective * (1 - 1e-9) <= res.objective <= ref.objective * (1 + 1e-5)
 
 
 @pytest.mark.parametrize("optimiser", ["lbfgsb", "ipopt"])
