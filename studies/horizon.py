@@ -237,6 +237,12 @@ def error_effort_figure(rows, model_name) -> Figure:
     return fig
 
 
+def _controller_ms(row) -> float:
+    """The controller's share of a step: its median total less the finish phase, where the plant's step
+    (refinement, volume iterations and, on the implicit map, the implicit solve) is timed."""
+    return row["ms_per_step"] - row.get("phase_ms", {}).get("finish", 0.0)
+
+
 def compute_figure(rows, model_name) -> Figure:
     fig = Figure(figsize=(5, 3.6), layout="constrained")
     ax = fig.subplots()
@@ -244,15 +250,15 @@ def compute_figure(rows, model_name) -> Figure:
         rs = [r for r in rows if r["task"] == task]
         hz = sorted((r for r in rs if r["method"] == "horizon"), key=lambda r: r["N"])
         if hz:
-            ax.plot([r["N"] for r in hz], [r["ms_per_step"] for r in hz], "o-", color=f"C{i}", label=task)
+            ax.plot([r["N"] for r in hz], [_controller_ms(r) for r in hz], "o-", color=f"C{i}", label=task)
         for r in rs:
             if r["method"] == "local":
-                ax.axhline(r["ms_per_step"], color=f"C{i}", ls=":", lw=1)
+                ax.axhline(_controller_ms(r), color=f"C{i}", ls=":", lw=1)
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xticks([1, 2, 5, 10, 20], ["1", "2", "5", "10", "20"])
     ax.set_xlabel("horizon N (steps)")
-    ax.set_ylabel("compute time per 10 ms step (ms)")
+    ax.set_ylabel("controller time per 10 ms step (ms)\n(assembly, factorisation, H, QP)", fontsize=8)
     ax.axhline(10.0, color="k", lw=0.8)
     ax.text(1, 10.5, "real time", fontsize=8)
     ax.grid(alpha=0.3, which="both")
