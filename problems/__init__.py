@@ -19,9 +19,39 @@ def _tongue(**kw):
 MODELS = {"beam": _beam, "tongue": _tongue}
 
 
+#: builder options a model spec may carry after ``?`` (``artisynth:PATH?refine=1``), with their types
+SPEC_OPTIONS = {"refine": int}
+
+
+def split_spec(name: str) -> tuple[str, dict]:
+    """``name`` without its ``?key=value&…`` tail, and that tail's builder options.
+
+    A model's ``source["spec"]`` records the options that change the model (a refined tongue), so that a
+    replay or a resumed run rebuilds the model it ran on, not the coarse one.
+    """
+    base, sep, query = name.partition("?")
+    options = {}
+    for item in query.split("&") if sep else ():
+        key, eq, value = item.partition("=")
+        if key not in SPEC_OPTIONS or not eq:
+            raise ModelError(f"model spec {name!r}: unknown option {item!r}; a spec takes "
+                             f"{', '.join(k + '=…' for k in SPEC_OPTIONS)} after '?'")
+        try:
+            options[key] = SPEC_OPTIONS[key](value)
+        except ValueError:
+            raise ModelError(f"model spec {name!r}: option {key} needs a {SPEC_OPTIONS[key].__name__}, "
+                             f"got {value!r}") from None
+    return base, options
+
+
 def get_model(name: str, **options):
     """Build a model by name (``tongue``, the procedural default, or ``beam``); ``artisynth[:PATH]``
-    reads the ArtiSynth tongue; a path ending in ``.toml`` reads a model file."""
+    reads the ArtiSynth tongue; a path ending in ``.toml`` reads a model file. Builder options may also
+    come in the spec (``artisynth:PATH?refine=1``, :func:`split_spec`); they must agree with ``options``."""
+    name, spec_options = split_spec(name)
+    for key, value in spec_options.items():
+        if options.setdefault(key, value) != value:
+            raise ModelError(f"model spec {name!r} asks for {key}={value}, the caller for {key}={options[key]}")
     if name.endswith(".toml"):  # a model file (hydrostat.data.modelfile)
         from hydrostat.data.modelfile import read_model
 
@@ -53,7 +83,8 @@ def get_model_with_exciters(spec: str, exciters: str | None = None, **options):
     The tongues build either set (a model file the sets it has); the beam has its one set, so ``exciters`` is
     not passed to it. ``options`` go to the model's builder (e.g. ``refine=1`` for the ArtiSynth tongue).
     """
-    key = "file" if spec.endswith(".toml") else spec.partition(":")[0]
+    base = split_spec(spec)[0]
+    key = "file" if base.endswith(".toml") else base.partition(":")[0]
     if key in ("tongue", "artisynth", "file") and exciters is not None:
         return get_model(spec, exciters=exciters, **options)
     return get_model(spec, **options)

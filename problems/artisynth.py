@@ -883,4 +883,5 @@ def load_artisynth(path: str | Path | None = None,
 
         model = refine_model(model, refine)
         model.name += f"_refined{refine}"
+        model.source["spec"] += f"?refine={refine}"  # problems.split_spec: a replay rebuilds the refined tongue
     return model

@@ -231,6 +231,31 @@ def test_refined_tongue(unilateral, refined):
 
 
 @pytest.mark.artisynth
+def test_refined_spec_rebuilds_the_refined_tongue(refined):
+    """The spec a run records (``model.source["spec"]``) names the refinement, so a replay gets the same mesh."""
+    from hydrostat.output.provenance import model_hash
+    from problems import get_model_with_exciters
+
+    spec = refined.source["spec"]
+    assert spec.endswith("?refine=1")
+    again = get_model_with_exciters(spec, "unilateral")
+    assert again.name == refined.name and again.source["spec"] == spec
+    assert model_hash(again) == model_hash(refined)
+    with pytest.raises(ModelError, match="refine=1.*refine=2"):
+        get_model_with_exciters(spec, "unilateral", refine=2)
+
+
+def test_spec_options_are_parsed_and_checked():
+    from problems import split_spec
+
+    assert split_spec("artisynth:/data/tongue?refine=2") == ("artisynth:/data/tongue", {"refine": 2})
+    assert split_spec("artisynth") == ("artisynth", {})
+    for bad in ("artisynth?refin=1", "artisynth?refine", "artisynth?refine=one"):
+        with pytest.raises(ModelError, match="model spec"):
+            split_spec(bad)
+
+
+@pytest.mark.artisynth
 def test_refined_tongue_rest_is_static(refined):
     from hydrostat.fe.step import Simulator
 
