@@ -81,7 +81,7 @@ def horizon_response(ls: LinearisedStep, J, p_now: np.ndarray, n_stages: int) ->
     record(0)
     if n_stages > 1:
         K = ls.stiffness()
-        G = ls.matrix[n:, :n]
+        G = ls.constraint_matrix
         M = disc.M
         shift = ls.rhs0.copy()  # the free column's constant part: h f(q₀) and the volume error
         shift[:n] -= M @ disc.reduce(ls.state.u.ravel())

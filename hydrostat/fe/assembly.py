@@ -10,7 +10,7 @@ over elements or quadrature points.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import partial
 
 import numpy as np
@@ -85,14 +85,23 @@ class TissueState:
 
     f: np.ndarray
     """Internal elastic force on every node dof (3N,)."""
-    K: np.ndarray | None
-    """Element stiffness blocks (E, 576); None from :meth:`Discretisation.tissue_forces`."""
+    K_upper: np.ndarray | None
+    """Upper triangles of the element stiffness blocks (E, 300, :data:`~hydrostat.fe.kernels.UPPER_ROWS`);
+    None from :meth:`Discretisation.tissue_forces`."""
     V: np.ndarray
     """Element volumes (E,)."""
     dV: np.ndarray
     """Element volume gradients (E, 24)."""
     energy: float
     """Total strain energy, J."""
+    _K: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def K(self) -> np.ndarray | None:
+        """Element stiffness blocks (E, 576), row-major 24 × 24 (expanded from ``K_upper`` on first use)."""
+        if self._K is None and self.K_upper is not None:
+            self._K = kernels.full_blocks(self.K_upper)
+        return self._K
 
 
 @dataclass
@@ -180,6 +189,7 @@ class Discretisation:
             self.nodal_mass = None
             self.mass_diag = np.zeros(self.n)
             self.mass_blocks = np.einsum("eab,ij->eaibj", Me, np.eye(3)).reshape(len(Me), 576)
+        self.mass_upper = None if self.mass_blocks is None else kernels.upper_blocks(self.mass_blocks)
         self.M = self.stiffness_matrix(
             self.mass_blocks if self.mass_blocks is not None else np.zeros((self.n_elements, 576)),
             diag=self.mass_diag,
@@ -223,22 +233,95 @@ class Discretisation:
             return sp.csr_matrix((np.ones(len(cols)), (dst, cols)), shape=(self.kkt_nnz, self._valid[parts[0]].size))
 
         self._scatter_matrices = [scatter_matrix([0]), scatter_matrix([1]), scatter_matrix([2]), scatter_matrix([3, 4])]
+        # element blocks given as upper triangles (E, 300): entry (a, b) of the full block reads column
+        # UPPER_OF_FULL[a·24 + b] of its element's triangle
+        S = self._scatter_matrices[0].tocoo()
+        upper_cols = (S.col // 576) * 300 + kernels.UPPER_OF_FULL[S.col % 576]
+        self._upper_scatter = sp.csr_matrix((S.data, (S.row, upper_cols)), shape=(self.kkt_nnz, E * 300))
         # the stiffness-only pattern (upper-left block) shares positions with the KKT's
         self.kkt_in_K = (uniq % size < n) & (uniq // size < n)
+        self._spd = None
 
     def kkt_matrix(self, diag, el_blocks, seg_blocks, dV, el_scale: float = 1.0, seg_scale: float = 1.0) -> sp.csc_matrix:
         """[[M̂, Gᵀ], [G, 0]] from diagonal, element and segment stiffness blocks (times ``el_scale`` and
-        ``seg_scale``, applied after the scatter: no scaled copy of the blocks).
+        ``seg_scale``, applied after the scatter: no scaled copy of the blocks). Element blocks are
+        (E, 576) full or (E, 300) upper triangles (:data:`~hydrostat.fe.kernels.UPPER_ROWS`).
 
         The constraint rows are entered with a + sign in both places, giving a
         symmetric matrix; the multiplier of this form is −λ of SPEC §1.
         """
         data = np.zeros(self.kkt_nnz)
-        for S, p, c in zip(self._scatter_matrices, (el_blocks, seg_blocks, diag, dV), (el_scale, seg_scale, 1.0, 1.0)):
+        scatter = list(self._scatter_matrices)
+        if np.shape(el_blocks)[-1] == 300:
+            scatter[0] = self._upper_scatter
+        for S, p, c in zip(scatter, (el_blocks, seg_blocks, diag, dV), (el_scale, seg_scale, 1.0, 1.0)):
             if S.nnz:
                 part = S @ np.asarray(p, dtype=float).ravel()
                 data += part if c == 1.0 else c * part
         return sp.csc_matrix((data, self.kkt_indices, self.kkt_indptr), shape=(self.kkt_size, self.kkt_size))
+
+    # -- the SPD step matrix without the KKT matrix ------------------------------------------
+    def _spd_plan(self) -> dict:
+        """Scatter maps of element upper triangles, segment blocks and a diagonal straight into the upper
+        triangle of the n × n stiffness pattern (CSR), and of the volume gradients into G (CSR).
+
+        The pairs of one element's volume gradient, ∂V_e/∂x_a ∂V_e/∂x_b (a ≤ b), fall on the entries of its
+        own stiffness block, so Gᵀ W G goes through the element map too.
+        """
+        if self._spd is not None:
+            return self._spd
+        n, E, S = self.n, self.n_elements, self.n_segments
+        ra, rb = self.el_dofs[:, kernels.UPPER_ROWS], self.el_dofs[:, kernels.UPPER_COLS]  # (E, 300)
+        sa, sb = np.repeat(self.seg_dofs, 6, axis=1), np.tile(self.seg_dofs, (1, 6))  # (S, 36)
+        el_ok = ((ra >= 0) & (rb >= 0)).ravel()
+        # a segment block is full: keep each entry once, in the upper triangle (its mirror lies below)
+        seg_ok = ((sa >= 0) & (sb >= 0) & (sa <= sb)).ravel()
+        er, ec = np.minimum(ra, rb).ravel()[el_ok], np.maximum(ra, rb).ravel()[el_ok]
+        key = np.concatenate([er * n + ec, sa.ravel()[seg_ok] * n + sb.ravel()[seg_ok], np.arange(n) * (n + 1)])
+        uniq, dst = np.unique(key, return_inverse=True)  # sorted keys: CSR order
+        nnz = len(uniq)
+        indptr = np.searchsorted(uniq // n, np.arange(n + 1)).astype(np.int32)
+        n_el, n_seg = int(el_ok.sum()), int(seg_ok.sum())
+
+        def scatter(src, part, width):
+            return sp.csr_matrix((np.ones(len(src)), (part, src)), shape=(nnz, width))
+
+        g_ok = self.el_dofs >= 0
+        g_rows = np.broadcast_to(np.arange(E)[:, None], g_ok.shape)[g_ok]
+        self._spd = dict(
+            indptr=indptr, indices=(uniq % n).astype(np.int32), nnz=nnz,
+            el=scatter(np.flatnonzero(el_ok), dst[:n_el], E * 300),
+            seg=scatter(np.flatnonzero(seg_ok), dst[n_el:n_el + n_seg], S * 36),
+            diag=dst[n_el + n_seg:],
+            g_take=np.flatnonzero(g_ok.ravel()),
+            g_indptr=np.searchsorted(g_rows, np.arange(E + 1)).astype(np.int32),
+            g_indices=self.el_dofs[g_ok].astype(np.int32))
+        return self._spd
+
+    def spd_parts(self, diag, el_upper, seg_blocks, dV, el_scale: float = 1.0, seg_scale: float = 1.0):
+        """The step matrix's H = M̂ as its upper triangle (CSR, n × n), G (CSR, c × n) and the map
+        w ↦ data of the upper triangle of Gᵀ diag(w) G in H's pattern: what
+        :meth:`~hydrostat.fe.linsolve.SaddlePoint.factorize_split` takes. The same matrix as
+        :meth:`kkt_matrix`, without forming the KKT matrix or the lower triangle."""
+        plan = self._spd_plan()
+        data = plan["el"] @ np.asarray(el_upper, dtype=float).ravel()
+        if el_scale != 1.0:
+            data *= el_scale
+        if self.n_segments:
+            data += seg_scale * (plan["seg"] @ np.asarray(seg_blocks, dtype=float).ravel())
+        data[plan["diag"]] += diag
+        H = sp.csr_matrix((data, plan["indices"], plan["indptr"]), shape=(self.n, self.n))
+        if not self.n_constraints:
+            return H, None, None
+        dV = np.asarray(dV, dtype=float)
+        G = sp.csr_matrix((dV.ravel()[plan["g_take"]], plan["g_indices"], plan["g_indptr"]),
+                          shape=(self.n_constraints, self.n))
+
+        def gram(w):
+            # fixed dofs' gradient entries are outside the map, so they need no masking here
+            return plan["el"] @ (w[:, None] * dV[:, kernels.UPPER_ROWS] * dV[:, kernels.UPPER_COLS]).ravel()
+
+        return H, G, gram
 
     def stiffness_matrix(self, el_blocks, seg_blocks=None, diag=None) -> sp.csc_matrix:
         """K (n×n) in the same pattern (used for tests and static solves)."""
@@ -252,10 +335,10 @@ class Discretisation:
     def tissue(self, x: np.ndarray) -> TissueState:
         """Elastic forces and stiffness of the tissue at nodal positions x (N, 3)."""
         xe = x[self.mesh.elements].reshape(self.n_elements, 24)
-        f_e, K_e, V, dV, W = self.element_kernel(xe)
+        f_e, K_upper, V, dV, W = self.element_kernel(xe)
         f = np.bincount(self.el_dofs_full.ravel(), weights=f_e.ravel(), minlength=3 * self.n_nodes)
         # copies: the kernel's output buffers are overwritten by the next call
-        return TissueState(f, K_e.copy(), V[:, 0].copy(), dV.copy(), float(W.sum()))
+        return TissueState(f, K_upper.copy(), V[:, 0].copy(), dV.copy(), float(W.sum()))
 
     def tissue_forces(self, x: np.ndarray) -> TissueState:
         """As :meth:`tissue` without the element stiffness (``K`` is None): a fraction of the cost."""

@@ -15,10 +15,19 @@ from dataclasses import dataclass
 from typing import Literal
 
 import casadi as ca
+import numpy as np
 
 from .forcelength import PassiveExponential, blemker_active
 
 NQ = 8  # quadrature points per hex
+
+#: the element stiffness K_e (24 × 24) is symmetric: kernels output its upper triangle, row by row
+#: (300 of 576 entries; measured 49k against 63k instructions in the compiled hex kernel)
+UPPER_ROWS, UPPER_COLS = (a.astype(np.int64) for a in np.triu_indices(24))
+#: position in the upper-triangle layout of each entry (a, b) of the full block, row-major
+UPPER_OF_FULL = np.zeros((24, 24), dtype=np.int64)
+UPPER_OF_FULL[UPPER_ROWS, UPPER_COLS] = UPPER_OF_FULL[UPPER_COLS, UPPER_ROWS] = np.arange(len(UPPER_ROWS))
+UPPER_OF_FULL = UPPER_OF_FULL.ravel()
 
 
 @dataclass(frozen=True)
@@ -88,18 +97,30 @@ def element_force_function(material, incomp) -> ca.Function:
 
 
 def element_kernel_function(material, incomp) -> ca.Function:
-    """(x, dNdX, w, V0) → (f, K = ∂²E/∂x² as 576, V, ∂V/∂x, E): the numeric path."""
+    """(x, dNdX, w, V0) → (f, upper triangle of K = ∂²E/∂x² (300, :data:`UPPER_ROWS`), V, ∂V/∂x, E):
+    the numeric path."""
     args, E, V = element_energy_expressions(material, incomp)
     x = args[0]
     g = ca.gradient(E, x)
     K = ca.jacobian(g, x)  # symmetric; same as the Hessian, but reuses g's graph
+    K_upper = ca.vertcat(*[K[int(i), int(j)] for i, j in zip(UPPER_ROWS, UPPER_COLS)])
     return ca.Function(
         "hex_kernel",
         list(args),
-        [-g, ca.reshape(K, 576, 1), V, ca.gradient(V, x), E],
+        [-g, K_upper, V, ca.gradient(V, x), E],
         ["x", "dNdX", "w", "V0"],
-        ["f", "K", "V", "dV", "E"],
+        ["f", "K_upper", "V", "dV", "E"],
     )
+
+
+def full_blocks(upper: np.ndarray) -> np.ndarray:
+    """(E, 576) row-major 24 × 24 blocks from their upper triangles (E, 300)."""
+    return upper[:, UPPER_OF_FULL]
+
+
+def upper_blocks(full: np.ndarray) -> np.ndarray:
+    """(E, 300) upper triangles of symmetric (E, 576) blocks."""
+    return np.asarray(full).reshape(-1, 24, 24)[:, UPPER_ROWS, UPPER_COLS]
 
 
 def segment_force_expressions(passive: PassiveExponential):

@@ -62,7 +62,10 @@ class LinearSolver:
         """‖A‖∞ of the factorised matrix (row sums of |A|; A is symmetric, so column sums of the CSC data)."""
         if self._norm_A is None:
             A = self.A
-            self._norm_A = float(np.add.reduceat(np.abs(A.data), A.indptr[:-1]).max()) if A.nnz else 0.0
+            if isinstance(A, SplitKKT):
+                self._norm_A = A.inf_norm()
+            else:
+                self._norm_A = float(np.add.reduceat(np.abs(A.data), A.indptr[:-1]).max()) if A.nnz else 0.0
         return self._norm_A
 
     def backward_error(self, B: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -224,6 +227,39 @@ class SuperLUCholesky(SPDSolver):
         return self.lu.solve(B)
 
 
+class SplitKKT:
+    """The symmetric KKT matrix [[H, Gᵀ], [G, 0]] held as H's upper triangle (CSR) and G (CSR): what
+    refinement needs (products and ‖·‖∞) without the assembled matrix."""
+
+    def __init__(self, H_upper: sp.csr_matrix, G: sp.csr_matrix):
+        self.H_upper, self.G = H_upper, G
+        self.n = H_upper.shape[0]
+        self.shape = (self.n + G.shape[0],) * 2
+        self.H_diag = H_upper.diagonal()
+
+    def __matmul__(self, X):
+        n, H, G = self.n, self.H_upper, self.G
+        X1, X2 = X[:n], X[n:]
+        d = self.H_diag if X.ndim == 1 else self.H_diag[:, None]
+        top = H @ X1 + H.T @ X1 - d * X1 + G.T @ X2
+        return np.concatenate([top, G @ X1])
+
+    def inf_norm(self) -> float:
+        n, H, G = self.n, self.H_upper, self.G
+        absH = np.abs(H.data)
+        rows = np.repeat(np.arange(n), np.diff(H.indptr))
+        h = np.bincount(rows, absH, minlength=n) + np.bincount(H.indices, absH, minlength=n) - np.abs(self.H_diag)
+        absG = np.abs(G.data)
+        h += np.bincount(G.indices, absG, minlength=n)
+        g = np.add.reduceat(absG, G.indptr[:-1]) if G.nnz else np.zeros(0)
+        return float(max(h.max(initial=0.0), g.max(initial=0.0)))
+
+    def toarray(self) -> np.ndarray:
+        H = self.H_upper
+        full = (H + sp.triu(H, 1).T).tocsr()
+        return sp.bmat([[full, self.G.T], [self.G, None]]).toarray()
+
+
 def _same_pattern(pattern, A) -> bool:
     indptr, indices = pattern
     return indptr.shape == A.indptr.shape and indices.shape == A.indices.shape and \
@@ -267,6 +303,34 @@ class SaddlePoint(LinearSolver):
         upper = sp.csr_matrix((values, plan["indices"], plan["indptr"]), shape=(n, n))
         self.inner.factorize(upper)
         self.G, self.w = A[n:, :n].tocsr(), w
+
+    def factorize_split(self, H_upper: sp.csr_matrix, G: sp.csr_matrix | None, gram) -> None:
+        """As :meth:`factorize` for the KKT matrix [[H, Gᵀ], [G, 0]] given as H's upper triangle (CSR) and
+        G (CSR, or None without constraints), never assembled: ``gram(w)`` is the data of the upper
+        triangle of Gᵀ diag(w) G in H_upper's pattern (the caller knows G's structure; an element's volume
+        gradient pairs fall on its own stiffness block). Refinement then runs against :class:`SplitKKT`."""
+        if G is None:
+            G = sp.csr_matrix((0, H_upper.shape[0]))
+        if not (np.isfinite(H_upper.data).all() and np.isfinite(G.data).all()):
+            raise FloatingPointError("the step matrix has non-finite entries")
+        A = SplitKKT(H_upper, G)
+        H_diag = A.H_diag
+        if (H_diag <= 0).any():
+            k = int(np.flatnonzero(H_diag <= 0)[0])
+            raise np.linalg.LinAlgError(f"the step matrix has a non-positive diagonal entry at unknown {k}")
+        values = H_upper.data
+        w = np.zeros(0)
+        if G.shape[0]:
+            G2 = sp.csr_matrix((G.data * G.data, G.indices, G.indptr), shape=G.shape)
+            D = self.delta * (G2 @ (1.0 / H_diag))
+            if (D <= 0).any():
+                r = int(np.flatnonzero(D <= 0)[0])
+                raise np.linalg.LinAlgError(f"constraint row {r} of the step matrix is zero")
+            w = 1.0 / D
+            values = values + gram(w)
+        self.inner.factorize(sp.csr_matrix((values, H_upper.indices, H_upper.indptr), shape=H_upper.shape))
+        self.G, self.w = G, w
+        self.A, self._norm_A = A, None
 
     def _solve_regularised(self, R):
         n, G, w = self.n, self.G, self.w

@@ -116,13 +116,18 @@ class LinearisedStep:
         self.fib = fib = disc.fibres(x)
         aK = np.asarray(stiffness_activation, dtype=float)
         cM, cK = 1.0 + h * alpha, h * beta + h * h
-        el_blocks, el_scale = tissue.K, cK  # scaled inside the scatter
-        if disc.mass_blocks is not None:
-            el_blocks, el_scale = cK * tissue.K + cM * disc.mass_blocks, 1.0
+        el_blocks, el_scale = tissue.K_upper, cK  # scaled inside the scatter
+        if disc.mass_upper is not None:
+            el_blocks, el_scale = cK * tissue.K_upper + cM * disc.mass_upper, 1.0
         self.fibre_blocks = disc.fibre_stiffness_blocks(fib, aK, nonnegative=fibre_stiffness == "nonnegative")
         hard = disc.n_constraints > 0
         dV = tissue.dV if hard else np.zeros((disc.n_elements, 24))
-        self.matrix = disc.kkt_matrix(cM * disc.mass_diag, el_blocks, self.fibre_blocks, dV, el_scale, h * h)
+        self._matrix_parts = (cM * disc.mass_diag, el_blocks, self.fibre_blocks, dV, el_scale, h * h)
+        self._matrix = None
+        # a solver that takes H's upper triangle and G (SaddlePoint) gets them straight from the blocks:
+        # the KKT matrix and H's lower triangle are then never formed (``matrix`` builds them if asked)
+        split = disc.spd_parts(*self._matrix_parts) if hasattr(solver, "factorize_split") else None
+        self._G = None if split is None else split[1]
         # right-hand side at a = 0
         f = tissue.f + disc.scatter_full(disc.segments.max_force[:, None] * fib.fp) if disc.n_segments else tissue.f
         if f_ext is not None:
@@ -141,8 +146,25 @@ class LinearisedStep:
         self.timings = StepTimings(assembly=time.perf_counter() - t0)
         t1 = time.perf_counter()
         self.solver = solver
-        solver.factorize(self.matrix)
+        if split is not None:
+            solver.factorize_split(*split)
+        else:
+            solver.factorize(self.matrix)
         self.timings.factor = time.perf_counter() - t1
+
+    @property
+    def matrix(self):
+        """The step's KKT matrix [[M̂, Gᵀ], [G, 0]] (CSC; assembled on first use when the solver did not need it)."""
+        if self._matrix is None:
+            self._matrix = self.disc.kkt_matrix(*self._matrix_parts)
+        return self._matrix
+
+    @property
+    def constraint_matrix(self):
+        """G (c × n, CSR): the rows of the hard constraints on the free dofs."""
+        if self._G is None:
+            self._G = self.matrix[self.disc.n:, : self.disc.n].tocsr()
+        return self._G
 
     def stiffness(self):
         """K = K_t + K_f(a_K) (n × n) on the free dofs: the tangent stiffness inside M̂ (without h factors)."""

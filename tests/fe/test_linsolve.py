@@ -6,7 +6,7 @@ import scipy.sparse as sp
 from hydrostat.fe import linsolve
 from hydrostat.errors import HydrostatError
 from hydrostat.fe.linsolve import make_solver
-from hydrostat.fe.step import Simulator
+from hydrostat.fe.step import Simulator, StepSettings
 from problems.beam import beam
 
 SOLVERS = linsolve.available()
@@ -99,6 +99,32 @@ def test_step_matrix_of_the_beam_all_solvers_agree():
         X = s.solve(B)
         assert _backward_error(ls.matrix, X, B) < 1e-13, name
         assert np.abs(X - X_ref).max() < 1e-9 * np.abs(X_ref).max(), name
+
+
+@pytest.mark.parametrize("mass", ["lumped", "consistent"])
+@pytest.mark.parametrize("name", [s for s in SOLVERS if s in ("pardiso", "superlu")])
+def test_split_factorisation_is_the_kkt_factorisation(name, mass):
+    """The step's fused path (H's upper triangle and G straight from the element blocks, no KKT matrix)
+    factorises the same matrix as the assembled KKT: products, ‖·‖∞ and solutions agree to rounding."""
+    model = beam(divisions=(6, 2, 2), longitudinal_force=0.3, mass=mass)
+    sim = Simulator(model, StepSettings(linear_solver=name))
+    a = np.full(sim.m, 0.3)
+    for _ in range(3):
+        sim.step(a)
+    ls = sim.linearise(a)
+    A = ls.matrix
+    split = ls.solver.A
+    assert isinstance(split, linsolve.SplitKKT)
+    np.testing.assert_allclose(split.toarray(), A.toarray(), rtol=0, atol=1e-15 * abs(A).max())
+    B = np.column_stack([ls.rhs0, ls.rhs_activation])
+    np.testing.assert_allclose(split @ B, A @ B, rtol=0, atol=1e-14 * np.abs(A @ B).max())
+    assert ls.solver.norm_A == pytest.approx(abs(A).sum(axis=1).max(), rel=1e-14)
+    X = ls.solve(B)
+    ref = make_solver(name, n=sim.disc.n)
+    ref.factorize(A)
+    assert _backward_error(A, X, B) < 1e-14
+    assert np.abs(X - ref.solve(B)).max() < 1e-12 * np.abs(X).max()
+    np.testing.assert_array_equal(ls.constraint_matrix.toarray(), A[sim.disc.n:, :sim.disc.n].toarray())
 
 
 def test_soft_incompressibility_has_no_constraint_block():
