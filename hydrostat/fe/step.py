@@ -168,7 +168,7 @@ class LinearisedStep:
 
     def stiffness(self):
         """K = K_t + K_f(a_K) (n × n) on the free dofs: the tangent stiffness inside M̂ (without h factors)."""
-        return self.disc.stiffness_matrix(self.tissue.K, self.fibre_blocks)
+        return self.disc.stiffness_matrix(self.tissue.K_upper, self.fibre_blocks)
 
     def _gravity_force(self, g):
         disc = self.disc
