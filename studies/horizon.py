@@ -48,6 +48,7 @@ from matplotlib.figure import Figure
 from hydrostat.control.controller import ControllerSettings
 from hydrostat.control.evaluate import score
 from hydrostat.control.horizon import HorizonController, HorizonSettings, default_horizon_terms
+from hydrostat.errors import HydrostatError
 from hydrostat.fe.step import Simulator, StepSettings
 from hydrostat.output import compare
 from hydrostat.output.figures import peak_activation_table
@@ -351,7 +352,7 @@ def main():
     globals()["INTEGRATOR"] = args.integrator
     steps, Ns = (30, [1, 5]) if args.quick else (None, args.N)
     runs, results = Path(args.runs), Path(args.results)
-    rows = []
+    rows, failed = [], []
     for name in args.models:
         if name == "artisynth" and not args.artisynth:
             print("skipping the ArtiSynth tongue: pass --artisynth PATH or set HYDROSTAT_ARTISYNTH_DIR")
@@ -372,6 +373,12 @@ def main():
                     rec, info = run_case(name, task_name, method, N, args.artisynth, runs, steps)
                 except ImportError as e:
                     print(f"{name} {task_name} {method}: not available ({e})")
+                    continue
+                except HydrostatError as e:  # a case that fails is reported, and the others still run
+                    print(f"{name} {task_name} {method} N={N}: failed: {e}", flush=True)
+                    failed.append({"model": name, "task": task_name, "method": method, "N": N,
+                                   "integrator": "implicit" if method == "trajectory" else INTEGRATOR,
+                                   "error": str(e)})
                     continue
                 model_name = rec.model
                 local = rec if method == "local" else local
@@ -396,7 +403,7 @@ def main():
             text, fig = peak_activation_table([(f"{r['task']} / {_label(r)}", r["peak_activation"]) for r in chosen])
             write_atomic(results / f"fig2_{name}.md", text.encode())
             _save(fig, results / f"fig2_{name}.png")
-    write_json(results / "summary.json", {"cases": _undefined_as_null(rows)})
+    write_json(results / "summary.json", {"cases": _undefined_as_null(rows), "failed": failed})
     write_atomic(results / "tables.md", tables(rows).encode())
     print(f"wrote {results}")
 

@@ -264,6 +264,8 @@ class Simulator:
         self.last_step: LinearisedStep | None = None
         self._gauss = gauss_points()[0]
         self._implicit = None
+        self._implicit_last = None
+        """(step index, root) of the last implicit step: the predictor where the linearised start fails."""
 
     @property
     def m(self) -> int:
@@ -325,9 +327,17 @@ class Simulator:
         try:
             with np.errstate(divide="raise", over="raise", invalid="raise"):
                 ls, sol, a = solve()
-                sol = self._project_volumes(ls, sol, ls.rhs0 + ls.rhs_activation @ a if self.m else ls.rhs0)
+                rhs = ls.rhs0 + ls.rhs_activation @ a if self.m else ls.rhs0
                 if self.settings.integrator == "implicit":
+                    try:
+                        sol = self._project_volumes(ls, sol, rhs)
+                    except (FloatingPointError, ArithmeticError, np.linalg.LinAlgError, ValueError):
+                        # one Newton iterate can overshoot where the root is still there (strongly activated
+                        # fibres off the plateau): the implicit solve then starts from its own predictor
+                        sol = None
                     sol = self._solve_implicit(ls, sol, a)
+                else:
+                    sol = self._project_volumes(ls, sol, rhs)
             new = ls.advance(sol, a)
             self._check(new)
         except (FloatingPointError, ArithmeticError, RuntimeError, np.linalg.LinAlgError, ValueError) as e:
@@ -341,7 +351,8 @@ class Simulator:
         return new
 
     def _solve_implicit(self, ls: LinearisedStep, sol: np.ndarray, a: np.ndarray) -> np.ndarray:
-        """The implicit residual's root (u⁺, −λ) from the linearised step's solution ``sol``.
+        """The implicit residual's root (u⁺, −λ) from the linearised step's solution ``sol`` (None: from
+        the previous step's root, the movement's predictor).
 
         The implicit step keeps its factorisation from step to step (it is refreshed when
         its iterations contract slowly), so a run's steps share it as a movement's do.
@@ -353,7 +364,11 @@ class Simulator:
             self._implicit = ImplicitStep(self.disc, s.h, s.linear_solver, tol=s.implicit_tol,
                                           fibre_stiffness=s.fibre_stiffness)
         st = ls.state
-        return self._implicit.solve(st.x, self.disc.reduce(st.u.ravel()), a, st.t, guess=sol, f_ext=ls.f_ext).w
+        if sol is None and self._implicit_last is not None and self._implicit_last[0] == self.steps_taken - 1:
+            sol = self._implicit_last[1]
+        w = self._implicit.solve(st.x, self.disc.reduce(st.u.ravel()), a, st.t, guess=sol, f_ext=ls.f_ext).w
+        self._implicit_last = (self.steps_taken, w)
+        return w
 
     def _project_volumes(self, ls: LinearisedStep, sol: np.ndarray, rhs: np.ndarray | None = None) -> np.ndarray:
         """Chord iterations on R_λ = (V(q + h u⁺) − V₀)/h = 0 with the step's factorisation.
