@@ -8,7 +8,7 @@ local controller's weights) and reports wall time, iterations, forward and
 adjoint simulations, the final stationarity, and the objective against the
 local run's (the issue's targets: ≤ 15 min, aim ≤ 5 min on the ArtiSynth tongue).
 
-Writes results/bench_trajectory.json. Usage:
+Writes results/bench_trajectory.json and its convergence figure results/bench_trajectory.png. Usage:
 python studies/bench_trajectory.py [--models artisynth tongue] [--grid 0.05] [--max-iter 30] [--tol 1e-4]
        [--decrease-tol 1e-4]
 """
@@ -63,6 +63,28 @@ def _time_to(res, rel: float) -> float | None:
     return None
 
 
+def convergence_figure(cases: list[dict]):
+    """J/J_local against wall time, one line per case: how fast the optimisation gets where it ends."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6, 3.6), layout="constrained")
+    ax = fig.subplots()
+    for c in cases:
+        t = c["timings_s"].get("iteration_times_s") or []
+        f = c["objective_history"][:len(t)]
+        ax.plot(t, f, "o-", ms=3, label=f"{c['model']} {c['task']} ({c['status']}, {c['iterations']} it.)")
+    for x, lab in ((900, "target 15 min"), (300, "aim 5 min")):
+        ax.axvline(x, color="k", lw=0.8, ls="--" if x == 900 else ":")
+        ax.text(x, ax.get_ylim()[1], lab, fontsize=8, ha="right", va="top", rotation=90)
+    ax.set_yscale("log")
+    ax.set_xlabel("optimisation wall time (s)")
+    ax.set_ylabel("J / J(local warm start)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    ax.set_title("whole-movement optimisation (reduced-space SQP, Gauss–Newton)", fontsize=10)
+    return fig
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
@@ -74,7 +96,15 @@ def main():
                    help="stop when the SQP's QP model predicts a decrease ≤ this × J (0: projected gradient only)")
     p.add_argument("--runs", default="out/bench_trajectory")
     p.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results" / "bench_trajectory.json"))
+    p.add_argument("--plot-only", action="store_true", help="redraw the figure from the JSON in --out")
     args = p.parse_args()
+    out = Path(args.out)
+    if args.plot_only:
+        import json
+
+        convergence_figure(json.loads(out.read_text())["cases"]).savefig(out.with_suffix(".png"), dpi=100)
+        return
+    load_start = os.getloadavg()
     rows = []
     for name in args.models:
         if name == "artisynth" and not args.artisynth:
@@ -84,10 +114,13 @@ def main():
         rows.append(r)
         print(f"{r['model_name']}: {r['status']} after {r['iterations']} iterations, {r['wall_time_s']:.0f} s, "
               f"J/J_local {r['objective_over_local']:.3f}, stationarity {r['stationarity']:.1e}", flush=True)
-    write_json(Path(args.out), {"cases": rows, "targets": {"artisynth_protrusion_s": {"max": 900, "aim": 300}},
-                                "machine": {"cpu": platform.processor() or platform.machine(),
-                                            "cores": os.cpu_count(), "python": platform.python_version(),
-                                            "note": "shared machine; wall times include the local warm-start run"}})
+    write_json(out, {"cases": rows, "targets": {"artisynth_protrusion_s": {"max": 900, "aim": 300}},
+                     "machine": {"cpu": platform.processor() or platform.machine(),
+                                 "cores": os.cpu_count(), "python": platform.python_version(),
+                                 "load_average_1_5_15_min": {"start": load_start, "end": os.getloadavg()},
+                                 "note": "shared machine; wall times include the local warm-start run"}})
+    if rows:
+        convergence_figure(rows).savefig(out.with_suffix(".png"), dpi=100)
 
 
 if __name__ == "__main__":
