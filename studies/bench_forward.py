@@ -62,7 +62,7 @@ def run(label, model, active, steps, solver):
         tm = sim.last_step.timings
         rows.append((tm.assembly, tm.factor, tm.solve, total))
     r = np.array(rows[1:]) * 1e3  # the first step pays the one-off symbolic analysis
-    factor = factorisation_ms(sim.solver, sim.last_step.matrix)
+    factor = factorisation_ms(sim.last_step)
     total = float(np.median(r[:, 3]))
     return {
         "model": label, "model_name": model.name, "hexes": model.mesh.n_elements, "dof": sim.disc.n,

@@ -16,7 +16,7 @@ over the run (first step excluded: one-off symbolic analysis) of
   controller/forward ratio: 386/104 = 3.7 with 11 and 643/104 = 6.2 with 22
   activations; the ideal is the cost of m + 1 back-solves, far below 1);
 - ``realtime_factor``: total_ms / 10 ms (below 1 is faster than real time);
-- ``factorisation_ms``: one numeric factorisation of the last step's matrix,
+- ``factorisation_ms``: one numeric factorisation of the last step's matrix by the step's own path,
   repeated after the run in the same process (median), and
   ``total_over_factorisation`` = total_ms / factorisation_ms, a figure that
   depends little on the machine;
@@ -63,7 +63,7 @@ def run_case(name: str, m: int, artisynth: str | None, steps: int | None = None)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         rec = track(sim, task, progress=True, frames=False, steps=steps)
-    factor = factorisation_ms(sim.solver, sim.last_step.matrix)
+    factor = factorisation_ms(sim.last_step)
     # the forward step with the same activations, timed step by step
     fwd = Simulator(model, discretisation=sim.disc)
     times = []

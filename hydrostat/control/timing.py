@@ -87,13 +87,14 @@ def format_profile(timings: list[dict], skip_first: bool = True) -> str:
     return "\n".join(lines)
 
 
-def factorisation_ms(solver, matrix, reps: int = 10) -> float:
-    """Median milliseconds of ``reps`` numeric factorisations of ``matrix`` by ``solver`` (which has factorised
-    a matrix of this pattern before, so the symbolic analysis is not counted): the unit of the benchmarks'
+def factorisation_ms(step, reps: int = 10) -> float:
+    """Median milliseconds of ``reps`` numeric factorisations of a factorised step's matrix, by the step's own
+    path (:meth:`hydrostat.fe.step.LinearisedStep.refactorize`: the fused SPD parts where the solver takes
+    them; the symbolic analysis, done before, is not counted): the unit of the benchmarks'
     machine-independent ``total_over_factorisation``."""
     times = []
     for _ in range(reps):
         t0 = time.perf_counter()
-        solver.factorize(matrix)
+        step.refactorize()
         times.append(time.perf_counter() - t0)
     return 1e3 * float(np.median(times))

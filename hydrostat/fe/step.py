@@ -140,6 +140,7 @@ class LinearisedStep:
         # the KKT matrix and H's lower triangle are then never formed (``matrix`` builds them if asked)
         split = disc.spd_parts(*self._matrix_parts) if hasattr(solver, "factorize_split") else None
         self._G = None if split is None else split[1]
+        self._split = split
         # right-hand side at a = 0
         f = tissue.f + disc.scatter_full(disc.segments.max_force[:, None] * fib.fp) if disc.n_segments else tissue.f
         if f_ext is not None:
@@ -163,6 +164,13 @@ class LinearisedStep:
         else:
             solver.factorize(self.matrix)
         self.timings.factor = time.perf_counter() - t1
+
+    def refactorize(self) -> None:
+        """Factorise this step's matrix again, by the path the step took (the benchmarks' unit of cost)."""
+        if self._split is not None:
+            self.solver.factorize_split(*self._split)
+        else:
+            self.solver.factorize(self.matrix)
 
     @property
     def matrix(self):

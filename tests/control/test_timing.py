@@ -1,0 +1,20 @@
+"""The benchmarks' unit of cost: a factorisation of the step's matrix by the step's own path."""
+import numpy as np
+
+from hydrostat.control.timing import factorisation_ms
+from hydrostat.fe.step import Simulator
+from problems.beam import beam
+
+
+def test_factorisation_unit_refactorises_the_same_matrix():
+    """Timing the unit must not change the step: solutions after the repeated factorisations equal those
+    before to the solver's backward error (refined solves, 1e-14 relative)."""
+    sim = Simulator(beam(divisions=(4, 2, 2)))
+    sim.step(np.full(sim.m, 0.3))
+    ls = sim.linearise(np.full(sim.m, 0.3))
+    rhs = ls.rhs(np.full(sim.m, 0.5))
+    before = ls.solve(rhs)
+    ms = factorisation_ms(ls, reps=3)
+    after = ls.solve(rhs)
+    assert ms > 0
+    np.testing.assert_allclose(after, before, rtol=0, atol=1e-12 * np.abs(before).max())
