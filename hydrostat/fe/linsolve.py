@@ -171,12 +171,6 @@ class PardisoCholesky(SPDSolver):
         # pypardiso finds MKL by a recursive search of the Python prefix on every new solver (0.5–1 s);
         # its own variable names the library found, so every later solver of this process skips the search
         os.environ.setdefault("PYPARDISO_MKL_RT", self.ps.libmkl._name)
-        # PARDISO on one thread, for all its phases: on the two-core machine a second MKL thread costs more
-        # than it gives (the 740-hex tongue's controlled step at idle: 51 against 57 ms per step; beside
-        # two busy processes: 105–108 against 113–125 ms; one solve 1.3 against 3.5 ms at idle, waking the
-        # sleeping thread). PARDISO_THREADS overrides it; the count is set once, before any factorisation,
-        # because changing it between PARDISO's phases is not safe
-        self.ps.libmkl.MKL_Set_Num_Threads(int(os.environ.get("PARDISO_THREADS", "1")))
         self.ps.msglvl = 0
         # no iterative refinement inside PARDISO (pypardiso asks for 2 steps): each would cost another
         # triangular solve pair per right-hand side, and SaddlePoint refines against the true KKT matrix
