@@ -84,8 +84,9 @@ class TrajectorySettings:
     """SQP only: also stop (converged) when the QP model at the iterate, with its Levenberg–Marquardt
     damping at most 1e-2 of H's diagonal, predicts a decrease of at most ``decrease_tol``·J (the reported
     ``model_decrease``). It is the Newton decrement of the box-constrained problem: it is
-    scale-invariant where the projected gradient is not. On the tongues' tracking problems, stiff
-    directions keep ‖α − Π(α − ∇Ĵ)‖∞ near 0.1 while the activations move by < 1 % per iteration.
+    scale-invariant where the projected gradient is not. On the ArtiSynth tongue's protrusion, stiff
+    directions keep ‖α − Π(α − ∇Ĵ)‖∞ at 0.04–0.5 while the last iterations move no activation by more
+    than 0.5–3 %.
     0 disables it."""
     hessian: str | None = None
     """'gauss-newton' (SQP only: Σ_j T_jᵀ∇²ℓ_j T_j from the tangents of the movement simulated at

@@ -175,17 +175,15 @@ class ImplicitStep:
     def residual(self, x: np.ndarray, u: np.ndarray, w: np.ndarray, a: np.ndarray, K_q: np.ndarray,
                  load: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, TissueState, FibreState]:
         """R(q, u, u⁺, λ, a) stacked (n + c,), with the tissue (forces only) and fibre states at q⁺;
-        ``K_q``: the element blocks (E, 576) of K_t(q); ``load``: external forces on the free dofs (n,)
-        held over the step, besides gravity."""
+        ``K_q``: the element blocks (E, 576) of K_t(q); ``load``: the external forces on the free dofs (n,)
+        held over the step, gravity included (default: gravity's alone)."""
         disc, h = self.disc, self.h
         n = disc.n
         un, nu = w[:n], w[n:]
         xn = x + h * disc.expand(un).reshape(-1, 3)
         tis = disc.tissue_forces(xn)
         fib = disc.fibres(xn)
-        f = disc.reduce(tis.f + disc.fibre_force(fib, a)) + self.f_ext
-        if load is not None:
-            f = f + load
+        f = disc.reduce(tis.f + disc.fibre_force(fib, a)) + (self.f_ext if load is None else load)
         Mun = disc.M @ un
         Ru = disc.M @ (un - u) - h * (f - self.alpha * Mun - self.beta * self._Ku(K_q, un))
         if disc.n_constraints:
@@ -198,9 +196,7 @@ class ImplicitStep:
     def _scale(self, u, a, tis_q, fib_q, load=None) -> float:
         """‖rhs‖∞ of the linearised step at the start (the residual's natural size)."""
         disc, h = self.disc, self.h
-        f = disc.reduce(tis_q.f + disc.fibre_force(fib_q, a)) + self.f_ext
-        if load is not None:
-            f = f + load
+        f = disc.reduce(tis_q.f + disc.fibre_force(fib_q, a)) + (self.f_ext if load is None else load)
         r = np.abs(disc.M @ u + h * f).max(initial=0.0)
         if disc.n_constraints:
             r = max(r, np.abs(disc.V0 - tis_q.V).max() / h)
@@ -243,7 +239,7 @@ class ImplicitStep:
         a = np.asarray(a, dtype=float)
         with np.errstate(divide="raise", over="raise", invalid="raise"):
             try:
-                load = None if f_ext is None else disc.reduce(np.asarray(f_ext, dtype=float).ravel())
+                load = None if f_ext is None else self.f_ext + disc.reduce(np.asarray(f_ext, dtype=float).ravel())
                 tis_q = disc.tissue(x)
                 scale = self._scale(u, a, tis_q, disc.fibres(x), load)
                 w0 = np.concatenate([u, np.zeros(disc.n_constraints)]) if guess is None else \

@@ -272,8 +272,6 @@ class Simulator:
         self.last_step: LinearisedStep | None = None
         self._gauss = gauss_points()[0]
         self._implicit = None
-        self._implicit_last = None
-        """(step index, root) of the last implicit step: the predictor where the linearised start fails."""
 
     @property
     def m(self) -> int:
@@ -360,7 +358,7 @@ class Simulator:
 
     def _solve_implicit(self, ls: LinearisedStep, sol: np.ndarray, a: np.ndarray) -> np.ndarray:
         """The implicit residual's root (u⁺, −λ) from the linearised step's solution ``sol`` (None: from
-        the previous step's root, the movement's predictor).
+        the state, i.e. the previous step's root (u⁺, −λ), the movement's predictor).
 
         The implicit step keeps its factorisation from step to step (it is refreshed when
         its iterations contract slowly), so a run's steps share it as a movement's do.
@@ -372,11 +370,10 @@ class Simulator:
             self._implicit = ImplicitStep(self.disc, s.h, s.linear_solver, tol=s.implicit_tol,
                                           fibre_stiffness=s.fibre_stiffness)
         st = ls.state
-        if sol is None and self._implicit_last is not None and self._implicit_last[0] == self.steps_taken - 1:
-            sol = self._implicit_last[1]
-        w = self._implicit.solve(st.x, self.disc.reduce(st.u.ravel()), a, st.t, guess=sol, f_ext=ls.f_ext).w
-        self._implicit_last = (self.steps_taken, w)
-        return w
+        u = self.disc.reduce(st.u.ravel())
+        if sol is None and len(st.constraint_impulse) == self.disc.n_constraints:
+            sol = np.concatenate([u, -st.constraint_impulse])
+        return self._implicit.solve(st.x, u, a, st.t, guess=sol, f_ext=ls.f_ext).w
 
     def _project_volumes(self, ls: LinearisedStep, sol: np.ndarray, rhs: np.ndarray | None = None) -> np.ndarray:
         """Chord iterations on R_λ = (V(q + h u⁺) − V₀)/h = 0 with the step's factorisation.

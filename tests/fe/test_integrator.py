@@ -69,3 +69,19 @@ def test_integrator_settings_are_validated():
         StepSettings(integrator="rk4")
     with pytest.raises(ParameterError, match="implicit_tol"):
         StepSettings(integrator="implicit", implicit_tol=0.0)
+
+
+def test_without_a_linearised_start_the_implicit_step_starts_from_the_state_and_finds_the_same_root(model, rng):
+    """Where the linearised step overshoots, the plant's implicit solve starts from the state's (u⁺, −λ) of the
+    previous step: it must reach the same root as from the linearised start (both solved to 1e-11 relative;
+    compared at 1e-8 of the velocities' size)."""
+    sim = Simulator(model, StepSettings(integrator="implicit"))
+    a = rng.uniform(0, 0.6, sim.m)
+    for _ in range(2):
+        sim.step(a)
+    ls = sim.linearise(a)
+    from_linearised = sim._solve_implicit(ls, ls.solve(ls.rhs(a)), a)
+    from_state = sim._solve_implicit(ls, None, a)
+    n = sim.disc.n
+    np.testing.assert_allclose(from_state[:n], from_linearised[:n], rtol=0,
+                               atol=1e-8 * np.abs(from_linearised[:n]).max())
