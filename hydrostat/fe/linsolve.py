@@ -172,11 +172,6 @@ class PardisoCholesky(SPDSolver):
         # its own variable names the library found, so every later solver of this process skips the search
         os.environ.setdefault("PYPARDISO_MKL_RT", self.ps.libmkl._name)
         self.ps.msglvl = 0
-        # no iterative refinement inside PARDISO (pypardiso asks for 2 steps): each would cost another
-        # triangular solve pair per right-hand side, and SaddlePoint refines against the true KKT matrix
-        # anyway (measured on the 740-hex tongue: a 12-column solve 28 → 13 ms, same backward error);
-        # 0 still refines automatically after perturbed pivots (the indefinite fallback)
-        self.ps.set_iparm(8, 0)
         self.pattern = None
 
     def __del__(self):
@@ -199,6 +194,13 @@ class PardisoCholesky(SPDSolver):
             if self.pattern is None or not _same_pattern(self.pattern, upper):
                 self._phase(11, upper, zero)
                 self.pattern = (upper.indptr.copy(), upper.indices.copy())
+                # no iterative refinement inside PARDISO: it would cost two more triangular solve pairs per
+                # right-hand side, and SaddlePoint refines against the true KKT matrix anyway. Set after the
+                # analysis because a first call with iparm(1) = 0 overwrites every iparm with MKL's defaults
+                # (iparm(8) = 2: set before, it never took effect). Measured on the 740-hex tongue: a 12-column
+                # solve 8.8 → 2.9 ms, backward error on P 4e-17 either way; 0 still refines automatically
+                # after perturbed pivots (the indefinite fallback)
+                self.ps.set_iparm(8, 0)
             self._phase(22, upper, zero)
         except PyPardisoError:
             if self.ps.mtype == -2:

@@ -156,3 +156,21 @@ def test_missing_pardiso_says_what_to_use_instead(monkeypatch):
     with pytest.raises(HydrostatError, match="superlu"):
         make_solver("pardiso", n=3)
     assert make_solver("auto", n=3).name == "superlu"
+
+
+@pytest.mark.skipif("pardiso" not in SOLVERS, reason="pypardiso is not installed")
+def test_pardiso_does_no_inner_refinement_on_the_spd_system(rng):
+    """SaddlePoint refines against the true KKT matrix, so PARDISO's own refinement steps (MKL's default
+    of two) would only triple each solve's triangular passes: iparm(7), the steps it performed, stays 0,
+    and its single pass is already at rounding level on P."""
+    A, n = _kkt(rng, n=60, c=10)
+    s = make_solver("pardiso", n=n)
+    s.factorize(A)
+    for _ in range(2):  # the second factorisation reuses the analysis: the setting must survive it
+        B = rng.standard_normal((n, 3))
+        X = s.inner.solve(B)
+        assert s.inner.ps.get_iparm(7) == 0
+        upper = s.inner.upper
+        P = (upper + sp.triu(upper, 1).T).toarray()
+        assert _backward_error(P, X, B) < 1e-15
+        s.factorize(A)
