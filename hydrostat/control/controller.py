@@ -42,6 +42,7 @@ from typing import Callable, Mapping
 
 import numpy as np
 
+from .prediction import step_response
 from .qp import ActivationProblem, ActivationSolver, QPResult
 from .timing import PhaseTimer
 from ..fe.step import Simulator, State
@@ -215,7 +216,7 @@ class TrackingController:
             s0 = sim.state
             ls = sim.linearise(stiffness_activation=s0.a if len(s0.a) == sim.m else np.zeros(sim.m))
         n = sim.disc.n
-        x0, H = ls.activation_response()
+        x0, H = step_response(ls)
         v0 = self.J @ x0[:n]
         return x0, H, self.J @ H[:n], v0, self.target_velocity(sim.state.t, sim.state.x) - v0
 
@@ -225,8 +226,6 @@ class TrackingController:
         sim = self.sim
         s0 = sim.state
         t1 = time.perf_counter()
-        # refined (response's default): an unrefined H (relative error ~1e-7 on the beam) was measured to move
-        # the activations by ~2e-8 between the local and the one-stage horizon controller, beyond their 1e-8
         x0, H, H_m, v0, v_bar = self.response(ls)
         extra = {"step_data": self.problem.prepare(ls, a_prev)} if self.problem.needs_step_data else {}
         t_response = time.perf_counter() - t1

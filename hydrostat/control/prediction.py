@@ -27,6 +27,22 @@ import numpy as np
 
 from ..fe.step import LinearisedStep
 
+#: The controllers choose a from the step's response solved without refinement. Its relative error, ~δ = 1e-8
+#: (the solver's regularisation; ~1e-7 on the beam), moves the activations by as little, while the step taken,
+#: x₀ + H a, is refined against the exact right-hand side for that a
+#: (:meth:`~hydrostat.fe.step.Simulator.guarded`): the movement is the exact step of the chosen activations.
+#: Refining H too cost more (m + 1)-column solves and residuals per step; on the 740-hex tongue's protrusion,
+#: interleaved runs: "h" phase 14.6 → 5.6 ms, tracked positions moved by 1.3e-11 m RMS (6.7e-11 m at most).
+#: Every controller (local, a horizon's first stage, the terms' step data) uses this, so they agree to rounding.
+RESPONSE_REFINED = False
+
+
+def step_response(ls: LinearisedStep) -> tuple[np.ndarray, np.ndarray]:
+    """(x₀, H) of the factorised step ``ls`` as every controller uses it (:data:`RESPONSE_REFINED`): the
+    step's solution x(a) = x₀ + H a (:meth:`~hydrostat.fe.step.LinearisedStep.activation_response`), solved
+    once per step and shared by the local controller, a horizon's first stage and the terms' step data."""
+    return ls.activation_response(refine=RESPONSE_REFINED)
+
 
 @dataclass
 class HorizonResponse:
@@ -65,7 +81,8 @@ def horizon_response(ls: LinearisedStep, J, p_now: np.ndarray, n_stages: int) ->
     """
     disc, h = ls.disc, ls.h
     n = disc.n
-    first = ls.solve(np.column_stack([ls.rhs0, ls.rhs_activation]))
+    x0, H0 = step_response(ls)  # the local controller's, shared
+    first = np.column_stack([x0, H0])
     X = first
     U = X[:n]
     D = h * U

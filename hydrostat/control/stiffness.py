@@ -42,6 +42,7 @@ import casadi as ca
 
 from .. import validate
 from ..fe.stiffness import StiffnessSystem, load_vector, unit_direction
+from .prediction import step_response
 from .terms import ResidualTerm
 
 
@@ -61,7 +62,7 @@ def _pressure_response(ls) -> np.ndarray:
     """∂p/∂a (E, m) of the step's pressures p = λ/h (the step's solution holds −λ: H's multiplier rows)."""
     cache = ls.__dict__.setdefault("_stiffness_systems", {})
     if "dpressure" not in cache:
-        _, H = ls.activation_response()
+        _, H = step_response(ls)  # the controller's, already solved
         cache["dpressure"] = -H[ls.disc.n:] / ls.h
     return cache["dpressure"]
 

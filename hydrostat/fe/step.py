@@ -156,6 +156,7 @@ class LinearisedStep:
             rhs[disc.n :] = (disc.V0 - tissue.V) / h
         self.rhs0 = rhs
         self._A = self._rhs_activation = None
+        self._responses: dict[bool, tuple[np.ndarray, np.ndarray]] = {}
         self.timings = StepTimings(assembly=time.perf_counter() - t0)
         t1 = time.perf_counter()
         self.solver = solver
@@ -225,12 +226,18 @@ class LinearisedStep:
         multipliers; x₀ (n + c,) solves the step at a = 0 and column j of H
         (n + c, m) the right-hand side (h A(q) e_j, 0). One multi-right-hand-side
         solve with this step's factorisation: m + 1 back-solves. ``refine=False``
-        skips the solver's iterative refinement (relative error ~1e-8 with the
-        default solver): enough for choosing a when the step's solution x₀ + H a
-        is refined afterwards, as :meth:`Simulator.guarded` does.
+        skips the solver's iterative refinement (relative error ~δ = 1e-8, the
+        regularisation of :class:`~hydrostat.fe.linsolve.SaddlePoint`): enough for
+        choosing a when the step's solution x₀ + H a is refined afterwards, as
+        :meth:`Simulator.guarded` does. Computed once per step and ``refine``: the
+        controllers and the terms' step data share it.
         """
-        X = self.solve(np.column_stack([self.rhs0, self.rhs_activation]), refine)
-        return X[:, 0], X[:, 1:]
+        cached = self._responses.get(refine)
+        if cached is None:
+            X = self.solve(np.column_stack([self.rhs0, self.rhs_activation]), refine)
+            X.flags.writeable = False  # shared by every caller of this step (controller, horizon, terms)
+            cached = self._responses[refine] = (X[:, 0], X[:, 1:])
+        return cached
 
     def rhs(self, a: np.ndarray) -> np.ndarray:
         """Right-hand side for activations a, from the fibre forces directly."""
