@@ -27,6 +27,7 @@ backends in one run.
 """
 from __future__ import annotations
 
+import ctypes
 import os
 
 import numpy as np
@@ -159,9 +160,16 @@ class PardisoCholesky(SPDSolver):
 
     name = "pardiso"
 
-    def __init__(self):
+    #: below this many nonzeros in P's upper triangle PARDISO runs on one thread (see :meth:`_threads_for`)
+    SERIAL_BELOW_NNZ = 300_000
+
+    def __init__(self, threads: int | None = None):
         import pypardiso  # noqa: F401  (raises ImportError when absent)
 
+        self.requested_threads = threads
+        """MKL threads for every phase of this solver; None: by size (:meth:`_threads_for`) or
+        $PARDISO_THREADS."""
+        self.threads = None
         self._new(2)
 
     def _new(self, mtype: int):
@@ -182,9 +190,39 @@ class PardisoCholesky(SPDSolver):
         except Exception:  # interpreter shutdown, a half-built solver
             pass
 
+    def _threads_for(self, upper) -> int:
+        """MKL threads for a matrix: $PARDISO_THREADS or the constructor's count, else one thread below
+        :data:`SERIAL_BELOW_NNZ` nonzeros and MKL's maximum above.
+
+        Why by size: on two cores a small factor gains nothing from a second thread, and every call wakes it
+        (KMP_BLOCKTIME=0, above). Measured in one process, separate solvers, interleaved; idle: the 740-hex
+        tongue (P 2493², 85k nonzeros, 0.16 Gflop) factor 6.5 ms either way, one-column solve 0.6 against
+        1.4 ms, 12 columns 1.6 against 2.9 ms; its refinement once (19k², 714k, 7.4 Gflop) factor 223 against
+        149 ms. At load 1.7 the small systems' factor 9 against 16 ms and the refined 246 against 350 ms.
+        """
+        env = os.environ.get("PARDISO_THREADS", "").strip()
+        if env:
+            try:
+                k = int(env)
+            except ValueError:
+                k = 0
+            if k < 1:
+                raise HydrostatError(f"PARDISO_THREADS must be a positive integer, got {env!r}")
+            return k
+        if self.requested_threads is not None:
+            return int(self.requested_threads)
+        return 1 if upper.nnz < self.SERIAL_BELOW_NNZ else int(self.ps.libmkl.MKL_Get_Max_Threads())
+
     def _phase(self, phase: int, A, B) -> np.ndarray:
-        self.ps.set_phase(phase)
-        return self.ps._call_pardiso(A, np.asfortranarray(B))
+        # the count is MKL's thread-local one, set around every call and the same for all phases of this
+        # solver's factor (changing it between the phases of one factor crashed PARDISO)
+        lib = self.ps.libmkl
+        previous = lib.MKL_Set_Num_Threads_Local(ctypes.c_int(self.threads))
+        try:
+            self.ps.set_phase(phase)
+            return self.ps._call_pardiso(A, np.asfortranarray(B))
+        finally:
+            lib.MKL_Set_Num_Threads_Local(ctypes.c_int(previous))
 
     def factorize(self, upper):
         from pypardiso.pardiso_wrapper import PyPardisoError
@@ -192,6 +230,11 @@ class PardisoCholesky(SPDSolver):
         zero = np.zeros((upper.shape[0], 1))
         try:
             if self.pattern is None or not _same_pattern(self.pattern, upper):
+                threads = self._threads_for(upper)
+                if self.threads is not None and threads != self.threads:
+                    self.ps.free_memory(everything=True)  # a new count starts a new handle, not new phases
+                    self._new(self.ps.mtype)
+                self.threads = threads
                 self._phase(11, upper, zero)
                 self.pattern = (upper.indptr.copy(), upper.indices.copy())
                 # no iterative refinement inside PARDISO: it would cost two more triangular solve pairs per
@@ -205,6 +248,7 @@ class PardisoCholesky(SPDSolver):
         except PyPardisoError:
             if self.ps.mtype == -2:
                 raise np.linalg.LinAlgError("PARDISO could not factorise the step matrix") from None
+            self.ps.free_memory(everything=True)
             self._new(-2)
             self.factorize(upper)
             return

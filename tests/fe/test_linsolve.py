@@ -174,3 +174,27 @@ def test_pardiso_does_no_inner_refinement_on_the_spd_system(rng):
         P = (upper + sp.triu(upper, 1).T).toarray()
         assert _backward_error(P, X, B) < 1e-15
         s.factorize(A)
+
+
+@pytest.mark.skipif("pardiso" not in SOLVERS, reason="pypardiso is not installed")
+def test_pardiso_threads_by_size_and_a_new_count_gets_a_new_factor(rng, monkeypatch):
+    """Small systems factorise on one MKL thread; a pattern whose size asks for another count starts a new
+    PARDISO handle (not new phases on the old one) and still solves to rounding; PARDISO_THREADS overrides."""
+    monkeypatch.delenv("PARDISO_THREADS", raising=False)
+    A, n = _kkt(rng, n=40, c=6)
+    s = make_solver("pardiso", n=n)
+    s.factorize(A)
+    assert s.inner.threads == 1
+    s.inner.SERIAL_BELOW_NNZ = 0  # as if the next pattern were large
+    A2, n2 = _kkt(rng, n=40, c=6)
+    s.factorize(A2)
+    assert s.inner.threads == s.inner.ps.libmkl.MKL_Get_Max_Threads()
+    B = rng.standard_normal((A2.shape[0], 2))
+    assert _backward_error(A2, s.solve(B), B) < 1e-14
+    monkeypatch.setenv("PARDISO_THREADS", "1")
+    s3 = make_solver("pardiso", n=n)
+    s3.factorize(A)
+    assert s3.inner.threads == 1
+    monkeypatch.setenv("PARDISO_THREADS", "two")
+    with pytest.raises(HydrostatError, match="PARDISO_THREADS"):
+        make_solver("pardiso", n=n).factorize(A)
