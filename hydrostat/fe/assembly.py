@@ -26,10 +26,19 @@ _COMPILED: dict[tuple, object] = {}
 
 
 def _compiled(factory, key: tuple, jit: bool):
-    """Build and compile a kernel once per process for each physics key."""
+    """Build and compile a kernel once per process for each physics key: (function, SX instructions of one
+    evaluation, the measure of its work that :class:`_Kernel` threads by)."""
     if (key, jit) not in _COMPILED:
-        _COMPILED[key, jit] = compile_function(factory(), enabled=jit)
+        f = factory()
+        _COMPILED[key, jit] = compile_function(f, enabled=jit), f.n_instructions()
     return _COMPILED[key, jit]
+
+
+#: a kernel map runs on threads only when it does at least this many SX instructions per call (n × one
+#: evaluation's): below, starting the threads costs more than they save, and beside other processes a thread
+#: waits for a time slice. Measured on the 740-hex tongue, two cores: the hex map (740 × 49k) 9.3 ms serial
+#: against 5.4 ms on two threads; the fibre segments' (1574 × 0.5k) 0.33 ms serial against 0.70 ms threaded.
+THREADED_MIN_INSTRUCTIONS = 2_000_000
 
 
 def kernel_threads() -> int:
@@ -52,10 +61,15 @@ class _Kernel:
         # elements are independent, so the map runs on all cores (measured: assembly 24 → 17 ms
         # for 768 hexes on two cores); HYDROSTAT_THREADS=1 keeps it serial (e.g. in parallel sweeps)
         threads = kernel_threads()
-        fn = _compiled(factory, key, jit)
+        fn, instructions = _compiled(factory, key, jit)
+        if threads > 1 and n >= 4 * threads and n * instructions >= THREADED_MIN_INSTRUCTIONS:
+            self.threads = threads
+        else:
+            self.threads = 1
+        """Threads the map runs on."""
         if n <= 0:
             self.fn = None
-        elif threads > 1 and n >= 4 * threads:
+        elif self.threads > 1:
             self.fn = fn.map(n, "thread", threads)
         else:
             self.fn = fn.map(n, "serial")
