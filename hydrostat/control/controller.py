@@ -216,7 +216,7 @@ class TrackingController:
             s0 = sim.state
             ls = sim.linearise(stiffness_activation=s0.a if len(s0.a) == sim.m else np.zeros(sim.m))
         n = sim.disc.n
-        x0, H = step_response(ls)
+        x0, H = step_response(ls, sensitive=self.problem.needs_step_data)
         v0 = self.J @ x0[:n]
         return x0, H, self.J @ H[:n], v0, self.target_velocity(sim.state.t, sim.state.x) - v0
 

@@ -302,15 +302,15 @@ class HorizonController(TrackingController):
         if self._plan is not None and done is not None and 0 < done < len(self._plan) \
                 and step_index % self.horizon.stride != 0:
             a = self._plan[done]
-            x = ls.solve(ls.rhs0 + ls.rhs_activation @ a)
+            x = ls.solve(ls.rhs0 + ls.rhs_activation @ a, refine=False)  # guarded() refines the step taken
             qp = QPResult(a.copy(), "plan", f"stage {done} of the plan made at step {self._plan_start}", 0.0)
             return qp, x, self.J @ x[:n], time.perf_counter() - t1
         N = self.stages_at(step_index)
         cqp, solver = self.problem_for(N)
-        R = horizon_response(ls, self.J, self.targets.measure(s0.x), N)
+        stages = cqp.stages
+        R = horizon_response(ls, self.J, self.targets.measure(s0.x), N, sensitive=bool(stages.step))
         V, P = self.stage_targets(s0.t, s0.x, N)
         T, t = cqp.stage_maps(R, a_prev)
-        stages = cqp.stages
         # per-step data from the step the prediction is frozen at: one model about the current state
         step = (stages.prepare(ls, a_prev), a_prev) if stages.step else ()
         data = cqp.assemble(T, t, stages.stage_data(V, P, s0.t, *step))

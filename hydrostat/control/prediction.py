@@ -27,21 +27,24 @@ import numpy as np
 
 from ..fe.step import LinearisedStep
 
-#: The controllers choose a from the step's response solved without refinement. Its relative error, ~δ = 1e-8
-#: (the solver's regularisation; ~1e-7 on the beam), moves the activations by as little, while the step taken,
-#: x₀ + H a, is refined against the exact right-hand side for that a
-#: (:meth:`~hydrostat.fe.step.Simulator.guarded`): the movement is the exact step of the chosen activations.
-#: Refining H too cost more (m + 1)-column solves and residuals per step; on the 740-hex tongue's protrusion,
-#: interleaved runs: "h" phase 14.6 → 5.6 ms, tracked positions moved by 1.3e-11 m RMS (6.7e-11 m at most).
-#: Every controller (local, a horizon's first stage, the terms' step data) uses this, so they agree to rounding.
-RESPONSE_REFINED = False
+def step_response(ls: LinearisedStep, sensitive: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(x₀, H) of the factorised step ``ls`` as the controllers use it: the step's solution
+    x(a) = x₀ + H a (:meth:`~hydrostat.fe.step.LinearisedStep.activation_response`), solved once per step
+    and shared by the local controller, a horizon's first stage and the terms' step data.
 
-
-def step_response(ls: LinearisedStep) -> tuple[np.ndarray, np.ndarray]:
-    """(x₀, H) of the factorised step ``ls`` as every controller uses it (:data:`RESPONSE_REFINED`): the
-    step's solution x(a) = x₀ + H a (:meth:`~hydrostat.fe.step.LinearisedStep.activation_response`), solved
-    once per step and shared by the local controller, a horizon's first stage and the terms' step data."""
-    return ls.activation_response(refine=RESPONSE_REFINED)
+    Unrefined unless ``sensitive``: its relative error, ~2e-7 on the 740-hex tongue (the solver's
+    regularisation, δ = 1e-8, times the constraints' conditioning), moves the chosen activations by as
+    little, while the step taken, x₀ + H a, is refined against the exact right-hand side for that a
+    (:meth:`~hydrostat.fe.step.Simulator.guarded`): the movement is the exact step of the chosen
+    activations. Refining H too costs one more (m + 1)-column solve and two (m + 1)-column residuals per
+    step (protrusion, interleaved runs: the "h" phase 14.6 → 5.6 ms before PARDISO's own refinement was
+    switched off; tracked positions moved by 1.3e-11 m RMS). ``sensitive`` is for problems with per-step
+    data (:class:`~hydrostat.control.stiffness.StiffnessTarget`): a stiffness constraint held near the
+    posture's stability limit amplifies a perturbation of the activations ~10× per step, and the 2e-7 of
+    the unrefined response sufficed to drive the built-in tongue unstable within 28 steps where the refined
+    one holds it (tests/control/test_stiffness.py).
+    """
+    return ls.activation_response(refine=sensitive)
 
 
 @dataclass
@@ -74,14 +77,16 @@ class HorizonResponse:
         return free.ravel(), T
 
 
-def horizon_response(ls: LinearisedStep, J, p_now: np.ndarray, n_stages: int) -> HorizonResponse:
+def horizon_response(ls: LinearisedStep, J, p_now: np.ndarray, n_stages: int,
+                     sensitive: bool = False) -> HorizonResponse:
     """The frozen-linearisation response of the target rows (module doc) with N(m + 1) back-solves.
 
-    ``J`` is the target map on the free dofs (k × n), ``p_now`` = J_m q₀ (k,).
+    ``J`` is the target map on the free dofs (k × n), ``p_now`` = J_m q₀ (k,); ``sensitive`` as in
+    :func:`step_response`, for stage 0 (the local controller's response).
     """
     disc, h = ls.disc, ls.h
     n = disc.n
-    x0, H0 = step_response(ls)  # the local controller's, shared
+    x0, H0 = step_response(ls, sensitive)  # the local controller's, shared
     first = np.column_stack([x0, H0])
     X = first
     U = X[:n]

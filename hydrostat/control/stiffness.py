@@ -62,7 +62,7 @@ def _pressure_response(ls) -> np.ndarray:
     """∂p/∂a (E, m) of the step's pressures p = λ/h (the step's solution holds −λ: H's multiplier rows)."""
     cache = ls.__dict__.setdefault("_stiffness_systems", {})
     if "dpressure" not in cache:
-        _, H = step_response(ls)  # the controller's, already solved
+        _, H = step_response(ls, sensitive=True)  # the controller's, already solved
         cache["dpressure"] = -H[ls.disc.n:] / ls.h
     return cache["dpressure"]
 
