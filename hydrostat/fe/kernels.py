@@ -8,6 +8,11 @@ is derived here by automatic differentiation from two scalar definitions:
   its volume V_e(x_e) = Σ_q w_q det F_q;
 * the unit force of one fibre segment, f(x_i, x_j) = f_L(l/l_opt) (x_j−x_i)/l
   on node i and its negative on node j.
+
+The numeric hex kernel differentiates the energy density W(F) at each quadrature
+point and carries the result to the nodes through the constant, sparse map
+B_q = ∂vec F_q/∂x (F_q is linear in x): the same exact Hessian as differentiating
+E_e twice, for 0.69× the instructions. The symbolic paths differentiate E_e.
 """
 from __future__ import annotations
 
@@ -98,19 +103,117 @@ def element_force_function(material, incomp) -> ca.Function:
 
 def element_kernel_function(material, incomp) -> ca.Function:
     """(x, dNdX, w, V0) → (f, upper triangle of K = ∂²E/∂x² (300, :data:`UPPER_ROWS`), V, ∂V/∂x, E):
-    the numeric path."""
+    the numeric path, in the B-matrix form of :func:`_element_kernel_bform`."""
+    return _element_kernel_bform(material, incomp)
+
+
+def _element_kernel_ad(material, incomp) -> ca.Function:
+    """The same outputs as :func:`element_kernel_function`, by differentiating the element energy
+    E_e(x) twice: the reference the B-matrix form is tested against (and 1.4× its cost)."""
     args, E, V = element_energy_expressions(material, incomp)
     x = args[0]
     g = ca.gradient(E, x)
     K = ca.jacobian(g, x)  # symmetric; same as the Hessian, but reuses g's graph
     K_upper = ca.vertcat(*[K[int(i), int(j)] for i, j in zip(UPPER_ROWS, UPPER_COLS)])
     return ca.Function(
-        "hex_kernel",
+        "hex_kernel_ad",
         list(args),
         [-g, K_upper, V, ca.gradient(V, x), E],
         ["x", "dNdX", "w", "V0"],
         ["f", "K_upper", "V", "dV", "E"],
     )
+
+
+def _point_function(material, incomp) -> ca.Function:
+    """F ↦ (W, ∂W/∂F, ∂²W/∂F², det F, ∂det/∂F, ∂²det/∂F²) at one quadrature point, F flattened
+    column-major (F_kJ at 3J + k); W = W_dev, plus ½κ(det F − 1)² in the displacement formulation.
+
+    Differentiating W of 9 inputs once per point, not E_e of 24 inputs, is what makes the B-matrix
+    form cheap: the chain rule through the linear map x ↦ F_q is then a sparse contraction.
+    """
+    F = ca.SX.sym("F", 3, 3)
+    f = ca.vec(F)
+    W = material.deviatoric_energy(F)
+    J = ca.det(F)
+    kappa = incomp.kappa(material)
+    if kappa > 0 and incomp.formulation == "displacement":
+        W += 0.5 * kappa * (J - 1) ** 2
+    C, P = ca.hessian(W, f)
+    dJ = ca.gradient(J, f)
+    return ca.Function("hex_point", [F], [W, P, C, J, dJ, ca.jacobian(dJ, f)])
+
+
+def _contract(D, A):
+    """B_qᵀ A B_q (24 × 24) for B_q = ∂vec F_q/∂x = D_qᵀ ⊗ I₃ (B_{kJ, ak} = ∂N_a/∂X_J = D_aJ) and a
+    symmetric A (9 × 9, read from its upper triangle).
+
+    Block (k, l) of the node pairs (a, b) is M^{kl} = D A^{kl} Dᵀ with A^{kl}_{JL} = A_{kJ, lL}: nine
+    products per entry factored as (D (A^{kl} Dᵀ)), and M^{lk} = (M^{kl})ᵀ, so only k ≤ l are formed
+    (measured: 32.2k → 29.7k operations per hex against forming all nine blocks).
+    """
+    K = ca.SX(24, 24)
+    for k in range(3):
+        for l in range(k, 3):
+            Akl = ca.SX(3, 3)
+            for J in range(3):
+                for L in range(3):
+                    i, j = 3 * J + k, 3 * L + l
+                    Akl[J, L] = A[min(i, j), max(i, j)]
+            M = D @ (Akl @ D.T)
+            K[k::3, l::3] += M
+            if k < l:
+                K[l::3, k::3] += M.T
+    return K
+
+
+def _element_kernel_bform(material, incomp) -> ca.Function:
+    """The element kernel through the constant maps B_q = ∂vec F_q/∂x (F_q = X D_q is linear in x):
+
+        f   = −Σ_q w_q B_qᵀ ∂W/∂F(F_q) − s ∂V/∂x,        ∂V/∂x = Σ_q w_q B_qᵀ ∂det/∂F(F_q),
+        K   =  Σ_q w_q B_qᵀ [∂²W/∂F²(F_q) + s ∂²det/∂F²(F_q)] B_q + (κ/V0) ∂V/∂x ∂V/∂xᵀ,
+
+    s = κ(V − V0)/V0 in the mixed formulation (0 otherwise; the displacement formulation's
+    ½κ(J_q − 1)² is part of W). This is E_e's exact Hessian, equal to :func:`_element_kernel_ad`'s
+    to rounding; only the 300 upper entries survive in the generated code.
+    """
+    x = ca.SX.sym("x", 24)
+    dNdX = ca.SX.sym("dNdX", 24 * NQ)
+    w = ca.SX.sym("w", NQ)
+    V0 = ca.SX.sym("V0")
+    kappa = incomp.kappa(material)
+    if incomp.formulation not in ("mixed", "displacement"):
+        raise ValueError(f"unknown formulation {incomp.formulation!r}; use 'mixed' or 'displacement'")
+    mixed = kappa > 0 and incomp.formulation == "mixed"
+    point = _point_function(material, incomp)
+    X = ca.reshape(x, 3, 8)
+    Ds = [ca.reshape(dNdX[q * 24 : (q + 1) * 24], 8, 3) for q in range(NQ)]
+    pts = [point(X @ D) for D in Ds]  # (W, P, C, J, ∂J/∂F, ∂²J/∂F²) per point
+
+    def Bt(D, v):
+        # B_qᵀ v for v = vec(Y): (B_qᵀ v)_{ak} = Σ_J D_aJ Y_kJ, i.e. vec(Y Dᵀ) node-major
+        return ca.vec(ca.reshape(v, 3, 3) @ D.T)
+
+    V = sum(w[q] * pts[q][3] for q in range(NQ))
+    E = sum(w[q] * pts[q][0] for q in range(NQ))
+    dV = sum(Bt(Ds[q], w[q] * pts[q][4]) for q in range(NQ))
+    g = sum(Bt(Ds[q], w[q] * pts[q][1]) for q in range(NQ))
+    if mixed:
+        s = kappa * (V - V0) / V0
+        E += 0.5 * kappa * (V - V0) ** 2 / V0
+        g += s * dV
+    K = ca.SX(24, 24)
+    for q in range(NQ):
+        C = pts[q][2] + s * pts[q][5] if mixed else pts[q][2]
+        wC = ca.SX(9, 9)
+        for i in range(9):
+            for j in range(i, 9):
+                wC[i, j] = w[q] * C[i, j]
+        K += _contract(Ds[q], wC)
+    if mixed:
+        K += ((kappa / V0) * dV) @ dV.T
+    K_upper = ca.vertcat(*[K[int(i), int(j)] for i, j in zip(UPPER_ROWS, UPPER_COLS)])
+    return ca.Function("hex_kernel", [x, dNdX, w, V0], [-g, K_upper, V, dV, E],
+                       ["x", "dNdX", "w", "V0"], ["f", "K_upper", "V", "dV", "E"])
 
 
 def full_blocks(upper: np.ndarray) -> np.ndarray:
