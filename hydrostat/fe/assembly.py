@@ -18,25 +18,25 @@ import scipy.sparse as sp
 
 from . import kernels
 from .forcelength import blemker_active_slope
-from .jit import compile_function
+from .jit import CFLAGS, HOT_CFLAGS, compile_function
 from .model import Model
 
 
 _COMPILED: dict[tuple, object] = {}
 
 
-def _compiled(factory, key: tuple, jit: bool):
-    """Build and compile a kernel once per process for each physics key: (function, SX instructions of one
-    evaluation, the measure of its work that :class:`_Kernel` threads by)."""
-    if (key, jit) not in _COMPILED:
+def _compiled(factory, key: tuple, jit: bool, flags: tuple[str, ...] = CFLAGS):
+    """Build and compile a kernel once per process for each physics key and compiler flags: (function, SX
+    instructions of one evaluation, the measure of its work that :class:`_Kernel` threads by)."""
+    if (key, jit, flags) not in _COMPILED:
         f = factory()
-        _COMPILED[key, jit] = compile_function(f, enabled=jit), f.n_instructions()
-    return _COMPILED[key, jit]
+        _COMPILED[key, jit, flags] = compile_function(f, enabled=jit, flags=flags), f.n_instructions()
+    return _COMPILED[key, jit, flags]
 
 
 #: a kernel map runs on threads only when it does at least this many SX instructions per call (n × one
 #: evaluation's): below, starting the threads costs more than they save, and beside other processes a thread
-#: waits for a time slice. Measured on the 740-hex tongue, two cores: the hex map (740 × 49k) 9.3 ms serial
+#: waits for a time slice. Measured on the 740-hex tongue, two cores: the hex map (740 × 49k, AD form) 9.3 ms serial
 #: against 5.4 ms on two threads; the fibre segments' (1574 × 0.5k) 0.33 ms serial against 0.70 ms threaded.
 THREADED_MIN_INSTRUCTIONS = 2_000_000
 
@@ -55,13 +55,14 @@ def kernel_threads() -> int:
 class _Kernel:
     """A mapped CasADi Function evaluated into preallocated numpy buffers."""
 
-    def __init__(self, factory, key: tuple, n: int, jit: bool):
+    def __init__(self, factory, key: tuple, n: int, jit: bool, hot: bool = False):
+        """``hot``: evaluated on every step's path, so compiled with :data:`~hydrostat.fe.jit.HOT_CFLAGS`."""
         self.n = n
         # compile the one-element kernel (its cache entry serves every mesh size), map at run time;
         # elements are independent, so the map runs on all cores (measured: assembly 24 → 17 ms
         # for 768 hexes on two cores); HYDROSTAT_THREADS=1 keeps it serial (e.g. in parallel sweeps)
         threads = kernel_threads()
-        fn, instructions = _compiled(factory, key, jit)
+        fn, instructions = _compiled(factory, key, jit, HOT_CFLAGS if hot else CFLAGS)
         if threads > 1 and n >= 4 * threads and n * instructions >= THREADED_MIN_INSTRUCTIONS:
             self.threads = threads
         else:
@@ -170,13 +171,13 @@ class Discretisation:
 
         mat, inc, pas = model.material, model.incompressibility, model.passive_fibres
         self.element_kernel = _Kernel(partial(kernels.element_kernel_function, mat, inc),
-                                      ("hex", mat.key(), inc.key(mat)), E, jit)
+                                      ("hex", mat.key(), inc.key(mat)), E, jit, hot=True)
         self.element_kernel.set_arg(1, self.dNdX)
         self.element_kernel.set_arg(2, self.wdet)
         self.element_kernel.set_arg(3, self.V0[:, None])
         # forces only (no K_e): the implicit step's residual needs f, V, ∂V/∂x at every chord iterate
         self._force_kernel_args = (partial(kernels.element_force_function, mat, inc), ("hex_force", mat.key(),
-                                                                                      inc.key(mat)), E, jit)
+                                                                                      inc.key(mat)), E, jit, True)
         self._force_kernel = None
         self.segment_kernel = _Kernel(partial(kernels.segment_kernel_function, pas), ("segment", pas.key()), S, jit)
         if S:

@@ -19,9 +19,13 @@ from pathlib import Path
 
 import casadi as ca
 
-#: compiler flags; -O1 keeps the build of large Hessian kernels short while
-#: giving most of the speed of -O2 on this straight-line code
+#: compiler flags; -O1 keeps the build of the large (trajectory, AD-form Hessian) kernels short while
+#: giving most of the speed of -O2 on their straight-line code
 CFLAGS = ("-O1", "-fPIC", "-shared", "-march=native")
+#: flags of the per-step hot kernels (the hex kernel every step evaluates): -O2 runs the B-matrix hex
+#: kernel in 4.9 against 6.6 ms for the 740-hex tongue (serial map, interleaved), for 19 against 12 s
+#: of compilation, once per physics and machine (the AD form had gained 4 % from -O2)
+HOT_CFLAGS = ("-O2",) + CFLAGS[1:]
 
 
 def cache_dir() -> Path:
@@ -38,8 +42,9 @@ def _compiler() -> str | None:
     return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
 
 
-def compile_function(f: ca.Function, enabled: bool = True) -> ca.Function:
-    """Return a compiled, cached equivalent of ``f`` (or ``f`` itself if disabled).
+def compile_function(f: ca.Function, enabled: bool = True, flags: tuple[str, ...] = CFLAGS) -> ca.Function:
+    """Return a compiled, cached equivalent of ``f`` (or ``f`` itself if disabled), built with ``flags``
+    (:data:`CFLAGS`, or :data:`HOT_CFLAGS` for a kernel on every step's path).
 
     The cache key is the SHA-256 of the generated C code plus the flags, so a
     change to the physics or to the mesh size yields a new entry.
@@ -56,7 +61,7 @@ def compile_function(f: ca.Function, enabled: bool = True) -> ca.Function:
         cg.add(f)
         cg.generate(tmp + os.sep)
         src = Path(tmp, f"{name}.c").read_bytes()
-        digest = hashlib.sha256(src + " ".join(CFLAGS).encode() + ca.__version__.encode()).hexdigest()[:20]
+        digest = hashlib.sha256(src + " ".join(flags).encode() + ca.__version__.encode()).hexdigest()[:20]
         so = cache_dir() / f"{name}-{digest}.so"
         if so.exists():
             loaded = _load(name, so)
@@ -69,7 +74,7 @@ def compile_function(f: ca.Function, enabled: bool = True) -> ca.Function:
             except OSError:
                 pass
         part = so.with_name(f".{so.name}.{os.getpid()}.tmp")
-        cmd = [cc, *CFLAGS, str(Path(tmp, f"{name}.c")), "-o", str(part), "-lm"]
+        cmd = [cc, *flags, str(Path(tmp, f"{name}.c")), "-o", str(part), "-lm"]
         res = subprocess.run(cmd, capture_output=True, text=True)
         if res.returncode != 0:
             warnings.warn(f"compiling kernel {name} failed, running uncompiled:\n{res.stderr[-2000:]}", stacklevel=2)

@@ -11,7 +11,7 @@ def test_heavy_maps_run_on_threads_light_ones_serially_with_identical_results(mo
     monkeypatch.setenv("HYDROSTAT_THREADS", "2")
     threaded = Discretisation(model)
     hexes, segments = threaded.element_kernel, threaded.segment_kernel
-    assert hexes.threads == 2  # 960 hexes × 49k instructions per call
+    assert hexes.threads == 2  # 960 hexes × 30k instructions per call
     assert segments.threads == 1  # 2206 segments × 0.5k: less than starting the threads costs
     monkeypatch.setattr(assembly, "THREADED_MIN_INSTRUCTIONS", 10**12)
     serial = Discretisation(model)

@@ -48,3 +48,16 @@ def test_damaged_cached_kernel_is_rebuilt(tmp_path, monkeypatch):
         assert so.stat().st_size > 100
         v = np.array([0.1, 0.7])
         np.testing.assert_allclose(np.asarray(g(v)).ravel(), np.asarray(f(v)).ravel(), rtol=1e-14)
+
+
+def test_hot_flags_build_their_own_cache_entry_with_the_same_numbers(tmp_path, monkeypatch):
+    """The hot kernels' -O2 build is a separate cache entry (the flags are in the key), and optimisation
+    reorders nothing that changes a result beyond rounding."""
+    monkeypatch.setenv("HYDROSTAT_CACHE_DIR", str(tmp_path / "cache"))
+    x = ca.SX.sym("x", 3)
+    f = ca.Function("jit_flags_probe", [x], [ca.exp(x) * ca.sumsqr(x)])
+    cold, hot = jit.compile_function(f), jit.compile_function(f, flags=jit.HOT_CFLAGS)
+    assert jit.HOT_CFLAGS != jit.CFLAGS
+    assert len(list((tmp_path / "cache").glob("jit_flags_probe-*.so"))) == 2
+    v = np.array([0.3, -1.2, 2.0])
+    np.testing.assert_allclose(np.asarray(hot(v)).ravel(), np.asarray(cold(v)).ravel(), rtol=1e-14)
