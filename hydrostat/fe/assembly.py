@@ -168,6 +168,7 @@ class Discretisation:
         self.seg_dofs = dof[seg_nodes].reshape(S, 6)
         self.excitation = model.muscles.excitation_matrix(self.segments)  # (S, m)
         self.m = self.excitation.shape[1]
+        self._activation_scatter = None
 
         mat, inc, pas = model.material, model.incompressibility, model.passive_fibres
         self.element_kernel = _Kernel(partial(kernels.element_kernel_function, mat, inc),
@@ -383,14 +384,18 @@ class Discretisation:
 
     def activation_force_matrix(self, fib: FibreState) -> np.ndarray:
         """A (3N, m): column j = nodal forces of exciter j at full activation (a_j = 1)."""
-        S = self.n_segments
-        if S == 0 or self.m == 0:
-            return np.zeros((3 * self.n_nodes, self.m))
-        vals = fib.fa * self.segments.max_force[:, None]  # (S, 6)
-        B = sp.csr_matrix(
-            (vals.ravel(), (self.seg_dofs_full.ravel(), np.repeat(np.arange(S), 6))), shape=(3 * self.n_nodes, S)
-        )
-        return np.asarray((B @ self.excitation).todense())
+        S, m = self.n_segments, self.m
+        if S == 0 or m == 0:
+            return np.zeros((3 * self.n_nodes, m))
+        if self._activation_scatter is None:
+            # each (segment, exciter) pair of the excitation matrix puts its 6 weighted values at fixed
+            # positions of the dense (3N, m) result: one bincount per step instead of a sparse product
+            E = sp.coo_matrix(self.excitation)
+            self._activation_scatter = (E.row, E.data[:, None] * self.segments.max_force[E.row, None],
+                                        (self.seg_dofs_full[E.row] * m + E.col[:, None]).ravel())
+        seg, weight, dst = self._activation_scatter
+        A = np.bincount(dst, (fib.fa[seg] * weight).ravel(), minlength=3 * self.n_nodes * m)
+        return A.reshape(3 * self.n_nodes, m)
 
     def segment_activation(self, a: np.ndarray) -> np.ndarray:
         return self.excitation @ np.asarray(a, dtype=float)

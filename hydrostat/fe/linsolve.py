@@ -292,9 +292,11 @@ class SplitKKT:
 
     def inf_norm(self) -> float:
         n, H, G = self.n, self.H_upper, self.G
+        if n == 0:
+            return 0.0
         absH = np.abs(H.data)
-        rows = np.repeat(np.arange(n), np.diff(H.indptr))
-        h = np.bincount(rows, absH, minlength=n) + np.bincount(H.indices, absH, minlength=n) - np.abs(self.H_diag)
+        # row sums of the upper triangle by segments (every row holds its diagonal entry, so none is empty)
+        h = np.add.reduceat(absH, H.indptr[:-1]) + np.bincount(H.indices, absH, minlength=n) - np.abs(self.H_diag)
         absG = np.abs(G.data)
         h += np.bincount(G.indices, absG, minlength=n)
         g = np.add.reduceat(absG, G.indptr[:-1]) if G.nnz else np.zeros(0)
