@@ -165,12 +165,20 @@ class LinearisedStep:
             solver.factorize(self.matrix)
         self.timings.factor = time.perf_counter() - t1
 
-    def refactorize(self) -> None:
-        """Factorise this step's matrix again, by the path the step took (the benchmarks' unit of cost)."""
+    def refactorize(self, solver=None) -> None:
+        """Factorise this step's matrix again, by the path the step took (the benchmarks' unit of cost).
+
+        ``solver``: factorise into that solver (of the kind the step was made with; ``make_solver`` of the
+        same name) instead of the step's own, which then keeps its factorisation: a study can hold the
+        factorisations of several steps at once (``studies/factor_reuse.py``)."""
+        solver = self.solver if solver is None else solver
         if self._split is not None:
-            self.solver.factorize_split(*self._split)
+            if not hasattr(solver, "factorize_split"):
+                raise HydrostatError(f"solver {solver.name!r} cannot take the step's SPD parts; pass a solver "
+                                     f"of the kind the step was made with ({self.solver.name!r})")
+            solver.factorize_split(*self._split)
         else:
-            self.solver.factorize(self.matrix)
+            solver.factorize(self.matrix)
 
     @property
     def matrix(self):
