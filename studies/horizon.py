@@ -347,6 +347,9 @@ def main():
     p.add_argument("--runs", default="out/horizon")
     p.add_argument("--results", default=str(RESULTS))
     args = p.parse_args()
+    start = args.trajectory_warm_start
+    if start not in ("local", "best") and not (start.isdigit() and int(start) >= 1):
+        p.error(f"--trajectory-warm-start: {start!r} is not local, best or a horizon length N ≥ 1")
     globals()["TRAJECTORY_ITERATIONS"] = args.trajectory_iterations  # read by run_case
     globals()["TRAJECTORY_WARM_START"] = args.trajectory_warm_start
     globals()["INTEGRATOR"] = args.integrator
