@@ -42,14 +42,24 @@ THREADED_MIN_INSTRUCTIONS = 2_000_000
 
 
 def kernel_threads() -> int:
-    """Threads for the element and segment kernels: $HYDROSTAT_THREADS, else all cores."""
+    """Threads for the element and segment kernels: $HYDROSTAT_THREADS, else all cores when there are more
+    than two, else one.
+
+    Why not two of two: the map's threads wake an idle core for every call, and the rest of a step
+    (scatters, PARDISO on one thread, the QP) is serial. On the two-core machine, in interleaved runs of
+    the controlled step (100 steps of protrusion, same process), serial maps were faster at idle: 740 hexes
+    30.9 against 32.7 ms, 960 hexes 44.8 against 48.0 ms, the 5920-hex refined tongue's assembly 66.5
+    against 67.9 ms; and beside a busy process 31.8 against 34.8 ms, results bit-identical. The same
+    kernel timed alone, call after call, is 1.5× faster on two threads: the gain is lost in the loop.
+    """
     env = os.environ.get("HYDROSTAT_THREADS", "").strip()
     if env:
         try:
             return max(1, int(env))
         except ValueError:
             raise ValueError(f"HYDROSTAT_THREADS must be a positive integer, got {env!r}") from None
-    return os.cpu_count() or 1
+    cores = os.cpu_count() or 1
+    return cores if cores > 2 else 1
 
 
 class _Kernel:
@@ -59,8 +69,8 @@ class _Kernel:
         """``hot``: evaluated on every step's path, so compiled with :data:`~hydrostat.fe.jit.HOT_CFLAGS`."""
         self.n = n
         # compile the one-element kernel (its cache entry serves every mesh size), map at run time;
-        # elements are independent, so the map runs on all cores (measured: assembly 24 → 17 ms
-        # for 768 hexes on two cores); HYDROSTAT_THREADS=1 keeps it serial (e.g. in parallel sweeps)
+        # elements are independent, so the map can run on threads (kernel_threads: HYDROSTAT_THREADS=1 keeps
+        # it serial, e.g. in parallel sweeps), when the call is big enough to pay for them
         threads = kernel_threads()
         fn, instructions = _compiled(factory, key, jit, HOT_CFLAGS if hot else CFLAGS)
         if threads > 1 and n >= 4 * threads and n * instructions >= THREADED_MIN_INSTRUCTIONS:

@@ -24,3 +24,18 @@ def test_heavy_maps_run_on_threads_light_ones_serially_with_identical_results(mo
     np.testing.assert_array_equal(a.f, b.f)
     fa, fb = threaded.fibres(x), serial.fibres(x)
     np.testing.assert_array_equal(fa.Ka, fb.Ka)
+
+
+def test_kernel_threads_default_to_serial_on_two_cores_and_all_cores_above(monkeypatch):
+    import pytest
+
+    monkeypatch.delenv("HYDROSTAT_THREADS", raising=False)
+    monkeypatch.setattr(assembly.os, "cpu_count", lambda: 2)
+    assert assembly.kernel_threads() == 1
+    monkeypatch.setattr(assembly.os, "cpu_count", lambda: 8)
+    assert assembly.kernel_threads() == 8
+    monkeypatch.setenv("HYDROSTAT_THREADS", "2")
+    assert assembly.kernel_threads() == 2
+    monkeypatch.setenv("HYDROSTAT_THREADS", "many")
+    with pytest.raises(ValueError, match="HYDROSTAT_THREADS"):
+        assembly.kernel_threads()
