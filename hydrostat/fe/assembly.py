@@ -46,11 +46,13 @@ def kernel_threads() -> int:
     than two, else one.
 
     Why not two of two: the map's threads wake an idle core for every call, and the rest of a step
-    (scatters, PARDISO on one thread, the QP) is serial. On the two-core machine, in interleaved runs of
-    the controlled step (100 steps of protrusion, same process), serial maps were faster at idle: 740 hexes
-    30.9 against 32.7 ms, 960 hexes 44.8 against 48.0 ms, the 5920-hex refined tongue's assembly 66.5
-    against 67.9 ms; and beside a busy process 31.8 against 34.8 ms, results bit-identical. The same
-    kernel timed alone, call after call, is 1.5× faster on two threads: the gain is lost in the loop.
+    (scatters, PARDISO on one thread, the QP) is serial, so the second core is rarely free when the map
+    needs it. On the two-core machine, interleaved runs of the controlled step (protrusion on the 740-hex
+    tongue, same process, results bit-identical), serial against two threads: at idle 33.1 against 32.2 and
+    35.1 against 34.8 ms (lateral bending) in one window, 30.9 against 32.7 ms in another; beside one busy
+    process 31.6 against 33.2 ms; beside two 47.6 against 60.3 ms. The 5920-hex refined tongue's assembly:
+    66.5 against 67.9 ms. Timed alone, call after call, the hex map is 1.5× faster on two threads; in the
+    loop that gain is gone, and under load it turns into a loss.
     """
     env = os.environ.get("HYDROSTAT_THREADS", "").strip()
     if env:
