@@ -234,8 +234,9 @@ class LinearisedStep:
         multipliers; x₀ (n + c,) solves the step at a = 0 and column j of H
         (n + c, m) the right-hand side (h A(q) e_j, 0). One multi-right-hand-side
         solve with this step's factorisation: m + 1 back-solves. ``refine=False``
-        skips the solver's iterative refinement (relative error ~δ = 1e-8, the
-        regularisation of :class:`~hydrostat.fe.linsolve.SaddlePoint`): enough for
+        skips the solver's iterative refinement (relative error from the regularisation
+        δ = 1e-8 of :class:`~hydrostat.fe.linsolve.SaddlePoint` times the constraints'
+        conditioning: 2e-7 measured on the 740-hex tongue, 1e-7 on the beam): enough for
         choosing a when the step's solution x₀ + H a is refined afterwards, as
         :meth:`Simulator.guarded` does. Computed once per step and ``refine``: the
         controllers and the terms' step data share it.
