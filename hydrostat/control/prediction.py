@@ -40,9 +40,11 @@ def step_response(ls: LinearisedStep, sensitive: bool = False) -> tuple[np.ndarr
     step (protrusion, interleaved runs: the "h" phase 14.6 → 5.6 ms before PARDISO's own refinement was
     switched off; tracked positions moved by 1.3e-11 m RMS). ``sensitive`` is for problems with per-step
     data (:class:`~hydrostat.control.stiffness.StiffnessTarget`): a stiffness constraint held near the
-    posture's stability limit amplifies a perturbation of the activations ~10× per step, and the 2e-7 of
-    the unrefined response sufficed to drive the built-in tongue unstable within 28 steps where the refined
-    one holds it (tests/control/test_stiffness.py).
+    posture's stability limit amplifies a perturbation of the activations ~3× per step on average (10× in
+    bursts; built-in tongue, x-stiffness at 0.9 of its maximum: 5e-11 at step 6, 8e-3 at step 22), so the
+    unrefined response's 2e-7 makes the run differ at O(1e-2) within ~15 steps (in one build the tongue went
+    statically unstable at step 28), while from the refined response's rounding-level error that takes ~15
+    steps more (tests/control/test_stiffness.py).
     """
     return ls.activation_response(refine=sensitive)
 
