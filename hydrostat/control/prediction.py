@@ -42,9 +42,9 @@ def step_response(ls: LinearisedStep, sensitive: bool = False) -> tuple[np.ndarr
     data (:class:`~hydrostat.control.stiffness.StiffnessTarget`): a stiffness constraint held near the
     posture's stability limit amplifies a perturbation of the activations ~3× per step on average (10× in
     bursts; built-in tongue, x-stiffness at 0.9 of its maximum: 5e-11 at step 6, 8e-3 at step 22), so the
-    unrefined response's 2e-7 makes the run differ at O(1e-2) within ~15 steps (in one build the tongue went
-    statically unstable at step 28), while from the refined response's rounding-level error that takes ~15
-    steps more (tests/control/test_stiffness.py).
+    unrefined response's 2e-7 makes the run differ at O(1e-2) within ~10 steps (in one build the tongue went
+    statically unstable at step 28), while from the refined response's rounding-level error (1e-16) that
+    takes ~18 steps more (tests/control/test_stiffness.py).
     """
     return ls.activation_response(refine=sensitive)
 
