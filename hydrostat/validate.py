@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import os
 from typing import Iterable
 
 import numpy as np
@@ -70,6 +71,20 @@ def integer(name: str, value, meaning: str = "", *, minimum: int | None = None, 
               (f" and ≤ {maximum}" if maximum is not None else "")
         raise ParameterError(name, value, rng, meaning)
     return int(value)
+
+
+def environment_integer(variable: str, meaning: str = "", *, minimum: int | None = None) -> int | None:
+    """The environment variable ``variable`` as an integer ≥ ``minimum``, or None when it is unset or empty."""
+    raw = os.environ.get(variable, "").strip()
+    if not raw:
+        return None
+    name = f"${variable}"
+    try:
+        value = int(raw)
+    except ValueError:
+        raise ParameterError(name, raw, "an integer" + (f" ≥ {minimum}" if minimum is not None else ""),
+                             meaning) from None
+    return integer(name, value, meaning, minimum=minimum)
 
 
 def choice(name: str, value, options: Iterable[str], meaning: str = "") -> str:

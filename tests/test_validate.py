@@ -62,3 +62,16 @@ def test_reals_names_the_first_bad_entry():
 def test_choice_lists_the_options():
     with pytest.raises(ParameterError, match="'cost', 'constraint'"):
         validate.choice("mode", "soft", ("cost", "constraint"))
+
+
+def test_environment_integer_names_the_variable(monkeypatch):
+    from hydrostat import validate as v
+
+    monkeypatch.delenv("HYDROSTAT_PROBE", raising=False)
+    assert v.environment_integer("HYDROSTAT_PROBE", minimum=1) is None
+    monkeypatch.setenv("HYDROSTAT_PROBE", " 3 ")
+    assert v.environment_integer("HYDROSTAT_PROBE", minimum=1) == 3
+    for bad in ("three", "0", "2.5", "nan"):
+        monkeypatch.setenv("HYDROSTAT_PROBE", bad)
+        with pytest.raises(v.ParameterError, match=r"\$HYDROSTAT_PROBE"):
+            v.environment_integer("HYDROSTAT_PROBE", minimum=1)

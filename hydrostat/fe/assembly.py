@@ -54,12 +54,11 @@ def kernel_threads() -> int:
     66.5 against 67.9 ms. Timed alone, call after call, the hex map is 1.5× faster on two threads; in the
     loop that gain is gone, and under load it turns into a loss.
     """
-    env = os.environ.get("HYDROSTAT_THREADS", "").strip()
-    if env:
-        try:
-            return max(1, int(env))
-        except ValueError:
-            raise ValueError(f"HYDROSTAT_THREADS must be a positive integer, got {env!r}") from None
+    from ..validate import environment_integer
+
+    env = environment_integer("HYDROSTAT_THREADS", "threads of the element and segment kernels")
+    if env is not None:
+        return max(1, env)
     cores = os.cpu_count() or 1
     return cores if cores > 2 else 1
 

@@ -166,6 +166,10 @@ class PardisoCholesky(SPDSolver):
     def __init__(self, threads: int | None = None):
         import pypardiso  # noqa: F401  (raises ImportError when absent)
 
+        if threads is not None:
+            from ..validate import integer
+
+            threads = integer("threads", threads, "MKL threads of PARDISO (None: by size)", minimum=1)
         self.requested_threads = threads
         """MKL threads for every phase of this solver; None: by size (:meth:`_threads_for`) or
         $PARDISO_THREADS."""
@@ -200,17 +204,13 @@ class PardisoCholesky(SPDSolver):
         1.4 ms, 12 columns 1.6 against 2.9 ms; its refinement once (19k², 714k, 7.4 Gflop) factor 223 against
         149 ms. At load 1.7 the small systems' factor 9 against 16 ms and the refined 246 against 350 ms.
         """
-        env = os.environ.get("PARDISO_THREADS", "").strip()
-        if env:
-            try:
-                k = int(env)
-            except ValueError:
-                k = 0
-            if k < 1:
-                raise HydrostatError(f"PARDISO_THREADS must be a positive integer, got {env!r}")
-            return k
+        from ..validate import environment_integer
+
+        env = environment_integer("PARDISO_THREADS", "MKL threads of PARDISO", minimum=1)
+        if env is not None:
+            return env
         if self.requested_threads is not None:
-            return int(self.requested_threads)
+            return self.requested_threads
         return 1 if upper.nnz < self.SERIAL_BELOW_NNZ else int(self.ps.libmkl.MKL_Get_Max_Threads())
 
     def _phase(self, phase: int, A, B) -> np.ndarray:

@@ -195,6 +195,12 @@ def test_pardiso_threads_by_size_and_a_new_count_gets_a_new_factor(rng, monkeypa
     s3 = make_solver("pardiso", n=n)
     s3.factorize(A)
     assert s3.inner.threads == 1
-    monkeypatch.setenv("PARDISO_THREADS", "two")
-    with pytest.raises(HydrostatError, match="PARDISO_THREADS"):
-        make_solver("pardiso", n=n).factorize(A)
+    for bad in ("two", "0", "-1", "1.5"):
+        monkeypatch.setenv("PARDISO_THREADS", bad)
+        with pytest.raises(HydrostatError, match="PARDISO_THREADS"):
+            make_solver("pardiso", n=n).factorize(A)
+    monkeypatch.delenv("PARDISO_THREADS")
+    for bad in (0, -2, 1.5, float("nan"), True):
+        with pytest.raises(HydrostatError, match="threads"):
+            linsolve.PardisoCholesky(threads=bad)
+    assert linsolve.PardisoCholesky(threads=2).requested_threads == 2
