@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import resource
 import time
 from pathlib import Path
@@ -25,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from hydrostat.output.io import write_json
+from hydrostat.output.provenance import machine
 from hydrostat.fe.step import Simulator, StepSettings
 from hydrostat.control.timing import factorisation_ms
 from problems.beam import beam
@@ -111,9 +111,7 @@ def main():
     print(f"paper (ArtiSynth, {PAPER['cpu']}): {PAPER['forward_ms']:.0f} ms/step at {PAPER['dof']} DOF")
     write_json(Path(args.out), {
         "meshes": meshes, "growth": growths, "paper": PAPER, "linear_solver": args.linear_solver,
-        "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-                    "python": platform.python_version(),
-                    "load_average_1_5_15min": {"start": list(load_start), "end": list(os.getloadavg())}},
+        "machine": machine(load_start),
     })
 
 

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import time
 import warnings
 from pathlib import Path
@@ -41,6 +40,7 @@ from hydrostat.control.prediction import horizon_response
 from hydrostat.control.qp import QP_SOLVERS, _OPTIONS, _silenced_stdout
 from hydrostat.fe.step import Simulator
 from hydrostat.output.io import write_json
+from hydrostat.output.provenance import machine
 
 
 def _setup(name, artisynth):
@@ -188,8 +188,7 @@ def main():
 def _write(path, rows, forms):
     write_json(Path(path), {
         "per_step": rows, "formulations": forms,
-        "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-                    "python": platform.python_version(), "note": "shared machine: compare rows of one run"},
+        "machine": machine(note="shared machine: compare rows of one run"),
     })
 
 

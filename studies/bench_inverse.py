@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import time
 import warnings
 from pathlib import Path
@@ -41,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from hydrostat.output.io import write_json
+from hydrostat.output.provenance import machine
 from hydrostat.output.run import replay, track
 from hydrostat.fe.step import Simulator
 from hydrostat.control.timing import factorisation_ms
@@ -128,9 +128,7 @@ def main():
             print(f"growth {small['hexes']} → {large['hexes']} hexes, m = {m}: total ∝ n^{growth[-1]['total_exponent']:.2f}")
     write_json(Path(args.out), {
         "cases": rows, "growth": growth, "paper": PAPER,
-        "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-                    "python": platform.python_version(),
-                    "load_average_1_5_15min": {"start": list(load_start), "end": list(os.getloadavg())}},
+        "machine": machine(load_start),
     })
 
 

@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 import time
 import warnings
@@ -54,6 +53,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from hydrostat.fe.linsolve import make_solver
+from hydrostat.output.provenance import machine
 
 TASKS = ("protrusion", "upward-bending", "left-lateral-bending")
 AGES = (1, 2, 5, 10)
@@ -783,10 +783,8 @@ def main(argv=None):
         "tolerance": TOL, "ages": args.ages,
         "cases": compact([{**c, "steps": to_table(c["steps"])} for c in cases]),
         "command": " ".join(["python studies/factor_reuse.py", *(argv if argv is not None else sys.argv[1:])]),
-        "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-                    "python": platform.python_version(),
-                    "threads": {k: os.environ.get(k) for k in ("HYDROSTAT_THREADS", "MKL_NUM_THREADS")},
-                    "load_average_1_5_15min": {"start": list(load_start), "end": list(os.getloadavg())}}})
+        "machine": machine(load_start, threads={k: os.environ.get(k) for k in ("HYDROSTAT_THREADS",
+                                                                                "MKL_NUM_THREADS")})})
     figure(cases, out / "factor_reuse.png")
 
 

@@ -124,3 +124,17 @@ def canonical(obj):
     from .io import _plain
 
     return json.loads(json.dumps(obj, default=_plain))
+
+
+def machine(load_start: tuple | None = None, **extra) -> dict:
+    """What a benchmark's JSON records of the machine it ran on: CPU, cores, Python, and with
+    ``load_start`` (``os.getloadavg()`` when the run began) the 1/5/15-minute load at its start and end."""
+    import os
+    import platform
+
+    out = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+           "python": platform.python_version(), **extra}
+    if load_start is not None:
+        out["load_average_1_5_15min"] = {"start": list(load_start), "end": list(os.getloadavg())}
+    return out
+
