@@ -226,7 +226,8 @@ def cmd_track(args) -> int:
     out = _out_dir(args.out if args.out else Path("out") / f"{task.name}_{model.name}{suffix}")
     h = _opt_h(args.h, task.duration)
     _require_plausible(model, task, allow_free=args.allow_free)
-    sim = Simulator(model, StepSettings(h=h, linear_solver=args.linear_solver, integrator=args.integrator))
+    sim = Simulator(model, StepSettings(h=h, linear_solver=args.linear_solver, integrator=args.integrator,
+                                        step_matrix=args.step_matrix))
     values = {**controller_defaults(model), **{k: x for k, x in chosen.items() if x is not None}}
     if feedback != "default":
         values["feedback_time"] = feedback
@@ -492,6 +493,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--integrator", choices=("linearised", "implicit"), default="linearised",
                    help="the plant's step: the paper's linearised step, or the implicit residual solved to "
                         "tolerance (the map `hydrostat optimise` optimises, so the two score alike)")
+    s.add_argument("--step-matrix", choices=("current", "lagged"), default="current",
+                   help="the step matrix of the step's own state, or of the previous step's, factorised on a "
+                        "second thread while that step finishes (faster; its difference is measured in "
+                        "results/lagged_step/)")
     s.add_argument("--out", default=None, help="run directory (default out/TASK_MODEL)")
     s.add_argument("--horizon", default=None, metavar="N",
                    help="receding horizon of N steps (stage-wise position targets; default: the local controller)")

@@ -21,13 +21,19 @@ over the run (first step excluded: one-off symbolic analysis) of
   ``total_over_factorisation`` = total_ms / factorisation_ms, a figure that
   depends little on the machine;
 
+Each case runs with each ``--step-matrices`` (``step_matrix`` in its row): ``current``, the step's own
+matrix, and ``lagged``, the previous step's, factorised on a second thread while that step finishes
+(:mod:`hydrostat.fe.lagged`); a lagged row's ``tracking_vs_current_rms_m`` is the RMS distance of its
+target points from the current-matrix run's (what the lag changes; results/lagged_step/ sets it beside
+the step's own discretisation error).
+
 The phases are those of :mod:`hydrostat.control.timing` (what ``hydrostat track
 --profile`` prints). ``artisynth-refined`` is the ArtiSynth tongue refined
 once (5920 hexes, ``refine=1``), run for ``--refined-steps`` steps; the
 ``growth`` entries give the exponent p of total ∝ hexes^p between the two.
 
 Writes results/bench_inverse.json. Usage:
-python studies/bench_inverse.py [--artisynth PATH] [--models artisynth artisynth-refined tongue]
+python studies/bench_inverse.py [--artisynth PATH] [--models artisynth artisynth-refined tongue] [--step-matrices current lagged]
 """
 from __future__ import annotations
 
@@ -42,7 +48,7 @@ import numpy as np
 from hydrostat.output.io import write_json
 from hydrostat.output.provenance import machine
 from hydrostat.output.run import replay, track
-from hydrostat.fe.step import Simulator
+from hydrostat.fe.step import Simulator, StepSettings
 from hydrostat.control.timing import factorisation_ms
 
 PAPER = {"forward_ms": 104.0, "controller_ms": {"11": 386.0, "22": 643.0}, "dof": 2493,
@@ -50,7 +56,8 @@ PAPER = {"forward_ms": 104.0, "controller_ms": {"11": 386.0, "22": 643.0}, "dof"
 CASES = {11: "protrusion", 22: "left-lateral-bending"}
 
 
-def run_case(name: str, m: int, artisynth: str | None, steps: int | None = None) -> dict:
+def run_case(name: str, m: int, artisynth: str | None, steps: int | None = None,
+             step_matrix: str = "current") -> dict:
     from problems import get_model_with_exciters, model_spec
     from problems.tasks import TASK_EXCITERS, get_task
 
@@ -59,13 +66,15 @@ def run_case(name: str, m: int, artisynth: str | None, steps: int | None = None)
     options = {"refine": 1} if refined else {}
     model = get_model_with_exciters(model_spec(base, artisynth), TASK_EXCITERS[task_name], **options)
     task = get_task(task_name, model, data_dir=artisynth if base == "artisynth" else None)
-    sim = Simulator(model)
+    settings = StepSettings(step_matrix=step_matrix)
+    sim = Simulator(model, settings)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         rec = track(sim, task, progress=True, frames=False, steps=steps)
+    sim.wait_for_factorisation()  # a lagged run's worker must not share the machine with the timing below
     factor = factorisation_ms(sim.last_step)
     # the forward step with the same activations, timed step by step
-    fwd = Simulator(model, discretisation=sim.disc)
+    fwd = Simulator(model, settings, discretisation=sim.disc)
     times = []
     untimed = fwd.step
 
@@ -77,10 +86,11 @@ def run_case(name: str, m: int, artisynth: str | None, steps: int | None = None)
 
     fwd.step = timed_step
     replay(fwd, rec)
+    fwd.wait_for_factorisation()
     t = rec.median_timings()
     forward = float(np.median(times[1:])) * 1e3
     return {
-        "model": name, "model_name": model.name, "task": task_name, "activations": m,
+        "model": name, "model_name": model.name, "task": task_name, "activations": m, "step_matrix": step_matrix,
         "dof": sim.disc.n, "hexes": model.mesh.n_elements, "steps": rec.n_steps,
         "forward_ms": forward, "h_ms": t["h"], "qp_ms": t["qp"], "total_ms": t["total"],
         "assembly_ms": t["assembly"], "factor_ms": t["factor"], "finish_ms": t["finish"],
@@ -90,6 +100,7 @@ def run_case(name: str, m: int, artisynth: str | None, steps: int | None = None)
         "realtime_factor": t["total"] / (rec.h * 1e3),
         "rms_tip_error_m": rec.rms_tip_error,
         "solvers_used": sorted(set(rec.solvers)),
+        "_actual": np.array(rec.actual),
     }
 
 
@@ -98,6 +109,9 @@ def main():
     p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
     p.add_argument("--models", nargs="*", default=["artisynth", "artisynth-refined", "tongue"])
     p.add_argument("--refined-steps", type=int, default=30, help="steps of the refined tongue's runs")
+    p.add_argument("--step-matrices", nargs="+", default=["current", "lagged"], choices=["current", "lagged"],
+                   help="StepSettings.step_matrix of the runs (lagged: the previous step's matrix, "
+                        "factorised on a second thread; results/lagged_step/)")
     p.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results" / "bench_inverse.json"))
     args = p.parse_args()
     load_start = os.getloadavg()
@@ -107,27 +121,34 @@ def main():
             print("skipping the ArtiSynth tongue: pass --artisynth PATH or set HYDROSTAT_ARTISYNTH_DIR")
             continue
         for m in (11, 22):
-            r = run_case(name, m, args.artisynth, args.refined_steps if name.endswith("-refined") else None)
-            rows.append(r)
-            print(f"{r['model_name']:36s} m={m:2d} {r['dof']:5d} DOF: forward {r['forward_ms']:6.1f}  "
-                  f"H {r['h_ms']:5.1f}  QP {r['qp_ms']:5.2f}  total {r['total_ms']:6.1f} ms/step  "
-                  f"controller/forward {r['controller_over_forward']:.2f}  real time ×{r['realtime_factor']:.1f}  "
-                  f"total/factorisation {r['total_over_factorisation']:.2f}", flush=True)
+            for step_matrix in args.step_matrices:
+                r = run_case(name, m, args.artisynth, args.refined_steps if name.endswith("-refined") else None,
+                             step_matrix)
+                current = [c for c in rows if (c["model"], c["activations"], c["step_matrix"]) == (name, m, "current")]
+                if step_matrix != "current" and current:
+                    d = np.linalg.norm((r["_actual"] - current[0]["_actual"]).reshape(len(r["_actual"]), -1, 3), axis=2)
+                    r["tracking_vs_current_rms_m"] = float(np.sqrt((d ** 2).mean()))
+                rows.append(r)
+                print(f"{r['model_name']:36s} m={m:2d} {step_matrix:7s} {r['dof']:5d} DOF: forward {r['forward_ms']:6.1f}  "
+                      f"H {r['h_ms']:5.1f}  QP {r['qp_ms']:5.2f}  total {r['total_ms']:6.1f} ms/step  "
+                      f"controller/forward {r['controller_over_forward']:.2f}  real time ×{r['realtime_factor']:.1f}  "
+                      f"total/factorisation {r['total_over_factorisation']:.2f}", flush=True)
     print(f"paper ({PAPER['cpu']}, {PAPER['dof']} DOF): forward {PAPER['forward_ms']:.0f} ms, controller "
           f"{PAPER['controller_ms']['11']:.0f} ms (11) / {PAPER['controller_ms']['22']:.0f} ms (22): "
           f"controller/forward 3.7 / 6.2, real time ×{(104 + 386) / 10:.0f} / ×{(104 + 643) / 10:.0f}")
     growth = []
-    for m in (11, 22):
-        pair = [r for r in rows if r["activations"] == m and r["model"] in ("artisynth", "artisynth-refined")]
+    for m, step_matrix in ((m, sm) for m in (11, 22) for sm in args.step_matrices):
+        pair = [r for r in rows if r["activations"] == m and r["model"] in ("artisynth", "artisynth-refined")
+                and r["step_matrix"] == step_matrix]
         if len(pair) == 2:
             small, large = sorted(pair, key=lambda r: r["hexes"])
             ratio = np.log(large["hexes"] / small["hexes"])
-            growth.append({"activations": m, "hexes": [small["hexes"], large["hexes"]],
+            growth.append({"activations": m, "step_matrix": step_matrix, "hexes": [small["hexes"], large["hexes"]],
                            **{f"{k}_exponent": float(np.log(large[f"{k}_ms"] / small[f"{k}_ms"]) / ratio)
                               for k in ("total", "forward", "assembly", "factor", "h", "finish")}})
-            print(f"growth {small['hexes']} → {large['hexes']} hexes, m = {m}: total ∝ n^{growth[-1]['total_exponent']:.2f}")
+            print(f"growth {small['hexes']} → {large['hexes']} hexes, m = {m}, {step_matrix}: total ∝ n^{growth[-1]['total_exponent']:.2f}")
     write_json(Path(args.out), {
-        "cases": rows, "growth": growth, "paper": PAPER,
+        "cases": [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows], "growth": growth, "paper": PAPER,
         "machine": machine(load_start),
     })
 

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -282,12 +283,14 @@ class SplitKKT:
         self.n = H_upper.shape[0]
         self.shape = (self.n + G.shape[0],) * 2
         self.H_diag = H_upper.diagonal()
+        # the transposes once (CSC views of the same arrays): each product would otherwise build them anew
+        self._HT, self._GT = H_upper.T, G.T
 
     def __matmul__(self, X):
         n, H, G = self.n, self.H_upper, self.G
         X1, X2 = X[:n], X[n:]
         d = self.H_diag if X.ndim == 1 else self.H_diag[:, None]
-        top = H @ X1 + H.T @ X1 - d * X1 + G.T @ X2
+        top = H @ X1 + self._HT @ X1 - d * X1 + self._GT @ X2
         return np.concatenate([top, G @ X1])
 
     def inf_norm(self) -> float:
@@ -312,6 +315,18 @@ def _same_pattern(pattern, A) -> bool:
     indptr, indices = pattern
     return indptr.shape == A.indptr.shape and indices.shape == A.indices.shape and \
         np.array_equal(indptr, A.indptr) and np.array_equal(indices, A.indices)
+
+
+class PreparedSplit(NamedTuple):
+    """A KKT matrix ready for its inner factorisation (:meth:`SaddlePoint.prepare_split`)."""
+
+    P: sp.csr_matrix
+    """Upper triangle of P = H + Gᵀ D⁻¹ G."""
+    G: sp.csr_matrix
+    w: np.ndarray
+    """D⁻¹, one weight per constraint row."""
+    A: SplitKKT
+    """The true KKT matrix that refinement runs against."""
 
 
 class SaddlePoint(LinearSolver):
@@ -357,6 +372,12 @@ class SaddlePoint(LinearSolver):
         G (CSR, or None without constraints), never assembled: ``gram(w)`` is the data of the upper
         triangle of Gᵀ diag(w) G in H_upper's pattern (the caller knows G's structure; an element's volume
         gradient pairs fall on its own stiffness block). Refinement then runs against :class:`SplitKKT`."""
+        self.factorize_prepared(self.prepare_split(H_upper, G, gram))
+
+    def prepare_split(self, H_upper: sp.csr_matrix, G: sp.csr_matrix | None, gram) -> "PreparedSplit":
+        """The checks and the assembly of P = H + Gᵀ D⁻¹ G of :meth:`factorize_split` (numpy work, done by
+        the caller's thread), without the factorisation: :meth:`factorize_prepared` does that, on
+        another thread if wished (it only calls the inner solver, which releases the GIL)."""
         if G is None:
             G = sp.csr_matrix((0, H_upper.shape[0]))
         if not (np.isfinite(H_upper.data).all() and np.isfinite(G.data).all()):
@@ -376,9 +397,14 @@ class SaddlePoint(LinearSolver):
                 raise np.linalg.LinAlgError(f"constraint row {r} of the step matrix is zero")
             w = 1.0 / D
             values = values + gram(w)
-        self.inner.factorize(sp.csr_matrix((values, H_upper.indices, H_upper.indptr), shape=H_upper.shape))
-        self.G, self.w = G, w
-        self.A, self._norm_A = A, None
+        P = sp.csr_matrix((values, H_upper.indices, H_upper.indptr), shape=H_upper.shape)
+        return PreparedSplit(P, G, w, A)
+
+    def factorize_prepared(self, prepared: "PreparedSplit") -> None:
+        """Factorise P of :meth:`prepare_split`; this solver then solves that KKT matrix."""
+        self.inner.factorize(prepared.P)
+        self.G, self.w = prepared.G, prepared.w
+        self.A, self._norm_A = prepared.A, None
 
     def _solve_regularised(self, R):
         n, G, w = self.n, self.G, self.w

@@ -63,6 +63,16 @@ class StepSettings:
     controller run on it is scored on the same map. About 2–4× the cost of a step."""
     implicit_tol: float = 1e-11
     """With ``integrator='implicit'``: the relative residual ‖R‖∞/‖rhs‖∞ every step is solved to."""
+    step_matrix: str = "current"
+    """'current': M̂ and G of the step's own state (the step above). 'lagged': the previous step's
+    matrix K_{k−1}, with the current right-hand side corrected by (K_{k−1} − K_k) x_p for the previous
+    step's solution x_p: one chord iteration from x_p on the current step's system, whose factorisation
+    then runs on a second thread while the previous step finishes, off the step's critical path
+    (:mod:`hydrostat.fe.lagged`). It differs from the current step by O(h²) per step (a product of two
+    one-step changes); the constraint iterations still drive the volumes to ``volume_tolerance``.
+    Measured on the 740-hex tongue over the reference tasks: 10–30× below the step's own discretisation
+    error (results/lagged_step/). The first step, and any step from a state set by hand, use their own
+    matrix."""
 
     def __post_init__(self):
         from .. import validate as v
@@ -84,6 +94,8 @@ class StepSettings:
                  "time integrator: the linearised step, or the implicit residual solved to implicit_tol")
         set_(self, "implicit_tol", v.positive("implicit_tol", self.implicit_tol,
              "relative residual the implicit step is solved to", maximum=1e-3))
+        v.choice("step_matrix", self.step_matrix, ("current", "lagged"),
+                 "state the step matrix M̂ is assembled at: the step's own, or the previous step's")
 
 
 @dataclass
@@ -109,6 +121,28 @@ class StepTimings:
     solve: float = 0.0
 
 
+@dataclass(frozen=True)
+class StepMatrix:
+    """The step matrix [[M̂, Gᵀ], [G, 0]] of one state, in the pieces the solvers take.
+
+    ``parts`` are :meth:`Discretisation.kkt_matrix`'s arguments; ``split`` is
+    :meth:`Discretisation.spd_parts` of them (H's upper triangle, G, the Gram callback) when the solver
+    takes those (a :class:`~hydrostat.fe.linsolve.SaddlePoint`), else None.
+    """
+
+    parts: tuple
+    split: tuple | None
+    t: float
+    """Time of the state it was assembled at."""
+
+    def factorize(self, disc: Discretisation, solver) -> None:
+        """Factorise this matrix into ``solver``, the fused SPD parts where it takes them."""
+        if self.split is not None and hasattr(solver, "factorize_split"):
+            solver.factorize_split(*self.split)
+        else:
+            solver.factorize(disc.kkt_matrix(*self.parts))
+
+
 class LinearisedStep:
     """The factorised step system at one state, reusable for many right-hand sides.
 
@@ -118,7 +152,10 @@ class LinearisedStep:
     """
 
     def __init__(self, disc: Discretisation, state: State, stiffness_activation: np.ndarray, h: float,
-                 solver, f_ext: np.ndarray | None = None, fibre_stiffness: str = "exact"):
+                 solver, f_ext: np.ndarray | None = None, fibre_stiffness: str = "exact",
+                 matrix: StepMatrix | None = None, factorised: bool = False):
+        """``matrix``: the step matrix to use instead of this state's own (a lagged step,
+        ``StepSettings.step_matrix = 'lagged'``); ``factorised``: ``solver`` holds it factorised already."""
         t0 = time.perf_counter()
         self.disc, self.state, self.h, self.f_ext = disc, state, h, f_ext
         model = disc.model
@@ -134,13 +171,15 @@ class LinearisedStep:
         self.fibre_blocks = disc.fibre_stiffness_blocks(fib, aK, nonnegative=fibre_stiffness == "nonnegative")
         hard = disc.n_constraints > 0
         dV = tissue.dV if hard else np.zeros((disc.n_elements, 24))
-        self._matrix_parts = (cM * disc.mass_diag, el_blocks, self.fibre_blocks, dV, el_scale, h * h)
-        self._matrix = None
+        parts = (cM * disc.mass_diag, el_blocks, self.fibre_blocks, dV, el_scale, h * h)
         # a solver that takes H's upper triangle and G (SaddlePoint) gets them straight from the blocks:
         # the KKT matrix and H's lower triangle are then never formed (``matrix`` builds them if asked)
-        split = disc.spd_parts(*self._matrix_parts) if hasattr(solver, "factorize_split") else None
-        self._G = None if split is None else split[1]
-        self._split = split
+        split = disc.spd_parts(*parts) if hasattr(solver, "factorize_split") else None
+        self.own_matrix = StepMatrix(parts, split, state.t)
+        """This state's step matrix (what the next step of a lagged run factorises)."""
+        self.step_matrix = self.own_matrix if matrix is None else matrix
+        """The step matrix this step solves with: its own, or the previous step's (lagged)."""
+        self._matrix = self._G = None
         # right-hand side at a = 0
         f = tissue.f + disc.scatter_full(disc.segments.max_force[:, None] * fib.fp) if disc.n_segments else tissue.f
         if f_ext is not None:
@@ -154,17 +193,46 @@ class LinearisedStep:
         rhs[: disc.n] = Mu + h * disc.reduce(f)
         if hard:
             rhs[disc.n :] = (disc.V0 - tissue.V) / h
-        self.rhs0 = rhs
+        self.rhs0 = rhs if matrix is None else rhs + self._lag_correction()
         self._A = self._rhs_activation = None
         self._responses: dict[bool, tuple[np.ndarray, np.ndarray]] = {}
         self.timings = StepTimings(assembly=time.perf_counter() - t0)
         t1 = time.perf_counter()
         self.solver = solver
-        if split is not None:
-            solver.factorize_split(*split)
-        else:
-            solver.factorize(self.matrix)
+        if not factorised:
+            self.step_matrix.factorize(disc, solver)
         self.timings.factor = time.perf_counter() - t1
+
+    def _lag_correction(self) -> np.ndarray:
+        """(K_lag − K) x_p, x_p = (u, −λ) of the state (the previous step's solution): with it on the
+        right-hand side the lagged step K_lag x = b + (K_lag − K) x_p is one chord iteration from x_p on
+        the current step's system K x = b, and differs from its solution by K_lag⁻¹ (K_lag − K)(x − x_p),
+        a product of two one-step changes (:mod:`hydrostat.fe.lagged`)."""
+        disc, st = self.disc, self.state
+        lam = st.constraint_impulse if len(st.constraint_impulse) == disc.n_constraints else np.zeros(disc.n_constraints)
+        xp = np.concatenate([disc.reduce(st.u.ravel()), -lam])
+        lag, own = self.step_matrix.split, self.own_matrix.split
+        same_plan = lag is not None and own is not None and lag[0].indptr is own[0].indptr and \
+            (own[1] is None or lag[1].indptr is own[1].indptr)
+        if not same_plan:  # (matrices from elsewhere: the two products)
+            return disc.kkt_matrix(*self.step_matrix.parts) @ xp - disc.kkt_matrix(*self.own_matrix.parts) @ xp
+        import scipy.sparse as sp
+        from .linsolve import SplitKKT
+
+        # one product with the difference: the two steps' matrices share their pattern (one plan)
+        H = own[0]
+        dH = sp.csr_matrix((lag[0].data - H.data, H.indices, H.indptr), shape=H.shape)
+        if own[1] is None:
+            dG = sp.csr_matrix((0, H.shape[0]))
+        else:
+            G = own[1]
+            dG = sp.csr_matrix((lag[1].data - G.data, G.indices, G.indptr), shape=G.shape)
+        return SplitKKT(dH, dG) @ xp
+
+    @property
+    def lagged(self) -> bool:
+        """True when the step solves with another state's matrix (``step_matrix = 'lagged'``)."""
+        return self.step_matrix is not self.own_matrix
 
     def refactorize(self, solver=None) -> None:
         """Factorise this step's matrix again, by the path the step took (the benchmarks' unit of cost).
@@ -173,26 +241,28 @@ class LinearisedStep:
         same name) instead of the step's own, which then keeps its factorisation: a study can hold the
         factorisations of several steps at once (``studies/factor_reuse.py``)."""
         solver = self.solver if solver is None else solver
-        if self._split is not None:
-            if not hasattr(solver, "factorize_split"):
-                raise HydrostatError(f"solver {solver.name!r} cannot take the step's SPD parts; pass a solver "
-                                     f"of the kind the step was made with ({self.solver.name!r})")
-            solver.factorize_split(*self._split)
-        else:
-            solver.factorize(self.matrix)
+        if self.step_matrix.split is not None and not hasattr(solver, "factorize_split"):
+            raise HydrostatError(f"solver {solver.name!r} cannot take the step's SPD parts; pass a solver "
+                                 f"of the kind the step was made with ({self.solver.name!r})")
+        self.step_matrix.factorize(self.disc, solver)
 
     @property
     def matrix(self):
-        """The step's KKT matrix [[M̂, Gᵀ], [G, 0]] (CSC; assembled on first use when the solver did not need it)."""
+        """The KKT matrix [[M̂, Gᵀ], [G, 0]] the step solves with (CSC; assembled on first use when the
+        solver did not need it)."""
         if self._matrix is None:
-            self._matrix = self.disc.kkt_matrix(*self._matrix_parts)
+            self._matrix = self.disc.kkt_matrix(*self.step_matrix.parts)
         return self._matrix
 
     @property
     def constraint_matrix(self):
-        """G (c × n, CSR): the rows of the hard constraints on the free dofs."""
+        """G (c × n, CSR): the rows of the hard constraints on the free dofs, of the matrix the step solves with."""
         if self._G is None:
-            self._G = self.matrix[self.disc.n:, : self.disc.n].tocsr()
+            split = self.step_matrix.split
+            if split is not None and split[1] is not None:
+                self._G = split[1]
+            else:
+                self._G = self.matrix[self.disc.n:, : self.disc.n].tocsr()
         return self._G
 
     def stiffness(self):
@@ -288,18 +358,34 @@ class Simulator:
         self.last_step: LinearisedStep | None = None
         self._gauss = gauss_points()[0]
         self._implicit = None
+        self._lagged = None
+        self._committed = None  # (the step, the state it committed): what a lagged factorisation is for
 
     @property
     def m(self) -> int:
         return self.disc.m
 
     def linearise(self, stiffness_activation=None, f_ext=None) -> LinearisedStep:
-        """Factorise the step system at the current state."""
+        """The step system at the current state, factorised (``step_matrix = 'lagged'``: the previous
+        step's matrix, factorised while that step finished, where there is one for this state)."""
         aK = self.state.a if stiffness_activation is None else stiffness_activation
         if len(aK) != self.m:
             aK = np.zeros(self.m)
+        if self.settings.step_matrix == "lagged":
+            if self._lagged is None:
+                from .lagged import LaggedFactorisation
+
+                self._lagged = LaggedFactorisation(self)
+            return self._lagged.linearise(self, aK, f_ext)
         return LinearisedStep(self.disc, self.state, aK, self.settings.h, self.solver, f_ext,
                               self.settings.fibre_stiffness)
+
+    def wait_for_factorisation(self) -> None:
+        """Return once a lagged run's background factorisation (of the last step's matrix, for the next
+        step) has finished: before timing something else on the machine, or handing the solvers on.
+        Nothing to wait for with ``step_matrix = 'current'``."""
+        if self._lagged is not None:
+            self._lagged.wait()
 
     def step(self, a=None, f_ext: np.ndarray | None = None, stiffness_activation=None) -> State:
         """Advance by one step with activations ``a`` (m,), default all zero.
@@ -369,6 +455,7 @@ class Simulator:
                 f"t = {good.t:.4f} s", self.steps_taken, good) from e
         self.state = new
         self.last_step = ls
+        self._committed = (ls, new)
         self.steps_taken += 1
         return new
 

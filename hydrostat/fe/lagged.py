@@ -1,0 +1,107 @@
+r"""The lagged step matrix: step k solves with the factorisation of step k − 1's matrix.
+
+With ``StepSettings.step_matrix = 'lagged'`` step k solves
+
+    K_{k−1} x = b_k + (K_{k−1} − K_k) x_p,     x = (u⁺, −λ),   x_p = (u_k, −λ_k),
+
+where K_j = [[M̂(q_j), G(q_j)ᵀ], [G(q_j), 0]] is the step matrix of state j, b_k the current step's
+right-hand side and x_p the previous step's solution (the state's velocity and constraint impulse):
+one chord iteration from x_p on the current step's system K_k x = b_k, with the previous step's
+matrix. Its solution differs from the current step's by K_{k−1}⁻¹ (K_{k−1} − K_k)(x − x_p), a product
+of two one-step changes: O(h²) relative per step against the O(h) of a step taken with the old matrix
+alone (K_{k−1} x = b_k, in which the pressure acts along the old volume gradients G(q_{k−1})ᵀ λ: that
+is as large as the step's own truncation error, first order). Under refinement of h on the beam the
+difference from the current step falls as h^1.8 and is 20–85× below the step's own error at
+h = 8…1 ms (``tests/fe/test_lagged.py``); on the tongue tasks ``studies/lagged_step.py`` measures it.
+The product (K_{k−1} − K_k) x_p costs one sparse product with the difference of the two matrices,
+which share their pattern. The constraint iterations still drive every volume to rest.
+
+Why: step k's own matrix is known as soon as its kernels have run, and is not needed until step k + 1,
+so its factorisation (P = H + Gᵀ D⁻¹ G and the numeric Cholesky) runs on a worker thread while step k
+solves, chooses its activations and finishes with the previous one. PARDISO and scipy's sparse
+products release the GIL, and the main thread rarely waits: on the two-core machine the factorisation
+leaves the critical path (measured on the 740-hex tongue, protrusion, interleaved in one process: 26.3
+against 19.5 ms per controlled step; doing P's assembly on the calling thread instead: 21.6 ms).
+
+Two solvers alternate: the one the current step solves with, and the one the worker fills. A
+factorisation is only used for the state that the step which made it committed (by identity); any
+other state (the first step, a state set by hand, a step that was not taken) is stepped with its own
+matrix, factorised at once, and that factorisation serves the next step.
+"""
+from __future__ import annotations
+
+import time
+import weakref
+from concurrent.futures import Future, ThreadPoolExecutor
+
+from .linsolve import make_solver
+from .step import LinearisedStep, StepMatrix
+
+
+class LaggedFactorisation:
+    """The two solvers and the worker thread of one :class:`~hydrostat.fe.step.Simulator`'s lagged run."""
+
+    def __init__(self, sim):
+        self._solvers = [sim.solver, make_solver(sim.settings.linear_solver, n=sim.disc.n)]
+        self._executor: ThreadPoolExecutor | None = None
+        # (the step that made it, the solver it is (being) factorised into, its matrix, the worker's Future
+        # or None when it was factorised on the calling thread)
+        self._next: tuple[LinearisedStep, object, StepMatrix, Future | None] | None = None
+        self.lagged_steps = 0
+        """Steps that solved with the previous step's factorisation (the others used their own)."""
+
+    def _worker(self) -> ThreadPoolExecutor:
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hydrostat-factor")
+            weakref.finalize(self, self._executor.shutdown, wait=False)
+        return self._executor
+
+    def _ready(self, sim) -> tuple[object, StepMatrix] | None:
+        """The factorisation made for the simulator's current state, or None; no solver is busy after it."""
+        pending, self._next = self._next, None
+        self._waited = 0.0
+        if pending is None:
+            return None
+        owner, solver, matrix, future = pending
+        if future is not None:
+            t0 = time.perf_counter()
+            try:
+                future.result()
+            except Exception:  # a matrix that failed to factorise is not used: the step factorises its own
+                return None
+            finally:
+                self._waited = time.perf_counter() - t0
+        committed = getattr(sim, "_committed", None)
+        if committed is None or committed[0] is not owner or committed[1] is not sim.state:
+            return None
+        return solver, matrix
+
+    def linearise(self, sim, stiffness_activation, f_ext) -> LinearisedStep:
+        """The step from the simulator's state with the previous step's factorised matrix (when there is
+        one for this state), its own matrix submitted to the worker for the next step.
+
+        The step's ``timings.factor`` is the time spent waiting for the worker (none in a run whose
+        steps take longer than a factorisation)."""
+        ready = self._ready(sim)
+        args = (sim.disc, sim.state, stiffness_activation, sim.settings.h)
+        kw = dict(f_ext=f_ext, fibre_stiffness=sim.settings.fibre_stiffness)
+        if ready is None:
+            solver = self._solvers[0]
+            ls = LinearisedStep(*args, solver, **kw)
+            self._next = (ls, solver, ls.own_matrix, None)
+            return ls
+        solver, matrix = ready
+        ls = LinearisedStep(*args, solver, **kw, matrix=matrix, factorised=True)
+        ls.timings.factor += self._waited
+        other = self._solvers[1] if solver is self._solvers[0] else self._solvers[0]
+        self._next = (ls, other, ls.own_matrix, self._worker().submit(ls.own_matrix.factorize, sim.disc, other))
+        self.lagged_steps += 1
+        return ls
+
+    def wait(self) -> None:
+        """Wait for the worker's factorisation, if one is running (the solvers are then all idle)."""
+        if self._next is not None and self._next[3] is not None:
+            try:
+                self._next[3].result()
+            except Exception:  # reported, if it matters, by the step that would have used it
+                pass

@@ -1,0 +1,209 @@
+r"""The lagged step matrix (issue 10, "real time"): what it saves and what it changes.
+
+``StepSettings(step_matrix='lagged')`` solves step k with step k − 1's factorised matrix and the chord
+correction (K_{k−1} − K_k) x_p on the right-hand side (:mod:`hydrostat.fe.lagged`); the factorisation
+of step k's own matrix runs on a worker thread while step k solves. This study answers, on the paper's
+three tasks:
+
+- **Time.** The controlled step's phases with the current and the lagged matrix, runs interleaved in
+  one process (``--reps`` each), medians over the steps (first excluded).
+- **Controlled result.** The target points' positions of the lagged run against the current run's
+  (RMS and max over the run), beside each run's tracking error.
+- **The forward map against the step's own error.** The current run's activations replayed open loop
+  with the current matrix, the lagged matrix, and the current matrix at h/4 (each activation held over
+  four sub-steps). ``lag`` = |x_lagged − x_current| and ``own`` = |x_current − x_{h/4}| at the target
+  points and over all nodes; ``own`` underestimates the step's error at h by the h/4 run's own
+  (×4/3 for a first-order method), so ``lag / own`` overstates the ratio a little.
+
+Writes results/lagged_step/lagged_step.json and lagged_step.png. Usage:
+python studies/lagged_step.py [--artisynth PATH] [--model artisynth|tongue|beam] [--tasks …] [--steps N] [--reps R]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from hydrostat.control.controller import TrackingController
+from hydrostat.control.timing import PHASES
+from hydrostat.fe.assembly import Discretisation
+from hydrostat.fe.step import Simulator, State, StepSettings
+from hydrostat.output.io import write_json
+from hydrostat.output.provenance import machine
+
+TASKS = ("protrusion", "upward-bending", "left-lateral-bending")
+OUT = Path(__file__).resolve().parents[1] / "results" / "lagged_step"
+
+
+def _model_and_task(model_name: str, task_name: str, artisynth: str | None):
+    from problems import get_model_with_exciters, model_spec
+    from problems.tasks import TASK_EXCITERS, get_task
+
+    model = get_model_with_exciters(model_spec(model_name, artisynth), TASK_EXCITERS[task_name])
+    task = get_task(task_name, model, data_dir=artisynth if model_name == "artisynth" else None)
+    return model, task
+
+
+def _controlled(model, disc, task, mode: str, steps: int, progress) -> dict:
+    sim = Simulator(model, StepSettings(step_matrix=mode), discretisation=disc)
+    ctl = TrackingController.for_task(sim, task)
+    actual, target, acts, timings = [], [], [], []
+    for k in range(steps):
+        cs = ctl.step(k)
+        actual.append(cs.actual), target.append(cs.target), acts.append(cs.a)
+        if k:
+            timings.append(cs.timings)
+        progress()
+    lagged = sim._lagged.lagged_steps if sim._lagged is not None else 0
+    return dict(actual=np.array(actual), target=np.array(target), a=np.array(acts), timings=timings,
+                lagged_steps=lagged, targets=ctl.targets)
+
+
+def _replay(model, disc, activations, settings: StepSettings, sub: int, targets, progress):
+    """States at the 10 ms grid, each activation held over ``sub`` sub-steps (the fibre stiffness at the
+    previous activation on the first, as the controller took it)."""
+    sim = Simulator(model, settings, discretisation=disc)
+    N = disc.n_nodes
+    sim.state = State(0.0, model.mesh.nodes.copy(), np.zeros((N, 3)), np.zeros(sim.m), np.zeros(disc.n_constraints))
+    a_prev = np.zeros(sim.m)
+    xs, points = [], []
+    for a in activations:
+        for j in range(sub):
+            sim.step(a, stiffness_activation=a_prev if j == 0 else a)
+        a_prev = a
+        xs.append(sim.state.x.copy())
+        points.append(targets.measure(sim.state.x))
+        progress()
+    return np.array(xs), np.array(points)
+
+
+def _norms(d: np.ndarray) -> dict:
+    """RMS and max over time of a difference of positions (steps, points·3 or nodes, 3)."""
+    d = d.reshape(d.shape[0], -1, 3)
+    r = np.linalg.norm(d, axis=2)
+    return {"rms_m": float(np.sqrt((r ** 2).mean())), "max_m": float(r.max())}
+
+
+def run_task(model_name: str, task_name: str, artisynth: str | None, steps: int, reps: int) -> dict:
+    from tqdm import tqdm
+
+    model, task = _model_and_task(model_name, task_name, artisynth)
+    steps = min(steps, int(round(task.duration / 0.01)))
+    disc = Discretisation(model)
+    total = 2 * reps * steps + 6 * steps
+    with tqdm(total=total, desc=f"{task_name} on {model.name}", unit="step") as bar:
+        runs = {"current": [], "lagged": []}
+        for _ in range(reps):  # interleaved: the machine's load falls on both alike
+            for mode in runs:
+                runs[mode].append(_controlled(model, disc, task, mode, steps, bar.update))
+        cur, lag = runs["current"][-1], runs["lagged"][-1]
+        targets = cur["targets"]
+        h = StepSettings().h
+        x_cur, p_cur = _replay(model, disc, cur["a"], StepSettings(), 1, targets, bar.update)
+        x_lag, p_lag = _replay(model, disc, cur["a"], StepSettings(step_matrix="lagged"), 1, targets, bar.update)
+        x_ref, p_ref = _replay(model, disc, cur["a"], StepSettings(h=h / 4), 4, targets, bar.update)
+    phases = {}
+    for mode, rs in runs.items():
+        rows = [t for r in rs for t in r["timings"]]
+        phases[mode] = {k: float(np.median([t[k] for t in rows])) for k in (*PHASES, "total")}
+    lag_points, own_points = _norms(p_lag - p_cur), _norms(p_cur - p_ref)
+    return {
+        "model": model.name, "task": task_name, "steps": steps, "hexes": int(disc.n_elements), "dof": int(disc.n),
+        "activations": int(disc.m), "reps": reps, "phases_ms": phases,
+        "speed_up": phases["current"]["total"] / phases["lagged"]["total"],
+        "lagged_steps": lag["lagged_steps"],
+        "controlled": {
+            "lagged_vs_current": _norms(lag["actual"] - cur["actual"]),
+            "tracking_error_current": _norms(cur["actual"] - cur["target"]),
+            "tracking_error_lagged": _norms(lag["actual"] - lag["target"]),
+        },
+        "open_loop": {
+            "lag_points": lag_points, "own_points": own_points,
+            "lag_nodes": _norms(x_lag - x_cur), "own_nodes": _norms(x_cur - x_ref),
+            "lag_over_own_rms": lag_points["rms_m"] / own_points["rms_m"],
+        },
+        "_series": {"lag": np.linalg.norm((p_lag - p_cur).reshape(steps, -1, 3), axis=2).max(axis=1),
+                    "own": np.linalg.norm((p_cur - p_ref).reshape(steps, -1, 3), axis=2).max(axis=1),
+                    "controlled": np.linalg.norm((lag["actual"] - cur["actual"]).reshape(steps, -1, 3),
+                                                 axis=2).max(axis=1),
+                    "tracking": np.linalg.norm((cur["actual"] - cur["target"]).reshape(steps, -1, 3),
+                                               axis=2).max(axis=1)},
+    }
+
+
+def figure(results: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(results)
+    fig, axes = plt.subplots(2, n, figsize=(4.2 * n, 6.4), squeeze=False)
+    for j, r in enumerate(results):
+        s = r["_series"]
+        t = 0.01 * np.arange(1, len(s["lag"]) + 1)
+        ax = axes[0, j]
+        ax.semilogy(t, s["own"], label="step's own error (h against h/4)", color="C3")
+        ax.semilogy(t, s["lag"], label="lagged − current, open loop", color="C0")
+        ax.semilogy(t, s["controlled"], label="lagged − current, controlled", color="C0", ls="--")
+        ax.semilogy(t, s["tracking"], label="tracking error (current)", color="0.6", ls=":")
+        ax.set_title(f"{r['task']} ({r['activations']} exciters)")
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel("max over target points (m)")
+        if j == 0:
+            ax.legend(fontsize=7)
+        ax = axes[1, j]
+        bottom = np.zeros(2)
+        for k, phase in enumerate(PHASES):
+            v = np.array([r["phases_ms"][m][phase] for m in ("current", "lagged")])
+            ax.bar(["current", "lagged"], v, bottom=bottom, label=phase, color=f"C{k}")
+            bottom += v
+        for i, m in enumerate(("current", "lagged")):
+            ax.text(i, r["phases_ms"][m]["total"] + 0.3, f"{r['phases_ms'][m]['total']:.1f} ms", ha="center")
+        ax.set_ylabel("controlled step, median (ms)")
+        ax.set_ylim(0, 1.2 * max(r["phases_ms"][m]["total"] for m in ("current", "lagged")))
+        if j == 0:
+            ax.legend(fontsize=7, loc="lower right")
+    fig.suptitle(f"Lagged step matrix on {results[0]['model']} ({results[0]['hexes']} hexes)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def main(argv=None) -> list[dict]:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
+    p.add_argument("--model", default=None, help="artisynth (default when its data are given), tongue or beam")
+    p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
+    p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--reps", type=int, default=2)
+    p.add_argument("--out", type=Path, default=OUT)
+    args = p.parse_args(argv)
+    from hydrostat import validate as v
+
+    v.integer("--steps", args.steps, "steps per task", minimum=2)
+    v.integer("--reps", args.reps, "interleaved controlled runs per mode", minimum=1)
+    model = args.model or ("artisynth" if args.artisynth else "tongue")
+    load_start = os.getloadavg()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        results = [run_task(model, t, args.artisynth, args.steps, args.reps) for t in args.tasks]
+    args.out.mkdir(parents=True, exist_ok=True)
+    figure(results, args.out / "lagged_step.png")
+    write_json(args.out / "lagged_step.json", {
+        "cases": [{k: x for k, x in r.items() if not k.startswith("_")} for r in results],
+        "machine": machine(load_start)})
+    for r in results:
+        ph = r["phases_ms"]
+        o = r["open_loop"]
+        print(f"{r['task']:22s} step {ph['current']['total']:.1f} → {ph['lagged']['total']:.1f} ms  "
+              f"controlled Δ RMS {r['controlled']['lagged_vs_current']['rms_m']:.2e} m  "
+              f"open loop lag {o['lag_points']['rms_m']:.2e} vs own {o['own_points']['rms_m']:.2e} m", flush=True)
+    return results
+
+
+if __name__ == "__main__":
+    main()

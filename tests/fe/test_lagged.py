@@ -1,0 +1,169 @@
+"""hydrostat.fe.lagged: the step solved with the previous step's matrix, factorised on a worker thread."""
+import numpy as np
+import pytest
+
+from hydrostat.fe.assembly import Discretisation
+from hydrostat.fe.step import LinearisedStep, Simulator, StepSettings
+from problems.beam import beam
+
+MODEL = beam(divisions=(4, 2, 2))
+DISC = Discretisation(MODEL)
+
+
+def _plan(m: int, steps: int, h: float = 0.01) -> list[np.ndarray]:
+    """A smooth activation ramp of every exciter (different rates), sampled at the steps' midpoints."""
+    rates = np.linspace(0.5, 1.5, m)
+    return [np.clip(0.4 * rates * np.sin(np.pi * (k + 0.5) * h / 0.2) ** 2, 0.0, 1.0) for k in range(steps)]
+
+
+def _synchronous_lagged(settings=StepSettings()) -> Simulator:
+    """A simulator that takes the lagged step by hand, on one thread: step k factorises step k − 1's matrix
+    itself (an independent construction of what the worker thread prepares)."""
+    sim = Simulator(MODEL, settings, discretisation=DISC)
+    previous = []
+
+    def linearise(stiffness_activation=None, f_ext=None):
+        aK = sim.state.a if stiffness_activation is None else stiffness_activation
+        if len(aK) != sim.m:
+            aK = np.zeros(sim.m)
+        ls = LinearisedStep(sim.disc, sim.state, aK, sim.settings.h, sim.solver, f_ext, sim.settings.fibre_stiffness,
+                            matrix=previous[0] if previous else None)
+        previous[:] = [ls.own_matrix]
+        return ls
+
+    sim.linearise = linearise
+    return sim
+
+
+def test_lagged_run_equals_the_lagged_step_taken_on_one_thread():
+    """The pipelined run (worker thread, two alternating solvers) is the W-method step to rounding: the same
+    states as a run that factorises the previous step's matrix itself before each step."""
+    plan = _plan(Simulator(MODEL, discretisation=DISC).m, 12)
+    lagged = Simulator(MODEL, StepSettings(step_matrix="lagged"), discretisation=DISC)
+    reference = _synchronous_lagged()
+    scale = 0.0
+    for a in plan:
+        s1, s2 = lagged.step(a), reference.step(a)
+        scale = max(scale, np.abs(s2.u).max())
+        np.testing.assert_allclose(s1.x, s2.x, rtol=0, atol=1e-13 * np.abs(s2.x).max())
+        np.testing.assert_allclose(s1.u, s2.u, rtol=0, atol=1e-10 * scale)
+    assert lagged._lagged.lagged_steps == len(plan) - 1  # all but the first used the previous factorisation
+    assert lagged.last_step.lagged and lagged.last_step.step_matrix.t == pytest.approx(lagged.last_step.state.t - 0.01)
+
+
+def test_the_lag_changes_the_step():
+    """The lagged matrix is another matrix: the states differ from the current-matrix run (so the test above
+    is not comparing a method with itself), by far less than the step moves."""
+    sim = Simulator(MODEL, discretisation=DISC)
+    plan = _plan(sim.m, 12)
+    lagged = Simulator(MODEL, StepSettings(step_matrix="lagged"), discretisation=DISC)
+    for a in plan:
+        sim.step(a), lagged.step(a)
+    moved = np.abs(sim.state.x - MODEL.mesh.nodes).max()
+    diff = np.abs(sim.state.x - lagged.state.x).max()
+    assert 1e-12 * moved < diff < 1e-2 * moved
+
+
+def test_first_step_and_a_state_set_by_hand_use_their_own_matrix():
+    """Without a previous step for this state (the first step; a state assigned by hand) the lagged
+    simulator steps with the state's own matrix: the current-matrix step exactly."""
+    current = Simulator(MODEL, discretisation=DISC)
+    lagged = Simulator(MODEL, StepSettings(step_matrix="lagged"), discretisation=DISC)
+    plan = _plan(current.m, 6)
+    s1, s2 = current.step(plan[0]), lagged.step(plan[0])
+    np.testing.assert_array_equal(s1.x, s2.x)
+    assert not lagged.last_step.lagged
+    for a in plan[1:4]:
+        current.step(a), lagged.step(a)
+    assert lagged.last_step.lagged
+    lagged.state = current.state.copy()  # a state the lagged run did not commit
+    s1, s2 = current.step(plan[4]), lagged.step(plan[4])
+    assert not lagged.last_step.lagged
+    np.testing.assert_allclose(s2.x, s1.x, rtol=0, atol=1e-14 * np.abs(s1.x).max())
+    lagged.step(plan[5])  # and the step after it lags again, on the hand-set state's matrix
+    assert lagged.last_step.lagged and lagged.last_step.step_matrix.t == pytest.approx(s2.t - 0.01)
+
+
+def test_a_linearisation_that_is_not_stepped_does_not_leak_into_the_next_step():
+    """A look at the step (linearise without stepping, as a study does) leaves the next step correct:
+    the factorisation made for a step that was never taken is not used."""
+    plan = _plan(Simulator(MODEL, discretisation=DISC).m, 5)
+    probe = Simulator(MODEL, StepSettings(step_matrix="lagged"), discretisation=DISC)
+    plain = Simulator(MODEL, StepSettings(step_matrix="lagged"), discretisation=DISC)
+    for a in plan[:3]:
+        probe.step(a), plain.step(a)
+    before = probe.state.copy()
+    probe.linearise(np.zeros(probe.m))  # consumes the lagged factorisation; submits its own
+    s_probe = probe.step(plan[3])
+    assert not probe.last_step.lagged  # the step falls back to its own matrix: the current-matrix step
+    current = Simulator(MODEL, discretisation=DISC)
+    current.state = before
+    s_current = current.step(plan[3])
+    np.testing.assert_allclose(s_probe.x, s_current.x, rtol=0, atol=1e-14 * np.abs(s_current.x).max())
+    plain.step(plan[3])
+    assert plain.last_step.lagged
+
+
+def test_lagged_step_meets_the_volume_tolerance():
+    """The constraint iterations drive the volumes to rest with the previous step's G as they do with the
+    current one (the same fixed point)."""
+    sim = Simulator(MODEL, StepSettings(step_matrix="lagged", volume_tolerance=1e-10), discretisation=DISC)
+    for a in _plan(sim.m, 8):
+        s = sim.step(a)
+    V = MODEL.mesh.element_volumes(s.x)
+    assert np.abs(V / DISC.V0 - 1).max() < 1e-10
+
+
+def test_step_matrix_is_validated():
+    from hydrostat.validate import ParameterError
+
+    with pytest.raises(ParameterError, match="step_matrix"):
+        StepSettings(step_matrix="previous")
+
+
+def _replay(settings: StepSettings, T: float, h: float) -> np.ndarray:
+    sim = Simulator(MODEL, settings, discretisation=DISC)
+    steps = int(round(T / h))
+    m = sim.m
+    rates = np.linspace(0.5, 1.5, m)
+    for k in range(steps):
+        t = (k + 0.5) * h
+        sim.step(np.clip(0.4 * rates * np.sin(np.pi * t / 0.2) ** 2, 0.0, 1.0))
+    return sim.state.x
+
+
+def test_lag_error_is_of_higher_order_than_the_steps_own():
+    """Under refinement of h (same smooth activation history, same end time) the lagged step's difference
+    from the current-matrix step falls as h² (one chord iteration from the previous solution: a product of
+    two one-step changes), the step's own error (against h = 0.25 ms) as h: the lag is below the
+    discretisation error and falls faster. Rates from log-log slopes over h = 8, 4, 2 ms (measured: 1.8
+    and 1.0; without the predictor correction the lag fell as h^0.8, the step's own order)."""
+    T = 0.08
+    hs = np.array([0.008, 0.004, 0.002])
+    ref = _replay(StepSettings(h=0.00025), T, 0.00025)
+    lag_diff, own_err = [], []
+    for h in hs:
+        cur = _replay(StepSettings(h=h), T, h)
+        lag = _replay(StepSettings(h=h, step_matrix="lagged"), T, h)
+        lag_diff.append(np.abs(lag - cur).max())
+        own_err.append(np.abs(cur - ref).max())
+    lag_rate = np.polyfit(np.log(hs), np.log(lag_diff), 1)[0]
+    own_rate = np.polyfit(np.log(hs), np.log(own_err), 1)[0]
+    assert 0.8 < own_rate < 1.3, own_err
+    assert lag_rate > 1.6, lag_diff
+    assert all(d < 0.1 * e for d, e in zip(lag_diff, own_err)), (lag_diff, own_err)
+
+
+def test_lagged_step_agrees_across_solvers():
+    """The lagged step is a property of the method, not of the solver: the fused SPD path (PARDISO or
+    SuperLU Cholesky on P, refined) and LU on the assembled KKT matrix (the correction then from two
+    products with the assembled matrices) take the same steps to the solvers' tolerance."""
+    runs = {}
+    for solver in ("auto", "superlu-kkt"):
+        sim = Simulator(MODEL, StepSettings(step_matrix="lagged", linear_solver=solver), discretisation=DISC)
+        for a in _plan(sim.m, 8):
+            sim.step(a)
+        assert sim.last_step.lagged
+        runs[solver] = sim.state
+    moved = np.abs(runs["auto"].x - MODEL.mesh.nodes).max()
+    np.testing.assert_allclose(runs["superlu-kkt"].x, runs["auto"].x, rtol=0, atol=1e-9 * moved)

@@ -1,0 +1,62 @@
+"""studies/lagged_step.py on the beam: it writes what its README reads, and its comparisons are the right ones."""
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+
+def _study():
+    name = "lagged_step_study"
+    if name not in sys.modules:
+        path = Path(__file__).resolve().parents[2] / "studies" / "lagged_step.py"
+        spec = importlib.util.spec_from_file_location(name, path)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        spec.loader.exec_module(mod)
+    return sys.modules[name]
+
+
+@pytest.fixture(scope="module")
+def beam_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("lagged")
+    results = _study().main(["--model", "beam", "--tasks", "protrusion", "--steps", "12", "--reps", "1",
+                             "--out", str(out)])
+    return out, results[0]
+
+
+def test_writes_json_and_figure(beam_run):
+    out, _ = beam_run
+    data = json.loads((out / "lagged_step.json").read_text())
+    case = data["cases"][0]
+    assert case["steps"] == 12 and case["lagged_steps"] == 11  # every step but the first lagged
+    for mode in ("current", "lagged"):
+        assert set(case["phases_ms"][mode]) >= {"assembly", "factor", "h", "qp", "finish", "total"}
+    assert (out / "lagged_step.png").stat().st_size > 10_000
+    assert "machine" in data
+
+
+def test_the_lag_is_far_below_the_steps_own_error_and_not_zero(beam_run):
+    """The open-loop comparison is of different maps (the lag is not zero) and the lag is the smaller
+    (the beam: ~1e-3 of the step's own error over 12 steps)."""
+    _, r = beam_run
+    o = r["open_loop"]
+    assert 0 < o["lag_points"]["rms_m"] < 0.1 * o["own_points"]["rms_m"]
+    assert 0 < o["lag_nodes"]["max_m"] < 0.1 * o["own_nodes"]["max_m"]
+
+
+def test_the_replay_reproduces_the_controlled_run(beam_run):
+    """The open-loop replay with the current matrix starts where the controller did and takes its steps: the
+    replayed target points equal the controlled run's (so ``own`` and ``lag`` are about the controlled
+    movement)."""
+    study = _study()
+    from hydrostat.fe.assembly import Discretisation
+    from hydrostat.fe.step import StepSettings
+
+    model, task = study._model_and_task("beam", "protrusion", None)
+    disc = Discretisation(model)
+    run = study._controlled(model, disc, task, "current", 6, lambda: None)
+    _, points = study._replay(model, disc, run["a"], StepSettings(), 1, run["targets"], lambda: None)
+    np.testing.assert_allclose(points, run["actual"], rtol=0, atol=1e-12)
