@@ -63,12 +63,28 @@ def kernel_threads() -> int:
     return cores if cores > 2 else 1
 
 
+def simd_enabled() -> bool:
+    """Whether hot kernels run vectorised across elements (:mod:`hydrostat.fe.simd`); $HYDROSTAT_SIMD=0
+    turns it off (CasADi's map instead: the same numbers to rounding)."""
+    return os.environ.get("HYDROSTAT_SIMD", "1").strip() != "0"
+
+
 class _Kernel:
     """A mapped CasADi Function evaluated into preallocated numpy buffers."""
 
     def __init__(self, factory, key: tuple, n: int, jit: bool, hot: bool = False):
-        """``hot``: evaluated on every step's path, so compiled with :data:`~hydrostat.fe.jit.HOT_CFLAGS`."""
+        """``hot``: evaluated on every step's path, so compiled with :data:`~hydrostat.fe.jit.HOT_CFLAGS`
+        and, where its code allows, vectorised across elements (:mod:`hydrostat.fe.simd`)."""
         self.n = n
+        self.simd = None
+        """The vectorised kernel, when this kernel runs as one (else None: CasADi's map)."""
+        if hot and jit and n > 0 and simd_enabled() and not os.environ.get("HYDROSTAT_NO_JIT"):
+            self.simd = _vectorised(factory, key, n)
+        self.fresh_outputs = self.simd is not None
+        """Each call returns new arrays (else buffers that the next call overwrites)."""
+        if self.simd is not None:
+            self.fn, self.threads, self.out = None, self.simd.threads, self.simd.out
+            return
         # compile the one-element kernel (its cache entry serves every mesh size), map at run time;
         # elements are independent, so the map can run on threads (kernel_threads: HYDROSTAT_THREADS=1 keeps
         # it serial, e.g. in parallel sweeps), when the call is big enough to pay for them
@@ -93,16 +109,39 @@ class _Kernel:
             self._args = [None] * self.fn.n_in()
 
     def set_arg(self, i: int, a: np.ndarray):
+        if self.simd is not None:
+            return self.simd.set_arg(i, a)
         a = np.ascontiguousarray(a, dtype=float)
         self._args[i] = a  # keep alive: the buffer holds a raw pointer
         self._buf.set_arg(i, memoryview(a))
 
     def __call__(self, *args):
+        if self.simd is not None:
+            return self.simd(*args)
         for i, a in enumerate(args):
             if a is not None:
                 self.set_arg(i, a)
         self._run()
         return self.out
+
+
+_SIMD_REFUSED: dict[tuple, str] = {}
+
+
+def _vectorised(factory, key: tuple, n: int):
+    """The kernel vectorised across ``n`` elements, or None (the reason kept in ``_SIMD_REFUSED``)."""
+    from .simd import SimdKernel, SimdUnsupported
+
+    if key in _SIMD_REFUSED:
+        return None
+    try:
+        f = factory()
+        threads = kernel_threads()
+        big = threads > 1 and n >= 4 * threads and n * f.n_instructions() >= THREADED_MIN_INSTRUCTIONS
+        return SimdKernel(f, n, HOT_CFLAGS, threads=threads if big else 1)
+    except SimdUnsupported as e:
+        _SIMD_REFUSED[key] = str(e)
+        return None
 
 
 @dataclass
@@ -191,9 +230,12 @@ class Discretisation:
         self._force_kernel_args = (partial(kernels.element_force_function, mat, inc), ("hex_force", mat.key(),
                                                                                       inc.key(mat)), E, jit, True)
         self._force_kernel = None
-        self.segment_kernel = _Kernel(partial(kernels.segment_kernel_function, pas), ("segment", pas.key()), S, jit)
+        self.segment_kernel = _Kernel(partial(kernels.segment_kernel_function, pas), ("segment", pas.key()), S, jit,
+                                      hot=True)
         if S:
             self.segment_kernel.set_arg(2, self.segments.rest_length[:, None])
+
+        self._geometry_kernel = _Kernel(kernels.hex_geometry_function, ("hex_geometry",), E, jit, hot=True)
 
         self._build_patterns()
         self._build_mass()
@@ -325,6 +367,11 @@ class Discretisation:
             g_indices=self.el_dofs[g_ok].astype(np.int32))
         return self._spd
 
+    @property
+    def spd_diagonal(self) -> np.ndarray:
+        """Positions of the diagonal entries in the data of :meth:`spd_parts`'s H (its fixed pattern)."""
+        return self._spd_plan()["diag"]
+
     def spd_parts(self, diag, el_upper, seg_blocks, dV, el_scale: float = 1.0, seg_scale: float = 1.0):
         """The step matrix's H = M̂ as its upper triangle (CSR, n × n), G (CSR, c × n) and the map
         w ↦ data of the upper triangle of Gᵀ diag(w) G in H's pattern: what
@@ -362,10 +409,18 @@ class Discretisation:
     def tissue(self, x: np.ndarray) -> TissueState:
         """Elastic forces and stiffness of the tissue at nodal positions x (N, 3)."""
         xe = x[self.mesh.elements].reshape(self.n_elements, 24)
-        f_e, K_upper, V, dV, W = self.element_kernel(xe)
+        k = self.element_kernel
+        f_e, K_upper, V, dV, W = k(xe)
         f = np.bincount(self.el_dofs_full.ravel(), weights=f_e.ravel(), minlength=3 * self.n_nodes)
-        # copies: the kernel's output buffers are overwritten by the next call
-        return TissueState(f, K_upper.copy(), V[:, 0].copy(), dV.copy(), float(W.sum()))
+        if not k.fresh_outputs:  # copies: the map's output buffers are overwritten by the next call
+            K_upper, V, dV = K_upper.copy(), V.copy(), dV.copy()
+        return TissueState(f, K_upper, V[:, 0], dV, float(W.sum()))
+
+    def element_geometry(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(V (E,), det J (E, 8) at the 2×2×2 Gauss points) at nodal positions x (N, 3), in one compiled
+        pass: :meth:`HexMesh.element_volumes` and :meth:`HexMesh.jacobian_determinants` to rounding."""
+        V, detJ = self._geometry_kernel(x[self.mesh.elements].reshape(self.n_elements, 24))
+        return V[:, 0], detJ
 
     def tissue_forces(self, x: np.ndarray) -> TissueState:
         """As :meth:`tissue` without the element stiffness (``K`` is None): a fraction of the cost."""
@@ -384,10 +439,13 @@ class Discretisation:
             z = np.zeros((0, 6))
             return FibreState(z, np.zeros((0, 36)), z, np.zeros((0, 36)), np.zeros(0))
         s = self.segments.nodes
-        fa, Ka, fp, Kp, l = self.segment_kernel(x[s[:, 0]], x[s[:, 1]])
-        length = l[:, 0].copy()
+        k = self.segment_kernel
+        fa, Ka, fp, Kp, l = k(x[s[:, 0]], x[s[:, 1]])
+        if not k.fresh_outputs:  # the map's buffers are overwritten by the next call
+            fa, Ka, fp, Kp, l = fa.copy(), Ka.copy(), fp.copy(), Kp.copy(), l.copy()
+        length = l[:, 0]
         direction = (x[s[:, 1]] - x[s[:, 0]]) / length[:, None]
-        return FibreState(fa.copy(), Ka.copy(), fp.copy(), Kp.copy(), length, direction)
+        return FibreState(fa, Ka, fp, Kp, length, direction)
 
     def scatter_full(self, seg_vals: np.ndarray) -> np.ndarray:
         """Sum per-segment 6-vectors into a 3N vector."""
@@ -436,9 +494,16 @@ class Discretisation:
             lopt = self.segments.rest_length
             slope = blemker_active_slope(fib.length / lopt) / lopt
             drop = fm * aseg * np.maximum(-slope, 0.0)
-            nn = np.einsum("si,sj->sij", fib.direction, fib.direction)
-            block = np.block([[nn, -nn], [-nn, nn]])  # (S, 6, 6), symmetric, so layout-independent
-            K = K + drop[:, None] * block.reshape(-1, 36)
+            s = np.flatnonzero(drop > 0.0)  # active segments on a falling limb: usually a few
+            if s.size:
+                n = fib.direction[s]
+                dnn = drop[s, None, None] * n[:, :, None] * n[:, None, :]
+                Ks = K[s].reshape(-1, 6, 6)  # the block [[nn, −nn], [−nn, nn]] (symmetric: layout-independent)
+                Ks[:, :3, :3] += dnn
+                Ks[:, 3:, 3:] += dnn
+                Ks[:, :3, 3:] -= dnn
+                Ks[:, 3:, :3] -= dnn
+                K[s] = Ks.reshape(-1, 36)
         return K
 
     def reduce(self, v_full: np.ndarray) -> np.ndarray:

@@ -262,3 +262,19 @@ def segment_kernel_function(passive: PassiveExponential) -> ca.Function:
 def segment_force_function(passive: PassiveExponential) -> ca.Function:
     (xi, xj, lopt), fa, fp, l = segment_force_expressions(passive)
     return ca.Function("segment_force", [xi, xj, lopt], [fa, fp], ["xi", "xj", "lopt"], ["fa", "fp"])
+
+
+def hex_geometry_function() -> ca.Function:
+    """x (24, node-major) → (V = Σ_q w_q det J_q, det J_q at the 2×2×2 Gauss points (8)) of one hex,
+    J_q = ∂x/∂ξ(ξ_q): what the step's volume iterations and its inversion check ask of every element,
+    in one compiled pass (the same quantities as :meth:`HexMesh.element_volumes` and
+    :meth:`HexMesh.jacobian_determinants`)."""
+    from .element import gauss_points, shape_gradients
+
+    xi, w = gauss_points()
+    dN = shape_gradients(xi)  # (q, 8, 3)
+    x = ca.SX.sym("x", 24)
+    X = ca.reshape(x, 3, 8)
+    dets = [ca.det(X @ ca.DM(dN[q])) for q in range(len(w))]
+    V = sum(float(w[q]) * dets[q] for q in range(len(w)))
+    return ca.Function("hex_geometry", [x], [V, ca.vertcat(*dets)], ["x"], ["V", "detJ"])

@@ -28,7 +28,6 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .assembly import Discretisation
-from .element import gauss_points
 from ..errors import HydrostatError, SimulationError
 from .linsolve import make_solver
 
@@ -217,17 +216,17 @@ class LinearisedStep:
         if not same_plan:  # (matrices from elsewhere: the two products)
             return disc.kkt_matrix(*self.step_matrix.parts) @ xp - disc.kkt_matrix(*self.own_matrix.parts) @ xp
         import scipy.sparse as sp
-        from .linsolve import SplitKKT
 
-        # one product with the difference: the two steps' matrices share their pattern (one plan)
-        H = own[0]
+        # one symmetric product with the difference: the two steps' matrices share their pattern (one plan)
+        n, H = disc.n, own[0]
+        u, z = xp[:n], xp[n:]
         dH = sp.csr_matrix((lag[0].data - H.data, H.indices, H.indptr), shape=H.shape)
+        top = dH @ u + dH.T @ u - dH.data[disc.spd_diagonal] * u  # (the upper triangle holds the diagonal)
         if own[1] is None:
-            dG = sp.csr_matrix((0, H.shape[0]))
-        else:
-            G = own[1]
-            dG = sp.csr_matrix((lag[1].data - G.data, G.indices, G.indptr), shape=G.shape)
-        return SplitKKT(dH, dG) @ xp
+            return np.concatenate([top, np.zeros(0)])
+        G = own[1]
+        dG = sp.csr_matrix((lag[1].data - G.data, G.indices, G.indptr), shape=G.shape)
+        return np.concatenate([top + dG.T @ z, dG @ u])
 
     @property
     def lagged(self) -> bool:
@@ -356,7 +355,6 @@ class Simulator:
                            np.zeros(self.disc.n_constraints))
         self.steps_taken = 0
         self.last_step: LinearisedStep | None = None
-        self._gauss = gauss_points()[0]
         self._implicit = None
         self._lagged = None
         self._committed = None  # (the step, the state it committed): what a lagged factorisation is for
@@ -493,7 +491,7 @@ class Simulator:
         chords = self.settings.constraint_iterations if disc.n_constraints else 0
         if rhs is None and not chords:
             return sol
-        V0, mesh, x0, n = disc.V0, self.model.mesh, self.state.x, disc.n
+        V0, x0, n = disc.V0, self.state.x, disc.n
         b = None if rhs is None else np.array(rhs, dtype=float)
         refinements = getattr(solver, "max_refinements", 0)
         tolerance = getattr(solver, "tolerance", 0.0)
@@ -501,7 +499,7 @@ class Simulator:
         while True:
             volume_error = None
             if chords:
-                e = V0 - mesh.element_volumes(x0 + h * disc.expand(sol[:n]).reshape(-1, 3))
+                e = V0 - disc.element_geometry(x0 + h * disc.expand(sol[:n]).reshape(-1, 3))[0]
                 if np.abs(e / V0).max() > self.settings.volume_tolerance:
                     volume_error, chords = e / h, chords - 1
                 else:
@@ -531,7 +529,7 @@ class Simulator:
             node = int(np.flatnonzero(~np.isfinite(s.u).all(axis=1) | ~np.isfinite(s.x).all(axis=1))[0])
             raise FloatingPointError(f"non-finite position or velocity at node {self.model.mesh.node_name(node)}")
         mesh = self.model.mesh
-        det = mesh.jacobian_determinants(self._gauss, s.x).min(axis=1)
+        det = self.disc.element_geometry(s.x)[1].min(axis=1)
         if (det <= 0).any():
             e = int(np.argmin(det))
             raise FloatingPointError(

@@ -6,7 +6,13 @@ from hydrostat.fe.assembly import Discretisation
 from problems import get_model
 
 
-def test_heavy_maps_run_on_threads_light_ones_serially_with_identical_results(monkeypatch):
+import pytest
+
+
+@pytest.mark.parametrize("simd", ["1", "0"])
+def test_heavy_maps_run_on_threads_light_ones_serially_with_identical_results(monkeypatch, simd):
+    """Vectorised (hydrostat.fe.simd) and as CasADi's map."""
+    monkeypatch.setenv("HYDROSTAT_SIMD", simd)
     model = get_model("tongue")
     monkeypatch.setenv("HYDROSTAT_THREADS", "2")
     threaded = Discretisation(model)
@@ -16,6 +22,7 @@ def test_heavy_maps_run_on_threads_light_ones_serially_with_identical_results(mo
     monkeypatch.setattr(assembly, "THREADED_MIN_INSTRUCTIONS", 10**12)
     serial = Discretisation(model)
     assert serial.element_kernel.threads == 1 and serial.segment_kernel.threads == 1
+    assert (threaded.element_kernel.simd is not None) == (simd == "1")
     rng = np.random.default_rng(3)
     x = model.mesh.nodes + 1e-4 * rng.standard_normal(model.mesh.nodes.shape)
     a, b = threaded.tissue(x), serial.tissue(x)
@@ -27,8 +34,6 @@ def test_heavy_maps_run_on_threads_light_ones_serially_with_identical_results(mo
 
 
 def test_kernel_threads_default_to_serial_on_two_cores_and_all_cores_above(monkeypatch):
-    import pytest
-
     monkeypatch.delenv("HYDROSTAT_THREADS", raising=False)
     monkeypatch.setattr(assembly.os, "cpu_count", lambda: 2)
     assert assembly.kernel_threads() == 1

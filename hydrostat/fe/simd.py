@@ -1,0 +1,258 @@
+r"""Element kernels vectorised across elements: one compiled call evaluates L elements in SIMD lanes.
+
+CasADi maps a kernel over elements by calling its compiled scalar code once per element; the C
+compiler cannot vectorise across those calls, so a 740-hex kernel runs at about one operation per
+cycle. An SX kernel's generated code is straight-line scalar code on local variables (loads from the
+inputs, arithmetic, a few ``pow`` calls, stores). The same code with ``double`` replaced by a GCC/Clang
+vector of L doubles (``__attribute__((vector_size(8 L)))``) evaluates L elements at once, lane by lane
+the same IEEE operations in the same order: the results agree with the scalar kernel to rounding
+(the compiler may contract a·b + c into one FMA differently; measured: ≤ 7e-16 relative on the
+tongue's hex kernel). Inputs and outputs are laid out by blocks of L elements, component-major inside
+a block ("structure of arrays"), so every load and store is one vector.
+
+This rewrite is done here because no library does it: CasADi's map has no cross-element SIMD mode.
+The rewrite accepts only the statement forms it knows (listed in :data:`_FORMS`) and refuses any other
+with :class:`SimdUnsupported`, and the caller then uses CasADi's own map, so an unknown construct costs
+speed, never correctness. Measured on the 740-hex tongue's hex kernel (B-matrix form, -O2, AVX-512):
+1.1 ms against CasADi's serial map's 4.8 ms, 1.5 ms with the layout changes.
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import re
+import subprocess
+import tempfile
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+#: elements per vector: 8 doubles fill an AVX-512 register; on narrower hardware the compiler splits
+#: each operation, which is still correct
+LANES = 8
+
+_A = r"a\d+"
+_NUM = r"-?(?:\d+\.?\d*(?:e[+-]?\d+)?)"
+#: the statement forms of CasADi's SX code generation that the rewrite understands (anything else:
+#: SimdUnsupported)
+_FORMS = [
+    re.compile(rf"^  casadi_real (?:{_A}, )*{_A};$"),  # declarations
+    re.compile(rf"^  ({_A})=arg\[(\d+)\]\? arg\[\2\]\[(\d+)\] : 0;$"),  # load
+    re.compile(rf"^  if \(res\[(\d+)\]!=0\) res\[\1\]\[(\d+)\]=({_A});$"),  # store
+    re.compile(rf"^  ({_A})=\(({_A}|{_NUM})([-+*/])({_A}|{_NUM})\);$"),  # binary arithmetic
+    re.compile(rf"^  ({_A})=\(-({_A})\);$"),  # negation
+    re.compile(rf"^  ({_A})=({_NUM});$"),  # constant
+    re.compile(rf"^  ({_A})=({_A});$"),  # copy
+    re.compile(rf"^  ({_A})=casadi_sq\(({_A})\);$"),
+    # lane-wise math (CasADi's casadi_fabs/fmin/fmax are C99's fabs/fmin/fmax)
+    re.compile(rf"^  ({_A})=(?:casadi_(?=fabs))?(sqrt|exp|log|fabs|sin|cos|tan|tanh|floor|ceil)\(({_A})\);$"),
+    re.compile(rf"^  ({_A})=(?:casadi_(?=fmin|fmax))?(pow|fmin|fmax|atan2)\(({_A}),({_A})\);$"),
+    re.compile(r"^  return 0;$"),
+    re.compile(rf"^  ({_A})=\(({_A})(<|<=|==|!=|&&|\|\|)({_A})\);$"),  # comparison, logic: 1 or 0
+    re.compile(rf"^  ({_A})=\(!({_A})\);$"),
+    re.compile(rf"^  ({_A})=\(({_A})\?({_A}|{_NUM}):({_A}|{_NUM})\);$"),  # if_else
+]
+_LOGIC = {"<": "lt", "<=": "le", "==": "eq", "!=": "ne", "&&": "and", "||": "or"}
+_HEADER = """#include <math.h>
+#include <string.h>
+typedef double vreal __attribute__((vector_size({bytes})));
+static inline vreal LD(const double* p) {{ vreal v; memcpy(&v, p, sizeof v); return v; }}
+static inline void ST(double* p, vreal v) {{ memcpy(p, &v, sizeof v); }}
+static inline vreal VC(double c) {{ vreal v; for (int l = 0; l < {lanes}; l++) v[l] = c; return v; }}
+#define LANE1(fn) static inline vreal v_##fn(vreal a) {{ vreal r; for (int l = 0; l < {lanes}; l++) r[l] = fn(a[l]); return r; }}
+#define LANE2(fn) static inline vreal v_##fn(vreal a, vreal b) {{ vreal r; for (int l = 0; l < {lanes}; l++) r[l] = fn(a[l], b[l]); return r; }}
+LANE1(sqrt) LANE1(exp) LANE1(log) LANE1(fabs) LANE1(sin) LANE1(cos) LANE1(tan) LANE1(tanh) LANE1(floor) LANE1(ceil)
+LANE2(pow) LANE2(fmin) LANE2(fmax) LANE2(atan2)
+#define LOGIC(name, op) static inline vreal v_##name(vreal a, vreal b) {{ vreal r; for (int l = 0; l < {lanes}; l++) r[l] = (a[l] op b[l]) ? 1.0 : 0.0; return r; }}
+LOGIC(lt, <) LOGIC(le, <=) LOGIC(eq, ==) LOGIC(ne, !=) LOGIC(and, &&) LOGIC(or, ||)
+static inline vreal v_not(vreal a) {{ vreal r; for (int l = 0; l < {lanes}; l++) r[l] = a[l] ? 0.0 : 1.0; return r; }}
+static inline vreal v_sel(vreal c, vreal a, vreal b) {{ vreal r; for (int l = 0; l < {lanes}; l++) r[l] = c[l] ? a[l] : b[l]; return r; }}
+"""
+
+
+class SimdUnsupported(Exception):
+    """The kernel's generated code has a statement the rewrite does not know."""
+
+
+def _body(f: ca.Function) -> list[str]:
+    with tempfile.TemporaryDirectory() as tmp:
+        cg = ca.CodeGenerator("k.c", {"with_header": False})
+        cg.add(f)
+        cg.generate(tmp + os.sep)
+        src = Path(tmp, "k.c").read_text()
+    start = src.find("static int casadi_f0(")
+    if start < 0 or src.count("static int casadi_f") != 1:
+        raise SimdUnsupported("the generated code is not one SX function")
+    end = src.index("\n}\n", start)
+    lines = src[start:end].splitlines()
+    return lines[1:]
+
+
+def vector_source(f: ca.Function, lanes: int = LANES) -> str:
+    """C source of ``f`` evaluated on ``lanes`` elements at once, exported as
+    ``void run(long first, long blocks, const double** arg, double** res)`` over blocks
+    first … first + blocks − 1 of the layout of :class:`SimdKernel`."""
+    if not all(f.sparsity_out(i).is_dense() for i in range(f.n_out())):
+        if not f.is_a("SXFunction"):
+            raise SimdUnsupported("a sparse output of a function that is not SX")
+        # structural zeros (a stiffness that vanishes for these physics) become stored zeros, as CasADi's map
+        # leaves them in its dense output buffer
+        sx_in = f.sx_in()
+        f = ca.Function(f.name(), sx_in, [ca.densify(o) for o in f.call(sx_in)], f.name_in(), f.name_out())
+    out = []
+    for line in _body(f):
+        form = next((i for i, p in enumerate(_FORMS) if p.match(line)), None)
+        if form is None:
+            raise SimdUnsupported(f"statement {line.strip()!r}")
+        m = _FORMS[form].match(line)
+        if form == 0:
+            out.append(line.replace("casadi_real", "vreal", 1))
+        elif form == 1:
+            out.append(f"  {m[1]}=LD(arg[{m[2]}]+{lanes}*{m[3]});")
+        elif form == 2:
+            out.append(f"  ST(res[{m[1]}]+{lanes}*{m[2]},{m[3]});")
+        elif form == 3:
+            a, op, b = m[2], m[3], m[4]
+            if not a.startswith("a") and not b.startswith("a"):
+                raise SimdUnsupported(f"statement {line.strip()!r}")  # (CasADi folds constants)
+            out.append(f"  {m[1]}=({a}{op}{b});")  # vector op scalar broadcasts
+        elif form == 5:
+            out.append(f"  {m[1]}=VC({m[2]});")
+        elif form == 7:
+            out.append(f"  {m[1]}=({m[2]}*{m[2]});")
+        elif form == 8:
+            out.append(f"  {m[1]}=v_{m[2]}({m[3]});")
+        elif form == 9:
+            out.append(f"  {m[1]}=v_{m[2]}({m[3]},{m[4]});")
+        elif form == 10:
+            continue
+        elif form == 11:
+            out.append(f"  {m[1]}=v_{_LOGIC[m[3]]}({m[2]},{m[4]});")
+        elif form == 12:
+            out.append(f"  {m[1]}=v_not({m[2]});")
+        elif form == 13:
+            a, b = (v if v.startswith("a") else f"VC({v})" for v in (m[3], m[4]))
+            out.append(f"  {m[1]}=v_sel({m[2]},{a},{b});")
+        else:  # negation, copy: the same text
+            out.append(line)
+    n_in, n_out = f.n_in(), f.n_out()
+    for i in range(n_in):
+        if not f.sparsity_in(i).is_dense() or f.size2_in(i) != 1:
+            raise SimdUnsupported(f"input {i} is not a dense column")
+    for i in range(n_out):
+        if not f.sparsity_out(i).is_dense() or f.size2_out(i) != 1:
+            raise SimdUnsupported(f"output {i} is not a dense column")
+    sizes_in = ", ".join(str(f.size1_in(i)) for i in range(n_in))
+    sizes_out = ", ".join(str(f.size1_out(i)) for i in range(n_out))
+    driver = f"""
+void run(long first, long blocks, const double** arg, double** res) {{
+  static const long in_size[{n_in}] = {{{sizes_in}}};
+  static const long out_size[{n_out}] = {{{sizes_out}}};
+  for (long k = first; k < first + blocks; k++) {{
+    const double* a[{n_in}]; double* r[{n_out}];
+    for (int i = 0; i < {n_in}; i++) a[i] = arg[i] + k * in_size[i] * {lanes};
+    for (int i = 0; i < {n_out}; i++) r[i] = res[i] + k * out_size[i] * {lanes};
+    block(a, r);
+  }}
+}}
+"""
+    head = _HEADER.format(bytes=8 * lanes, lanes=lanes)
+    return head + "static void block(const double** arg, double** res) {\n" + "\n".join(out) + "\n}\n" + driver
+
+
+def compile_vector_kernel(f: ca.Function, flags: tuple[str, ...], lanes: int = LANES) -> ctypes.CDLL:
+    """The compiled, cached (:func:`hydrostat.fe.jit.cache_dir`) library of :func:`vector_source`."""
+    from .jit import _compiler
+
+    cc = _compiler()
+    if cc is None:
+        raise SimdUnsupported("no C compiler")
+    src = vector_source(f, lanes)
+    so = cache_path(f, flags, lanes, src)
+    if so.exists() and so.stat().st_size > 0:
+        try:
+            return ctypes.CDLL(str(so))
+        except OSError:
+            so.unlink(missing_ok=True)  # damaged entry: build again
+    with tempfile.TemporaryDirectory() as tmp:
+        c = Path(tmp, "k.c")
+        c.write_text(src)
+        part = so.with_name(f".{so.name}.{os.getpid()}.tmp")
+        res = subprocess.run([cc, *flags, str(c), "-o", str(part), "-lm"], capture_output=True, text=True)
+        if res.returncode != 0:
+            raise SimdUnsupported(f"the compiler refused the vector code: {res.stderr[-500:]}")
+        os.replace(part, so)  # atomic: concurrent builders never see half a file
+    return ctypes.CDLL(str(so))
+
+
+def cache_path(f: ca.Function, flags: tuple[str, ...], lanes: int = LANES, source: str | None = None) -> Path:
+    """Where the compiled vector kernel of ``f`` is cached: named by the hash of its source and flags."""
+    from .jit import cache_dir
+
+    src = vector_source(f, lanes) if source is None else source
+    digest = hashlib.sha256(src.encode() + " ".join(flags).encode()).hexdigest()[:20]
+    return cache_dir() / f"{f.name()}-simd{lanes}-{digest}.so"
+
+
+_PTR = ctypes.POINTER(ctypes.c_double)
+_POOLS: dict = {}
+
+
+def _pool(workers: int):
+    from concurrent.futures import ThreadPoolExecutor
+
+    if workers not in _POOLS:
+        _POOLS[workers] = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="hydrostat-simd")
+    return _POOLS[workers]
+
+
+class SimdKernel:
+    """``f`` over n elements with :func:`compile_vector_kernel`: the interface of the CasADi map's
+    kernel (``set_arg``, call with the changing inputs, returning one (n, size) array per output),
+    except that each call returns new arrays (``fresh_outputs``: a caller need not copy them). Inputs are
+    copied into the block layout (padded with the last element, so no lane sees garbage); the call
+    releases the GIL."""
+
+    fresh_outputs = True
+
+    def __init__(self, f: ca.Function, n: int, flags: tuple[str, ...], lanes: int = LANES, threads: int = 1):
+        """``threads``: split the blocks over that many threads (the call releases the GIL; elements are
+        independent, so the split changes no bit)."""
+        self.n, self.lanes = n, lanes
+        self.blocks = (n + lanes - 1) // lanes
+        self._lib = compile_vector_kernel(f, flags, lanes)
+        self._lib.run.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.POINTER(_PTR), ctypes.POINTER(_PTR)]
+        self._lib.run.restype = None
+        self.in_sizes = [f.size1_in(i) for i in range(f.n_in())]
+        self._in = [np.zeros((self.blocks, s, lanes)) for s in self.in_sizes]
+        self._res = [np.zeros((self.blocks, f.size1_out(i), lanes)) for i in range(f.n_out())]
+        self.out = [np.zeros((n, f.size1_out(i))) for i in range(f.n_out())]
+        self._argv = (_PTR * len(self._in))(*[a.ctypes.data_as(_PTR) for a in self._in])
+        self._resv = (_PTR * len(self._res))(*[r.ctypes.data_as(_PTR) for r in self._res])
+        self.threads = max(1, min(int(threads), self.blocks))
+        bounds = np.linspace(0, self.blocks, self.threads + 1).round().astype(int)
+        self._chunks = [(int(a), int(b - a)) for a, b in zip(bounds[:-1], bounds[1:])]
+
+    def set_arg(self, i: int, a: np.ndarray) -> None:
+        a = np.asarray(a, dtype=float).reshape(self.n, self.in_sizes[i])
+        padded = np.empty((self.blocks * self.lanes, self.in_sizes[i]))
+        padded[: self.n] = a
+        padded[self.n:] = a[-1] if self.n else 0.0
+        self._in[i][...] = padded.reshape(self.blocks, self.lanes, -1).transpose(0, 2, 1)
+
+    def __call__(self, *args):
+        for i, a in enumerate(args):
+            if a is not None:
+                self.set_arg(i, a)
+        if self.threads == 1:
+            self._lib.run(0, self.blocks, self._argv, self._resv)
+        else:
+            pool = _pool(self.threads - 1)
+            futures = [pool.submit(self._lib.run, a, b, self._argv, self._resv) for a, b in self._chunks[1:]]
+            self._lib.run(*self._chunks[0], self._argv, self._resv)
+            for fut in futures:
+                fut.result()
+        self.out = [np.ascontiguousarray(r.transpose(0, 2, 1).reshape(-1, r.shape[1])[: self.n]) for r in self._res]
+        return self.out
