@@ -15,8 +15,10 @@ three tasks:
   points and over all nodes; ``own`` underestimates the step's error at h by the h/4 run's own
   (×4/3 for a first-order method), so ``lag / own`` overstates the ratio a little.
 
-Writes results/lagged_step/lagged_step.json and lagged_step.png. Usage:
+Writes results/lagged_step/lagged_step.json (with the per-step series the figure draws) and
+lagged_step.png. Usage:
 python studies/lagged_step.py [--artisynth PATH] [--model artisynth|tongue|beam] [--tasks …] [--steps N] [--reps R]
+python studies/lagged_step.py --redraw    # the figure again from the JSON
 """
 from __future__ import annotations
 
@@ -125,7 +127,7 @@ def run_task(model_name: str, task_name: str, artisynth: str | None, steps: int,
             "lag_nodes": _norms(x_lag - x_cur), "own_nodes": _norms(x_cur - x_ref),
             "lag_over_own_rms": lag_points["rms_m"] / own_points["rms_m"],
         },
-        "_series": {"lag": np.linalg.norm((p_lag - p_cur).reshape(steps, -1, 3), axis=2).max(axis=1),
+        "series": {"lag": np.linalg.norm((p_lag - p_cur).reshape(steps, -1, 3), axis=2).max(axis=1),
                     "own": np.linalg.norm((p_cur - p_ref).reshape(steps, -1, 3), axis=2).max(axis=1),
                     "controlled": np.linalg.norm((lag["actual"] - cur["actual"]).reshape(steps, -1, 3),
                                                  axis=2).max(axis=1),
@@ -143,7 +145,7 @@ def figure(results: list[dict], path: Path) -> None:
     n = len(results)
     fig, axes = plt.subplots(2, n, figsize=(4.2 * n, 6.4), squeeze=False)
     for j, r in enumerate(results):
-        s = r["_series"]
+        s = {k: np.asarray(v) for k, v in r["series"].items()}
         t = 0.01 * np.arange(1, len(s["lag"]) + 1)
         ax = axes[0, j]
         ax.semilogy(t, s["own"], label="step's own error (h against h/4)", color="C3")
@@ -164,9 +166,9 @@ def figure(results: list[dict], path: Path) -> None:
         for i, m in enumerate(("current", "lagged")):
             ax.text(i, r["phases_ms"][m]["total"] + 0.3, f"{r['phases_ms'][m]['total']:.1f} ms", ha="center")
         ax.set_ylabel("controlled step, median (ms)")
-        ax.set_ylim(0, 1.2 * max(r["phases_ms"][m]["total"] for m in ("current", "lagged")))
+        ax.set_ylim(0, 1.5 * max(r["phases_ms"][m]["total"] for m in ("current", "lagged")))
         if j == 0:
-            ax.legend(fontsize=7, loc="lower right")
+            ax.legend(fontsize=7, loc="upper right", ncol=3)
     fig.suptitle(f"Lagged step matrix on {results[0]['model']} ({results[0]['hexes']} hexes)")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
@@ -181,7 +183,14 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--reps", type=int, default=2)
     p.add_argument("--out", type=Path, default=OUT)
+    p.add_argument("--redraw", action="store_true", help="only redraw the figure from the JSON in --out")
     args = p.parse_args(argv)
+    if args.redraw:
+        import json
+
+        results = json.loads((args.out / "lagged_step.json").read_text())["cases"]
+        figure(results, args.out / "lagged_step.png")
+        return results
     from hydrostat import validate as v
 
     v.integer("--steps", args.steps, "steps per task", minimum=2)
@@ -194,7 +203,7 @@ def main(argv=None) -> list[dict]:
     args.out.mkdir(parents=True, exist_ok=True)
     figure(results, args.out / "lagged_step.png")
     write_json(args.out / "lagged_step.json", {
-        "cases": [{k: x for k, x in r.items() if not k.startswith("_")} for r in results],
+        "cases": [{**r, "series": {k: np.asarray(v).tolist() for k, v in r["series"].items()}} for r in results],
         "machine": machine(load_start)})
     for r in results:
         ph = r["phases_ms"]

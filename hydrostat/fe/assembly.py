@@ -52,7 +52,9 @@ def kernel_threads() -> int:
     35.1 against 34.8 ms (lateral bending) in one window, 30.9 against 32.7 ms in another; beside one busy
     process 31.6 against 33.2 ms; beside two 47.6 against 60.3 ms. The 5920-hex refined tongue's assembly:
     66.5 against 67.9 ms. Timed alone, call after call, the hex map is 1.5× faster on two threads; in the
-    loop that gain is gone, and under load it turns into a loss.
+    loop that gain is gone, and under load it turns into a loss. (These are CasADi's map; the hot
+    kernels now run vectorised, :mod:`hydrostat.fe.simd`, 4.4× faster on one thread, and split their
+    blocks over the same number of threads.)
     """
     from ..validate import environment_integer
 

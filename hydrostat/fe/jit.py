@@ -22,9 +22,10 @@ import casadi as ca
 #: compiler flags; -O1 keeps the build of the large (trajectory, AD-form Hessian) kernels short while
 #: giving most of the speed of -O2 on their straight-line code
 CFLAGS = ("-O1", "-fPIC", "-shared", "-march=native")
-#: flags of the per-step hot kernels (the hex kernel every step evaluates): -O2 runs the B-matrix hex
-#: kernel in 4.9 against 6.6 ms for the 740-hex tongue (serial map, interleaved), for 19 against 12 s
-#: of compilation, once per physics and machine (the AD form had gained 4 % from -O2)
+#: flags of the per-step hot kernels (the hex kernel every step evaluates, vectorised across elements by
+#: hydrostat.fe.simd where its code allows, else CasADi's map): in the map, -O2 runs the B-matrix hex
+#: kernel in 4.9 against 6.6 ms for the 740-hex tongue (serial, interleaved), for 19 against 12 s of
+#: compilation, once per physics and machine (the AD form had gained 4 % from -O2)
 HOT_CFLAGS = ("-O2",) + CFLAGS[1:]
 
 

@@ -20,8 +20,12 @@ Why: step k's own matrix is known as soon as its kernels have run, and is not ne
 so its factorisation (P = H + Gᵀ D⁻¹ G and the numeric Cholesky) runs on a worker thread while step k
 solves, chooses its activations and finishes with the previous one. PARDISO and scipy's sparse
 products release the GIL, and the main thread rarely waits: on the two-core machine the factorisation
-leaves the critical path (measured on the 740-hex tongue, protrusion, interleaved in one process: 26.3
-against 19.5 ms per controlled step; doing P's assembly on the calling thread instead: 21.6 ms).
+leaves the critical path. Measured on the 740-hex tongue, the three tasks interleaved in one process:
+20.8–23.6 against 15.5–16.5 ms per controlled step (results/lagged_step/). Assembling P on the
+calling thread instead cost 2 ms more; submitting the factorisation only when the step commits (to
+overlap the next step's kernels) made the next step wait for it whole, as CasADi's map held the GIL.
+Not on large models: where PARDISO factorises on both cores (the refined tongue) the worker and the
+solves contend, and the lagged step is slower.
 
 Two solvers alternate: the one the current step solves with, and the one the worker fills. A
 factorisation is only used for the state that the step which made it committed (by identity); any

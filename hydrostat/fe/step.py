@@ -70,8 +70,8 @@ class StepSettings:
     (:mod:`hydrostat.fe.lagged`). It differs from the current step by O(h²) per step (a product of two
     one-step changes); the constraint iterations still drive the volumes to ``volume_tolerance``.
     Measured on the 740-hex tongue over the reference tasks: 10–30× below the step's own discretisation
-    error (results/lagged_step/). The first step, and any step from a state set by hand, use their own
-    matrix."""
+    error (results/lagged_step/). The first step, and any step from a state set by hand (a replay's
+    first, a resumed run's first), use their own matrix."""
 
     def __post_init__(self):
         from .. import validate as v

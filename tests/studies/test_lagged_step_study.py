@@ -60,3 +60,10 @@ def test_the_replay_reproduces_the_controlled_run(beam_run):
     run = study._controlled(model, disc, task, "current", 6, lambda: None)
     _, points = study._replay(model, disc, run["a"], StepSettings(), 1, run["targets"], lambda: None)
     np.testing.assert_allclose(points, run["actual"], rtol=0, atol=1e-12)
+
+
+def test_redraw_from_the_json(beam_run):
+    out, _ = beam_run
+    (out / "lagged_step.png").unlink()
+    _study().main(["--redraw", "--out", str(out)])
+    assert (out / "lagged_step.png").stat().st_size > 10_000
