@@ -11,7 +11,7 @@ tongue's hex kernel). Inputs and outputs are laid out by blocks of L elements, c
 a block ("structure of arrays"), so every load and store is one vector.
 
 This rewrite is done here because no library does it: CasADi's map has no cross-element SIMD mode.
-The rewrite accepts only the statement forms it knows (listed in :data:`_FORMS`) and refuses any other
+The rewrite accepts only the statement forms it knows (listed in :data:`_RULES`) and refuses any other
 with :class:`SimdUnsupported`, and the caller then uses CasADi's own map, so an unknown construct costs
 speed, never correctness. Measured on the 740-hex tongue's hex kernel (B-matrix form, -O2, AVX-512):
 1.1 ms against CasADi's serial map's 4.8 ms, 1.5 ms with the layout changes.
@@ -35,26 +35,42 @@ LANES = 8
 
 _A = r"a\d+"
 _NUM = r"-?(?:\d+\.?\d*(?:e[+-]?\d+)?)"
-#: the statement forms of CasADi's SX code generation that the rewrite understands (anything else:
-#: SimdUnsupported)
-_FORMS = [
-    re.compile(rf"^  casadi_real (?:{_A}, )*{_A};$"),  # declarations
-    re.compile(rf"^  ({_A})=arg\[(\d+)\]\? arg\[\2\]\[(\d+)\] : 0;$"),  # load
-    re.compile(rf"^  if \(res\[(\d+)\]!=0\) res\[\1\]\[(\d+)\]=({_A});$"),  # store
-    re.compile(rf"^  ({_A})=\(({_A}|{_NUM})([-+*/])({_A}|{_NUM})\);$"),  # binary arithmetic
-    re.compile(rf"^  ({_A})=\(-({_A})\);$"),  # negation
-    re.compile(rf"^  ({_A})=({_NUM});$"),  # constant
-    re.compile(rf"^  ({_A})=({_A});$"),  # copy
-    re.compile(rf"^  ({_A})=casadi_sq\(({_A})\);$"),
-    # lane-wise math (CasADi's casadi_fabs/fmin/fmax are C99's fabs/fmin/fmax)
-    re.compile(rf"^  ({_A})=(?:casadi_(?=fabs))?(sqrt|exp|log|fabs|sin|cos|tan|tanh|floor|ceil)\(({_A})\);$"),
-    re.compile(rf"^  ({_A})=(?:casadi_(?=fmin|fmax))?(pow|fmin|fmax|atan2)\(({_A}),({_A})\);$"),
-    re.compile(r"^  return 0;$"),
-    re.compile(rf"^  ({_A})=\(({_A})(<|<=|==|!=|&&|\|\|)({_A})\);$"),  # comparison, logic: 1 or 0
-    re.compile(rf"^  ({_A})=\(!({_A})\);$"),
-    re.compile(rf"^  ({_A})=\(({_A})\?({_A}|{_NUM}):({_A}|{_NUM})\);$"),  # if_else
-]
 _LOGIC = {"<": "lt", "<=": "le", "==": "eq", "!=": "ne", "&&": "and", "||": "or"}
+
+
+def _operand(v: str) -> str:
+    return v if v.startswith("a") else f"VC({v})"
+
+
+def _arithmetic(m, lanes):
+    if not (m[2].startswith("a") or m[4].startswith("a")):
+        return None  # two constants: CasADi folds those, so this is not its code
+    return f"  {m[1]}=({m[2]}{m[3]}{m[4]});"  # a vector op a scalar broadcasts
+
+
+#: the statement forms of CasADi's SX code generation that the rewrite understands, each with its vector
+#: form (None: refused); any other statement raises SimdUnsupported
+_RULES = [
+    (rf"casadi_real (?:{_A}, )*{_A};", lambda m, L: m[0].replace("casadi_real", "vreal", 1)),  # declarations
+    (rf"({_A})=arg\[(\d+)\]\? arg\[\2\]\[(\d+)\] : 0;", lambda m, L: f"  {m[1]}=LD(arg[{m[2]}]+{L}*{m[3]});"),
+    (rf"if \(res\[(\d+)\]!=0\) res\[\1\]\[(\d+)\]=({_A});", lambda m, L: f"  ST(res[{m[1]}]+{L}*{m[2]},{m[3]});"),
+    (rf"({_A})=\(({_A}|{_NUM})([-+*/])({_A}|{_NUM})\);", _arithmetic),
+    (rf"({_A})=\(-({_A})\);", lambda m, L: m[0]),
+    (rf"({_A})=({_NUM});", lambda m, L: f"  {m[1]}=VC({m[2]});"),
+    (rf"({_A})=({_A});", lambda m, L: m[0]),
+    (rf"({_A})=casadi_sq\(({_A})\);", lambda m, L: f"  {m[1]}=({m[2]}*{m[2]});"),
+    # lane-wise math (CasADi's casadi_fabs/fmin/fmax are C99's fabs/fmin/fmax)
+    (rf"({_A})=(?:casadi_(?=fabs))?(sqrt|exp|log|fabs|sin|cos|tan|tanh|floor|ceil)\(({_A})\);",
+     lambda m, L: f"  {m[1]}=v_{m[2]}({m[3]});"),
+    (rf"({_A})=(?:casadi_(?=fmin|fmax))?(pow|fmin|fmax|atan2)\(({_A}),({_A})\);",
+     lambda m, L: f"  {m[1]}=v_{m[2]}({m[3]},{m[4]});"),
+    (rf"({_A})=\(({_A})(<|<=|==|!=|&&|\|\|)({_A})\);", lambda m, L: f"  {m[1]}=v_{_LOGIC[m[3]]}({m[2]},{m[4]});"),
+    (rf"({_A})=\(!({_A})\);", lambda m, L: f"  {m[1]}=v_not({m[2]});"),
+    (rf"({_A})=\(({_A})\?({_A}|{_NUM}):({_A}|{_NUM})\);",  # if_else
+     lambda m, L: f"  {m[1]}=v_sel({m[2]},{_operand(m[3])},{_operand(m[4])});"),
+    (r"return 0;", lambda m, L: ""),
+]
+_RULES = [(re.compile(rf"^  {p}$"), rewrite) for p, rewrite in _RULES]
 _HEADER = """#include <math.h>
 #include <string.h>
 typedef double vreal __attribute__((vector_size({bytes})));
@@ -103,40 +119,16 @@ def vector_source(f: ca.Function, lanes: int = LANES) -> str:
         f = ca.Function(f.name(), sx_in, [ca.densify(o) for o in f.call(sx_in)], f.name_in(), f.name_out())
     out = []
     for line in _body(f):
-        form = next((i for i, p in enumerate(_FORMS) if p.match(line)), None)
-        if form is None:
+        vector = None
+        for pattern, rewrite in _RULES:
+            m = pattern.match(line)
+            if m:
+                vector = rewrite(m, lanes)
+                break
+        if vector is None:
             raise SimdUnsupported(f"statement {line.strip()!r}")
-        m = _FORMS[form].match(line)
-        if form == 0:
-            out.append(line.replace("casadi_real", "vreal", 1))
-        elif form == 1:
-            out.append(f"  {m[1]}=LD(arg[{m[2]}]+{lanes}*{m[3]});")
-        elif form == 2:
-            out.append(f"  ST(res[{m[1]}]+{lanes}*{m[2]},{m[3]});")
-        elif form == 3:
-            a, op, b = m[2], m[3], m[4]
-            if not a.startswith("a") and not b.startswith("a"):
-                raise SimdUnsupported(f"statement {line.strip()!r}")  # (CasADi folds constants)
-            out.append(f"  {m[1]}=({a}{op}{b});")  # vector op scalar broadcasts
-        elif form == 5:
-            out.append(f"  {m[1]}=VC({m[2]});")
-        elif form == 7:
-            out.append(f"  {m[1]}=({m[2]}*{m[2]});")
-        elif form == 8:
-            out.append(f"  {m[1]}=v_{m[2]}({m[3]});")
-        elif form == 9:
-            out.append(f"  {m[1]}=v_{m[2]}({m[3]},{m[4]});")
-        elif form == 10:
-            continue
-        elif form == 11:
-            out.append(f"  {m[1]}=v_{_LOGIC[m[3]]}({m[2]},{m[4]});")
-        elif form == 12:
-            out.append(f"  {m[1]}=v_not({m[2]});")
-        elif form == 13:
-            a, b = (v if v.startswith("a") else f"VC({v})" for v in (m[3], m[4]))
-            out.append(f"  {m[1]}=v_sel({m[2]},{a},{b});")
-        else:  # negation, copy: the same text
-            out.append(line)
+        if vector:
+            out.append(vector)
     n_in, n_out = f.n_in(), f.n_out()
     for i in range(n_in):
         if not f.sparsity_in(i).is_dense() or f.size2_in(i) != 1:

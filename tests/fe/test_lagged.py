@@ -167,3 +167,25 @@ def test_lagged_step_agrees_across_solvers():
         runs[solver] = sim.state
     moved = np.abs(runs["auto"].x - MODEL.mesh.nodes).max()
     np.testing.assert_allclose(runs["superlu-kkt"].x, runs["auto"].x, rtol=0, atol=1e-9 * moved)
+
+
+def test_a_lagged_tracked_run_replays_open_loop_to_rounding():
+    """The controller's lagged run and an open-loop replay of its activations on a lagged simulator take
+    the same chain of matrices (the replay's first step, from a state set by hand, uses its own, as the
+    run's first did), so the replay reproduces the run; the record names the step matrix it ran with."""
+    from hydrostat.control.controller import ControllerSettings
+    from hydrostat.output.run import replay, track
+    from problems.tasks import get_task
+
+    model = beam(longitudinal_force=2.0, transverse_force=2.0, vertical_force=2.0, divisions=(6, 2, 2))
+    task = get_task("upward-bending", model)
+    lagged = StepSettings(step_matrix="lagged")
+    rec = track(Simulator(model, lagged), task, settings=ControllerSettings(w_a=1e-5), progress=False,
+                frames=False, steps=20)
+    assert rec.settings["step"]["step_matrix"] == "lagged"
+    states = replay(Simulator(model, lagged), rec)
+    scale = max(np.abs(x - model.mesh.nodes).max() for x in rec.positions)
+    worst = max(np.abs(s.x - x).max() for s, x in zip(states, rec.positions))
+    assert worst < 1e-10 * scale
+    current = replay(Simulator(model), rec)  # the other map: not the run
+    assert max(np.abs(s.x - x).max() for s, x in zip(current, rec.positions)) > 1e3 * worst
