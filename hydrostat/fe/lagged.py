@@ -34,6 +34,7 @@ matrix, factorised at once, and that factorisation serves the next step.
 """
 from __future__ import annotations
 
+import os
 import time
 import weakref
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -48,6 +49,7 @@ class LaggedFactorisation:
     def __init__(self, sim):
         self._solvers = [sim.solver, make_solver(sim.settings.linear_solver, n=sim.disc.n)]
         self._executor: ThreadPoolExecutor | None = None
+        self._pid = os.getpid()
         # (the step that made it, the solver it is (being) factorised into, its matrix, the worker's Future
         # or None when it was factorised on the calling thread)
         self._next: tuple[LinearisedStep, object, StepMatrix, Future | None] | None = None
@@ -55,8 +57,10 @@ class LaggedFactorisation:
         """Steps that solved with the previous step's factorisation (the others used their own)."""
 
     def _worker(self) -> ThreadPoolExecutor:
-        if self._executor is None:
-            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hydrostat-factor")
+        # a forked child (a process pool of a study) inherits the executor but not its thread: a new one
+        if self._executor is None or self._pid != os.getpid():
+            self._executor, self._pid = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hydrostat-factor"), \
+                os.getpid()
             weakref.finalize(self, self._executor.shutdown, wait=False)
         return self._executor
 

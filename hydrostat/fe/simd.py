@@ -195,9 +195,10 @@ _POOLS: dict = {}
 def _pool(workers: int):
     from concurrent.futures import ThreadPoolExecutor
 
-    if workers not in _POOLS:
-        _POOLS[workers] = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="hydrostat-simd")
-    return _POOLS[workers]
+    key = (workers, os.getpid())  # a forked child inherits the pools but not their threads: new ones
+    if key not in _POOLS:
+        _POOLS[key] = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="hydrostat-simd")
+    return _POOLS[key]
 
 
 class SimdKernel:

@@ -189,3 +189,29 @@ def test_a_lagged_tracked_run_replays_open_loop_to_rounding():
     assert worst < 1e-10 * scale
     current = replay(Simulator(model), rec)  # the other map: not the run
     assert max(np.abs(s.x - x).max() for s, x in zip(current, rec.positions)) > 1e3 * worst
+
+
+def test_a_forked_child_steps_with_its_own_worker():
+    """A lagged simulator used in a forked child (a process pool) gets a worker thread there: the
+    inherited executor has none, and a job submitted to it would never run."""
+    import multiprocessing as mp
+
+    sim = Simulator(MODEL, StepSettings(step_matrix="lagged"), discretisation=DISC)
+    plan = _plan(sim.m, 6)
+    for a in plan[:3]:
+        sim.step(a)
+
+    def child(q):
+        for a in plan[3:]:
+            sim.step(a)
+        q.put(sim.state.x)
+
+    ctx = mp.get_context("fork")
+    q = ctx.Queue()
+    p = ctx.Process(target=child, args=(q,))
+    p.start()
+    x_child = q.get(timeout=60)
+    p.join(timeout=60)
+    for a in plan[3:]:
+        sim.step(a)
+    np.testing.assert_allclose(x_child, sim.state.x, rtol=0, atol=1e-13 * np.abs(sim.state.x).max())
