@@ -7,14 +7,15 @@ inputs, arithmetic, a few ``pow`` calls, stores). The same code with ``double`` 
 vector of L doubles (``__attribute__((vector_size(8 L)))``) evaluates L elements at once, lane by lane
 the same IEEE operations in the same order: the results agree with the scalar kernel to rounding
 (the compiler may contract a·b + c into one FMA differently; measured: ≤ 7e-16 relative on the
-tongue's hex kernel). Inputs and outputs are laid out by blocks of L elements, component-major inside
-a block ("structure of arrays"), so every load and store is one vector.
+tongue's hex kernel). The compiled code reads its inputs and writes its outputs in the callers'
+element-major arrays, lane by lane (a few thousand scalar moves per block against tens of thousands
+of vector operations), so no layout copies are made.
 
 This rewrite is done here because no library does it: CasADi's map has no cross-element SIMD mode.
 The rewrite accepts only the statement forms it knows (listed in :data:`_RULES`) and refuses any other
 with :class:`SimdUnsupported`, and the caller then uses CasADi's own map, so an unknown construct costs
 speed, never correctness. Measured on the 740-hex tongue's hex kernel (B-matrix form, -O2, AVX-512):
-1.1 ms against CasADi's serial map's 4.8 ms, 1.5 ms with the layout changes.
+1.1 ms against CasADi's serial map's 4.8 ms.
 """
 from __future__ import annotations
 
@@ -52,8 +53,8 @@ def _arithmetic(m, lanes):
 #: form (None: refused); any other statement raises SimdUnsupported
 _RULES = [
     (rf"casadi_real (?:{_A}, )*{_A};", lambda m, L: m[0].replace("casadi_real", "vreal", 1)),  # declarations
-    (rf"({_A})=arg\[(\d+)\]\? arg\[\2\]\[(\d+)\] : 0;", lambda m, L: f"  {m[1]}=LD(arg[{m[2]}]+{L}*{m[3]});"),
-    (rf"if \(res\[(\d+)\]!=0\) res\[\1\]\[(\d+)\]=({_A});", lambda m, L: f"  ST(res[{m[1]}]+{L}*{m[2]},{m[3]});"),
+    (rf"({_A})=arg\[(\d+)\]\? arg\[\2\]\[(\d+)\] : 0;", lambda m, L: f"  {m[1]}=LD(arg[{m[2]}],IN{m[2]},{m[3]});"),
+    (rf"if \(res\[(\d+)\]!=0\) res\[\1\]\[(\d+)\]=({_A});", lambda m, L: f"  ST(res[{m[1]}],OUT{m[1]},{m[2]},{m[3]});"),
     (rf"({_A})=\(({_A}|{_NUM})([-+*/])({_A}|{_NUM})\);", _arithmetic),
     (rf"({_A})=\(-({_A})\);", lambda m, L: m[0]),
     (rf"({_A})=({_NUM});", lambda m, L: f"  {m[1]}=VC({m[2]});"),
@@ -74,8 +75,12 @@ _RULES = [(re.compile(rf"^  {p}$"), rewrite) for p, rewrite in _RULES]
 _HEADER = """#include <math.h>
 #include <string.h>
 typedef double vreal __attribute__((vector_size({bytes})));
-static inline vreal LD(const double* p) {{ vreal v; memcpy(&v, p, sizeof v); return v; }}
-static inline void ST(double* p, vreal v) {{ memcpy(p, &v, sizeof v); }}
+/* element-major arrays (n, size): lane l holds element idx[l]; the last block's spare lanes repeat the
+   last element on input and are not stored */
+#define LD(p, size, j) ld((p), (size), (j), idx)
+#define ST(p, size, j, v) st((p), (size), (j), (v), idx, valid)
+static inline vreal ld(const double* p, long size, long j, const long* idx) {{ vreal v; for (int l = 0; l < {lanes}; l++) v[l] = p[idx[l] * size + j]; return v; }}
+static inline void st(double* p, long size, long j, vreal v, const long* idx, int valid) {{ for (int l = 0; l < valid; l++) p[idx[l] * size + j] = v[l]; }}
 static inline vreal VC(double c) {{ vreal v; for (int l = 0; l < {lanes}; l++) v[l] = c; return v; }}
 #define LANE1(fn) static inline vreal v_##fn(vreal a) {{ vreal r; for (int l = 0; l < {lanes}; l++) r[l] = fn(a[l]); return r; }}
 #define LANE2(fn) static inline vreal v_##fn(vreal a, vreal b) {{ vreal r; for (int l = 0; l < {lanes}; l++) r[l] = fn(a[l], b[l]); return r; }}
@@ -108,8 +113,8 @@ def _body(f: ca.Function) -> list[str]:
 
 def vector_source(f: ca.Function, lanes: int = LANES) -> str:
     """C source of ``f`` evaluated on ``lanes`` elements at once, exported as
-    ``void run(long first, long blocks, const double** arg, double** res)`` over blocks
-    first … first + blocks − 1 of the layout of :class:`SimdKernel`."""
+    ``void run(long n, long first, long blocks, const double** arg, double** res)``: blocks
+    first … first + blocks − 1 of ``lanes`` elements, of element-major (n, size) inputs and outputs."""
     if not all(f.sparsity_out(i).is_dense() for i in range(f.n_out())):
         if not f.is_a("SXFunction"):
             raise SimdUnsupported("a sparse output of a function that is not SX")
@@ -136,22 +141,21 @@ def vector_source(f: ca.Function, lanes: int = LANES) -> str:
     for i in range(n_out):
         if not f.sparsity_out(i).is_dense() or f.size2_out(i) != 1:
             raise SimdUnsupported(f"output {i} is not a dense column")
-    sizes_in = ", ".join(str(f.size1_in(i)) for i in range(n_in))
-    sizes_out = ", ".join(str(f.size1_out(i)) for i in range(n_out))
+    sizes = "".join(f"#define IN{i} {f.size1_in(i)}L\n" for i in range(n_in)) + \
+        "".join(f"#define OUT{i} {f.size1_out(i)}L\n" for i in range(n_out))
     driver = f"""
-void run(long first, long blocks, const double** arg, double** res) {{
-  static const long in_size[{n_in}] = {{{sizes_in}}};
-  static const long out_size[{n_out}] = {{{sizes_out}}};
+void run(long n, long first, long blocks, const double** arg, double** res) {{
+  long idx[{lanes}];
   for (long k = first; k < first + blocks; k++) {{
-    const double* a[{n_in}]; double* r[{n_out}];
-    for (int i = 0; i < {n_in}; i++) a[i] = arg[i] + k * in_size[i] * {lanes};
-    for (int i = 0; i < {n_out}; i++) r[i] = res[i] + k * out_size[i] * {lanes};
-    block(a, r);
+    for (int l = 0; l < {lanes}; l++) idx[l] = k * {lanes} + l < n ? k * {lanes} + l : n - 1;
+    int valid = n - k * {lanes} < {lanes} ? (int) (n - k * {lanes}) : {lanes};
+    block(arg, res, idx, valid);
   }}
 }}
 """
-    head = _HEADER.format(bytes=8 * lanes, lanes=lanes)
-    return head + "static void block(const double** arg, double** res) {\n" + "\n".join(out) + "\n}\n" + driver
+    head = _HEADER.format(bytes=8 * lanes, lanes=lanes) + sizes
+    return head + "static void block(const double** arg, double** res, const long* idx, int valid) {\n" + \
+        "\n".join(out) + "\n}\n" + driver
 
 
 def compile_vector_kernel(f: ca.Function, flags: tuple[str, ...], lanes: int = LANES) -> ctypes.CDLL:
@@ -204,9 +208,9 @@ def _pool(workers: int):
 class SimdKernel:
     """``f`` over n elements with :func:`compile_vector_kernel`: the interface of the CasADi map's
     kernel (``set_arg``, call with the changing inputs, returning one (n, size) array per output),
-    except that each call returns new arrays (``fresh_outputs``: a caller need not copy them). Inputs are
-    copied into the block layout (padded with the last element, so no lane sees garbage); the call
-    releases the GIL."""
+    except that each call returns new arrays (``fresh_outputs``: a caller need not copy them). Inputs and
+    outputs are element-major (n, size) arrays, read and written in place by the compiled code (no
+    layout copies); the call releases the GIL."""
 
     fresh_outputs = True
 
@@ -216,36 +220,38 @@ class SimdKernel:
         self.n, self.lanes = n, lanes
         self.blocks = (n + lanes - 1) // lanes
         self._lib = compile_vector_kernel(f, flags, lanes)
-        self._lib.run.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.POINTER(_PTR), ctypes.POINTER(_PTR)]
+        self._lib.run.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_long, ctypes.POINTER(_PTR),
+                                  ctypes.POINTER(_PTR)]
         self._lib.run.restype = None
         self.in_sizes = [f.size1_in(i) for i in range(f.n_in())]
-        self._in = [np.zeros((self.blocks, s, lanes)) for s in self.in_sizes]
-        self._res = [np.zeros((self.blocks, f.size1_out(i), lanes)) for i in range(f.n_out())]
-        self.out = [np.zeros((n, f.size1_out(i))) for i in range(f.n_out())]
-        self._argv = (_PTR * len(self._in))(*[a.ctypes.data_as(_PTR) for a in self._in])
-        self._resv = (_PTR * len(self._res))(*[r.ctypes.data_as(_PTR) for r in self._res])
+        self.out_sizes = [f.size1_out(i) for i in range(f.n_out())]
+        self._in: list[np.ndarray | None] = [None] * len(self.in_sizes)
+        self._argv = (_PTR * len(self.in_sizes))()
+        self.out = [np.zeros((n, s)) for s in self.out_sizes]
         self.threads = max(1, min(int(threads), self.blocks))
         bounds = np.linspace(0, self.blocks, self.threads + 1).round().astype(int)
         self._chunks = [(int(a), int(b - a)) for a, b in zip(bounds[:-1], bounds[1:])]
 
     def set_arg(self, i: int, a: np.ndarray) -> None:
-        a = np.asarray(a, dtype=float).reshape(self.n, self.in_sizes[i])
-        padded = np.empty((self.blocks * self.lanes, self.in_sizes[i]))
-        padded[: self.n] = a
-        padded[self.n:] = a[-1] if self.n else 0.0
-        self._in[i][...] = padded.reshape(self.blocks, self.lanes, -1).transpose(0, 2, 1)
+        a = np.ascontiguousarray(a, dtype=float).reshape(self.n, self.in_sizes[i])
+        self._in[i] = a  # kept alive: the compiled code reads it through a raw pointer
+        self._argv[i] = a.ctypes.data_as(_PTR)
 
     def __call__(self, *args):
         for i, a in enumerate(args):
             if a is not None:
                 self.set_arg(i, a)
+        if any(a is None for a in self._in):
+            raise ValueError(f"kernel input {self._in.index(None)} was never set")
+        out = [np.empty((self.n, s)) for s in self.out_sizes]
+        resv = (_PTR * len(out))(*[o.ctypes.data_as(_PTR) for o in out])
         if self.threads == 1:
-            self._lib.run(0, self.blocks, self._argv, self._resv)
+            self._lib.run(self.n, 0, self.blocks, self._argv, resv)
         else:
             pool = _pool(self.threads - 1)
-            futures = [pool.submit(self._lib.run, a, b, self._argv, self._resv) for a, b in self._chunks[1:]]
-            self._lib.run(*self._chunks[0], self._argv, self._resv)
+            futures = [pool.submit(self._lib.run, self.n, a, b, self._argv, resv) for a, b in self._chunks[1:]]
+            self._lib.run(self.n, *self._chunks[0], self._argv, resv)
             for fut in futures:
                 fut.result()
-        self.out = [np.ascontiguousarray(r.transpose(0, 2, 1).reshape(-1, r.shape[1])[: self.n]) for r in self._res]
-        return self.out
+        self.out = out
+        return out
