@@ -127,23 +127,25 @@ class _Kernel:
         return self.out
 
 
-_SIMD_REFUSED: dict[tuple, str] = {}
+_VECTORISED: dict[tuple, object] = {}  # physics key → VectorKernel, or the reason it was refused (str)
 
 
 def _vectorised(factory, key: tuple, n: int):
-    """The kernel vectorised across ``n`` elements, or None (the reason kept in ``_SIMD_REFUSED``)."""
-    from .simd import SimdKernel, SimdUnsupported
+    """The kernel vectorised across ``n`` elements, or None (the rewrite refused it: the reason is kept in
+    ``_VECTORISED``). Built once per physics and process."""
+    from .simd import SimdKernel, SimdUnsupported, VectorKernel
 
-    if key in _SIMD_REFUSED:
+    built = _VECTORISED.get(key)
+    if built is None:
+        try:
+            built = _VECTORISED[key] = VectorKernel.build(factory(), HOT_CFLAGS)
+        except SimdUnsupported as e:
+            built = _VECTORISED[key] = str(e)
+    if isinstance(built, str):
         return None
-    try:
-        f = factory()
-        threads = kernel_threads()
-        big = threads > 1 and n >= 4 * threads and n * f.n_instructions() >= THREADED_MIN_INSTRUCTIONS
-        return SimdKernel(f, n, HOT_CFLAGS, threads=threads if big else 1)
-    except SimdUnsupported as e:
-        _SIMD_REFUSED[key] = str(e)
-        return None
+    threads = kernel_threads()
+    big = threads > 1 and n >= 4 * threads and n * built.instructions >= THREADED_MIN_INSTRUCTIONS
+    return SimdKernel(built, n, threads=threads if big else 1)
 
 
 @dataclass

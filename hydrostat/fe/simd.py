@@ -25,6 +25,7 @@ import os
 import re
 import subprocess
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import casadi as ca
@@ -205,26 +206,46 @@ def _pool(workers: int):
     return _POOLS[key]
 
 
+@dataclass(frozen=True)
+class VectorKernel:
+    """A compiled vector kernel (:func:`compile_vector_kernel`) and what calling it needs: built once per
+    physics and process, shared by every :class:`SimdKernel` of that physics (any element count)."""
+
+    lib: ctypes.CDLL
+    in_sizes: tuple[int, ...]
+    out_sizes: tuple[int, ...]
+    instructions: int
+    """SX instructions of one element's evaluation (the measure threads are chosen by)."""
+
+    @classmethod
+    def build(cls, f: ca.Function, flags: tuple[str, ...], lanes: int = LANES) -> "VectorKernel":
+        lib = compile_vector_kernel(f, flags, lanes)
+        lib.run.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_long, ctypes.POINTER(_PTR), ctypes.POINTER(_PTR)]
+        lib.run.restype = None
+        return cls(lib, tuple(f.size1_in(i) for i in range(f.n_in())),
+                   tuple(f.size1_out(i) for i in range(f.n_out())), int(f.n_instructions()))
+
+
 class SimdKernel:
-    """``f`` over n elements with :func:`compile_vector_kernel`: the interface of the CasADi map's
-    kernel (``set_arg``, call with the changing inputs, returning one (n, size) array per output),
-    except that each call returns new arrays (``fresh_outputs``: a caller need not copy them). Inputs and
-    outputs are element-major (n, size) arrays, read and written in place by the compiled code (no
-    layout copies); the call releases the GIL."""
+    """A :class:`VectorKernel` over n elements: the interface of the CasADi map's kernel (``set_arg``,
+    call with the changing inputs, returning one (n, size) array per output), except that each call
+    returns new arrays (``fresh_outputs``: a caller need not copy them). Inputs and outputs are
+    element-major (n, size) arrays, read and written in place by the compiled code (no layout copies);
+    the call releases the GIL."""
 
     fresh_outputs = True
 
-    def __init__(self, f: ca.Function, n: int, flags: tuple[str, ...], lanes: int = LANES, threads: int = 1):
-        """``threads``: split the blocks over that many threads (the call releases the GIL; elements are
-        independent, so the split changes no bit)."""
-        self.n, self.lanes = n, lanes
+    def __init__(self, kernel: "VectorKernel | ca.Function", n: int, flags: tuple[str, ...] = ("-O2", "-fPIC", "-shared"),
+                 lanes: int = LANES, threads: int = 1):
+        """``kernel``: a built :class:`VectorKernel`, or a CasADi Function to build one from (with ``flags``,
+        ``lanes``); ``threads``: split the blocks over that many threads (the call releases the GIL;
+        elements are independent, so the split changes no bit)."""
+        if not isinstance(kernel, VectorKernel):
+            kernel = VectorKernel.build(kernel, flags, lanes)
+        self.kernel, self.n, self.lanes = kernel, n, lanes
         self.blocks = (n + lanes - 1) // lanes
-        self._lib = compile_vector_kernel(f, flags, lanes)
-        self._lib.run.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_long, ctypes.POINTER(_PTR),
-                                  ctypes.POINTER(_PTR)]
-        self._lib.run.restype = None
-        self.in_sizes = [f.size1_in(i) for i in range(f.n_in())]
-        self.out_sizes = [f.size1_out(i) for i in range(f.n_out())]
+        self._lib = kernel.lib
+        self.in_sizes, self.out_sizes = list(kernel.in_sizes), list(kernel.out_sizes)
         self._in: list[np.ndarray | None] = [None] * len(self.in_sizes)
         self._argv = (_PTR * len(self.in_sizes))()
         self.out = [np.zeros((n, s)) for s in self.out_sizes]
