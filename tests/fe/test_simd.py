@@ -4,7 +4,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from hydrostat.fe import kernels, simd
+from hydrostat.fe import simd
 from hydrostat.fe.assembly import Discretisation
 from hydrostat.fe.kernels import Incompressibility
 from hydrostat.fe.materials import MooneyRivlin, NeoHookean
