@@ -39,17 +39,23 @@ def test_track_and_replay_on_the_beam(tmp_path, capsys):
     assert json.loads((out / "replay.json").read_text())["max_deviation_m"] < 1e-6
 
 
-@pytest.mark.filterwarnings("ignore::hydrostat.output.run.TrackingWarning")  # 4 steps lag
-def test_track_on_the_implicit_integrator_records_it_and_replays_on_it(tmp_path, capsys):
+@pytest.mark.filterwarnings("ignore::hydrostat.output.run.TrackingWarning")  # a few steps lag
+@pytest.mark.parametrize("option, value, key, bad", [
+    ("--integrator", "implicit", "integrator", "rk4"),
+    ("--step-matrix", "lagged", "step_matrix", "previous"),  # the previous step's matrix (hydrostat.fe.lagged)
+])
+def test_track_records_the_step_it_ran_on_and_replays_on_it(option, value, key, bad, tmp_path, capsys):
+    """The step option reaches the simulator, the record names it, and `replay` (which rebuilds the step
+    settings from the record) reproduces the run on that map; an unknown value is refused."""
     out = tmp_path / "run"
-    assert main(["track", "upward-bending", "--model", "beam", "--steps", "4", "--quiet", "--out", str(out),
-                 "--no-figures", "--no-frames", "--integrator", "implicit"]) == 0
-    assert json.loads((out / "summary.json").read_text())["settings"]["step"]["integrator"] == "implicit"
+    assert main(["track", "upward-bending", "--model", "beam", "--steps", "5", "--quiet", "--out", str(out),
+                 "--no-figures", "--no-frames", option, value]) == 0
+    assert json.loads((out / "summary.json").read_text())["settings"]["step"][key] == value
     assert main(["replay", str(out), "--quiet"]) == 0
     assert json.loads((out / "replay.json").read_text())["max_deviation_m"] < 1e-9
     with pytest.raises(SystemExit) as e:
-        main(["track", "upward-bending", "--model", "beam", "--integrator", "rk4"])
-    assert e.value.code == 2 and "invalid choice: 'rk4'" in capsys.readouterr().err
+        main(["track", "upward-bending", "--model", "beam", option, bad])
+    assert e.value.code == 2 and f"invalid choice: '{bad}'" in capsys.readouterr().err
 
 
 def test_track_profile_prints_the_phase_medians(tmp_path, capsys):
