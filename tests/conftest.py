@@ -31,3 +31,19 @@ def data_dir() -> Path:
     if not env:
         pytest.skip("HYDROSTAT_ARTISYNTH_DIR not set: ArtiSynth tongue data absent")
     return Path(env)
+
+
+def load_study(script: str):
+    """The module of ``studies/<script>.py`` (the studies are scripts, not a package), loaded once per
+    session under the name ``<script>_study`` (registered first: a study's dataclasses look their module up)."""
+    import importlib.util
+    import sys
+
+    name = f"{script}_study"
+    if name not in sys.modules:
+        path = Path(__file__).resolve().parents[1] / "studies" / f"{script}.py"
+        spec = importlib.util.spec_from_file_location(name, path)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        spec.loader.exec_module(mod)
+    return sys.modules[name]

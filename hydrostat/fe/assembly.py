@@ -18,7 +18,7 @@ import scipy.sparse as sp
 
 from . import kernels
 from .forcelength import blemker_active_slope
-from .jit import CFLAGS, HOT_CFLAGS, compile_function
+from .jit import CFLAGS, HOT_CFLAGS, compile_function, jit_disabled
 from .model import Model
 
 
@@ -65,10 +65,22 @@ def kernel_threads() -> int:
     return cores if cores > 2 else 1
 
 
+def _map_threads(n: int, instructions: int) -> int:
+    """Threads for a kernel over ``n`` elements of ``instructions`` SX instructions each: :func:`kernel_threads`
+    when the call is big enough to pay for them (:data:`THREADED_MIN_INSTRUCTIONS`), else one."""
+    threads = kernel_threads()
+    if threads > 1 and n >= 4 * threads and n * instructions >= THREADED_MIN_INSTRUCTIONS:
+        return threads
+    return 1
+
+
 def simd_enabled() -> bool:
-    """Whether hot kernels run vectorised across elements (:mod:`hydrostat.fe.simd`); $HYDROSTAT_SIMD=0
-    turns it off (CasADi's map instead: the same numbers to rounding)."""
-    return os.environ.get("HYDROSTAT_SIMD", "1").strip() != "0"
+    """Whether hot kernels run vectorised across elements (:mod:`hydrostat.fe.simd`): $HYDROSTAT_SIMD is 1
+    (the default, also when unset) or 0 (CasADi's map instead: the same numbers to rounding)."""
+    from ..validate import choice
+
+    raw = os.environ.get("HYDROSTAT_SIMD", "").strip() or "1"
+    return choice("$HYDROSTAT_SIMD", raw, ("0", "1"), "vectorise the hot kernels across elements") == "1"
 
 
 class _Kernel:
@@ -80,7 +92,7 @@ class _Kernel:
         self.n = n
         self.simd = None
         """The vectorised kernel, when this kernel runs as one (else None: CasADi's map)."""
-        if hot and jit and n > 0 and simd_enabled() and not os.environ.get("HYDROSTAT_NO_JIT"):
+        if hot and jit and n > 0 and simd_enabled() and not jit_disabled():
             self.simd = _vectorised(factory, key, n)
         self.fresh_outputs = self.simd is not None
         """Each call returns new arrays (else buffers that the next call overwrites)."""
@@ -90,12 +102,8 @@ class _Kernel:
         # compile the one-element kernel (its cache entry serves every mesh size), map at run time;
         # elements are independent, so the map can run on threads (kernel_threads: HYDROSTAT_THREADS=1 keeps
         # it serial, e.g. in parallel sweeps), when the call is big enough to pay for them
-        threads = kernel_threads()
         fn, instructions = _compiled(factory, key, jit, HOT_CFLAGS if hot else CFLAGS)
-        if threads > 1 and n >= 4 * threads and n * instructions >= THREADED_MIN_INSTRUCTIONS:
-            self.threads = threads
-        else:
-            self.threads = 1
+        self.threads = threads = _map_threads(n, instructions)
         """Threads the map runs on."""
         if n <= 0:
             self.fn = None
@@ -143,9 +151,7 @@ def _vectorised(factory, key: tuple, n: int):
             built = _VECTORISED[key] = str(e)
     if isinstance(built, str):
         return None
-    threads = kernel_threads()
-    big = threads > 1 and n >= 4 * threads and n * built.instructions >= THREADED_MIN_INSTRUCTIONS
-    return SimdKernel(built, n, threads=threads if big else 1)
+    return SimdKernel(built, n, threads=_map_threads(n, built.instructions))
 
 
 @dataclass

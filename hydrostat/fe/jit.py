@@ -39,6 +39,11 @@ def cache_dir() -> Path:
     return root
 
 
+def jit_disabled() -> bool:
+    """$HYDROSTAT_NO_JIT set: every kernel runs in CasADi's virtual machine, none is compiled."""
+    return bool(os.environ.get("HYDROSTAT_NO_JIT"))
+
+
 def _compiler() -> str | None:
     return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
 
@@ -50,7 +55,7 @@ def compile_function(f: ca.Function, enabled: bool = True, flags: tuple[str, ...
     The cache key is the SHA-256 of the generated C code plus the flags, so a
     change to the physics or to the mesh size yields a new entry.
     """
-    if not enabled or os.environ.get("HYDROSTAT_NO_JIT"):
+    if not enabled or jit_disabled():
         return f
     cc = _compiler()
     if cc is None:

@@ -64,25 +64,30 @@ class LaggedFactorisation:
             weakref.finalize(self, self._executor.shutdown, wait=False)
         return self._executor
 
-    def _ready(self, sim) -> tuple[object, StepMatrix] | None:
-        """The factorisation made for the simulator's current state, or None; no solver is busy after it."""
+    @staticmethod
+    def _finished(future: Future) -> bool:
+        """Wait for ``future``; False when its factorisation failed (that matrix is then not used: the step
+        that would have used it factorises its own, and reports the failure if it persists)."""
+        try:
+            future.result()
+        except Exception:
+            return False
+        return True
+
+    def _ready(self, sim) -> tuple[tuple[object, StepMatrix] | None, float]:
+        """(solver, matrix) of the factorisation made for the simulator's current state, or None; and the
+        seconds spent waiting for the worker. No solver is busy after it."""
         pending, self._next = self._next, None
-        self._waited = 0.0
         if pending is None:
-            return None
+            return None, 0.0
         owner, solver, matrix, future = pending
-        if future is not None:
-            t0 = time.perf_counter()
-            try:
-                future.result()
-            except Exception:  # a matrix that failed to factorise is not used: the step factorises its own
-                return None
-            finally:
-                self._waited = time.perf_counter() - t0
-        committed = getattr(sim, "_committed", None)
-        if committed is None or committed[0] is not owner or committed[1] is not sim.state:
-            return None
-        return solver, matrix
+        t0 = time.perf_counter()
+        ok = future is None or self._finished(future)
+        waited = time.perf_counter() - t0
+        committed = sim._committed
+        if not ok or committed is None or committed[0] is not owner or committed[1] is not sim.state:
+            return None, waited
+        return (solver, matrix), waited
 
     def linearise(self, sim, stiffness_activation, f_ext) -> LinearisedStep:
         """The step from the simulator's state with the previous step's factorised matrix (when there is
@@ -90,7 +95,7 @@ class LaggedFactorisation:
 
         The step's ``timings.factor`` is the time spent waiting for the worker (none in a run whose
         steps take longer than a factorisation)."""
-        ready = self._ready(sim)
+        ready, waited = self._ready(sim)
         args = (sim.disc, sim.state, stiffness_activation, sim.settings.h)
         kw = dict(f_ext=f_ext, fibre_stiffness=sim.settings.fibre_stiffness)
         if ready is None:
@@ -100,7 +105,7 @@ class LaggedFactorisation:
             return ls
         solver, matrix = ready
         ls = LinearisedStep(*args, solver, **kw, matrix=matrix, factorised=True)
-        ls.timings.factor += self._waited
+        ls.timings.factor += waited
         other = self._solvers[1] if solver is self._solvers[0] else self._solvers[0]
         self._next = (ls, other, ls.own_matrix, self._worker().submit(ls.own_matrix.factorize, sim.disc, other))
         self.lagged_steps += 1
@@ -109,7 +114,4 @@ class LaggedFactorisation:
     def wait(self) -> None:
         """Wait for the worker's factorisation, if one is running (the solvers are then all idle)."""
         if self._next is not None and self._next[3] is not None:
-            try:
-                self._next[3].result()
-            except Exception:  # reported, if it matters, by the step that would have used it
-                pass
+            self._finished(self._next[3])

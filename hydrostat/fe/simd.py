@@ -123,6 +123,13 @@ def vector_source(f: ca.Function, lanes: int = LANES) -> str:
         # leaves them in its dense output buffer
         sx_in = f.sx_in()
         f = ca.Function(f.name(), sx_in, [ca.densify(o) for o in f.call(sx_in)], f.name_in(), f.name_out())
+    n_in, n_out = f.n_in(), f.n_out()
+    for i in range(n_in):
+        if not f.sparsity_in(i).is_dense() or f.size2_in(i) != 1:
+            raise SimdUnsupported(f"input {i} is not a dense column")
+    for i in range(n_out):
+        if not f.sparsity_out(i).is_dense() or f.size2_out(i) != 1:
+            raise SimdUnsupported(f"output {i} is not a dense column")
     out = []
     for line in _body(f):
         vector = None
@@ -135,13 +142,6 @@ def vector_source(f: ca.Function, lanes: int = LANES) -> str:
             raise SimdUnsupported(f"statement {line.strip()!r}")
         if vector:
             out.append(vector)
-    n_in, n_out = f.n_in(), f.n_out()
-    for i in range(n_in):
-        if not f.sparsity_in(i).is_dense() or f.size2_in(i) != 1:
-            raise SimdUnsupported(f"input {i} is not a dense column")
-    for i in range(n_out):
-        if not f.sparsity_out(i).is_dense() or f.size2_out(i) != 1:
-            raise SimdUnsupported(f"output {i} is not a dense column")
     sizes = "".join(f"#define IN{i} {f.size1_in(i)}L\n" for i in range(n_in)) + \
         "".join(f"#define OUT{i} {f.size1_out(i)}L\n" for i in range(n_out))
     driver = f"""

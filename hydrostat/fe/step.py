@@ -223,7 +223,7 @@ class LinearisedStep:
         dH = sp.csr_matrix((lag[0].data - H.data, H.indices, H.indptr), shape=H.shape)
         top = dH @ u + dH.T @ u - dH.data[disc.spd_diagonal] * u  # (the upper triangle holds the diagonal)
         if own[1] is None:
-            return np.concatenate([top, np.zeros(0)])
+            return top
         G = own[1]
         dG = sp.csr_matrix((lag[1].data - G.data, G.indices, G.indptr), shape=G.shape)
         return np.concatenate([top + dG.T @ z, dG @ u])

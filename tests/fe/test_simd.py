@@ -135,3 +135,14 @@ def test_element_geometry_is_the_meshs_volumes_and_jacobians(rng, monkeypatch):
         V, detJ = d.element_geometry(x)
         assert _close(V, mesh.element_volumes(x))
         assert _close(detJ, mesh.jacobian_determinants(gauss_points()[0], x))
+
+
+@pytest.mark.parametrize("value", ["yes", "2", "-1", "nan", "on"])
+def test_hydrostat_simd_takes_only_0_or_1(value, monkeypatch):
+    from hydrostat.validate import ParameterError
+
+    monkeypatch.setenv("HYDROSTAT_SIMD", value)
+    with pytest.raises(ParameterError, match=r"\$HYDROSTAT_SIMD"):
+        Discretisation(Model(box((0.01, 0.01, 0.01))))
+    monkeypatch.setenv("HYDROSTAT_SIMD", " ")  # empty: the default, on
+    assert Discretisation(Model(box((0.01, 0.01, 0.01)))).element_kernel.simd is not None

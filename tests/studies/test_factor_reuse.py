@@ -1,8 +1,4 @@
 """studies/factor_reuse.py on the beam: its iterations count what they say, and reuse is what it claims."""
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -10,16 +6,11 @@ from hydrostat.fe.linsolve import make_solver
 from hydrostat.fe.step import Simulator
 from problems.beam import beam
 
+from conftest import load_study
+
 
 def _study():
-    name = "factor_reuse_study"
-    if name not in sys.modules:
-        path = Path(__file__).resolve().parents[2] / "studies" / "factor_reuse.py"
-        spec = importlib.util.spec_from_file_location(name, path)
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod  # the study's dataclass looks its module up
-        spec.loader.exec_module(mod)
-    return sys.modules[name]
+    return load_study("factor_reuse")
 
 
 @pytest.fixture(scope="module")

@@ -1,22 +1,14 @@
 """studies/lagged_step.py on the beam: it writes what its README reads, and its comparisons are the right ones."""
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from conftest import load_study
+
 
 def _study():
-    name = "lagged_step_study"
-    if name not in sys.modules:
-        path = Path(__file__).resolve().parents[2] / "studies" / "lagged_step.py"
-        spec = importlib.util.spec_from_file_location(name, path)
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod
-        spec.loader.exec_module(mod)
-    return sys.modules[name]
+    return load_study("lagged_step")
 
 
 @pytest.fixture(scope="module")
