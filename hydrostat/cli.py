@@ -227,7 +227,7 @@ def cmd_track(args) -> int:
     h = _opt_h(args.h, task.duration)
     _require_plausible(model, task, allow_free=args.allow_free)
     sim = Simulator(model, StepSettings(h=h, linear_solver=args.linear_solver, integrator=args.integrator,
-                                        step_matrix=args.step_matrix))
+                                        step_matrix=args.step_matrix, constraint_predictor=args.constraint_predictor))
     values = {**controller_defaults(model), **{k: x for k, x in chosen.items() if x is not None}}
     if feedback != "default":
         values["feedback_time"] = feedback
@@ -497,6 +497,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the step matrix of the step's own state, or of the previous step's, factorised on a "
                         "second thread while that step finishes (faster; its difference is measured in "
                         "results/lagged_step/)")
+    s.add_argument("--constraint-predictor", choices=("extrapolated", "none"), default="extrapolated",
+                   help="start the volume iterations from the shift extrapolated from the last two steps (one "
+                        "iteration fewer per step), or from the linearised step; both end at the same tolerance")
     s.add_argument("--out", default=None, help="run directory (default out/TASK_MODEL)")
     s.add_argument("--horizon", default=None, metavar="N",
                    help="receding horizon of N steps (stage-wise position targets; default: the local controller)")

@@ -43,6 +43,7 @@ def test_track_and_replay_on_the_beam(tmp_path, capsys):
 @pytest.mark.parametrize("option, value, key, bad", [
     ("--integrator", "implicit", "integrator", "rk4"),
     ("--step-matrix", "lagged", "step_matrix", "previous"),  # the previous step's matrix (hydrostat.fe.lagged)
+    ("--constraint-predictor", "none", "constraint_predictor", "linear"),
 ])
 def test_track_records_the_step_it_ran_on_and_replays_on_it(option, value, key, bad, tmp_path, capsys):
     """The step option reaches the simulator, the record names it, and `replay` (which rebuilds the step

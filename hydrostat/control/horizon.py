@@ -302,7 +302,7 @@ class HorizonController(TrackingController):
         if self._plan is not None and done is not None and 0 < done < len(self._plan) \
                 and step_index % self.horizon.stride != 0:
             a = self._plan[done]
-            x = ls.solve(ls.rhs0 + ls.rhs_activation @ a, refine=False)  # guarded() refines the step taken
+            x = ls.step_solution(a)  # guarded() refines the step taken
             qp = QPResult(a.copy(), "plan", f"stage {done} of the plan made at step {self._plan_start}", 0.0)
             return qp, x, self.J @ x[:n], time.perf_counter() - t1
         N = self.stages_at(step_index)

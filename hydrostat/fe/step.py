@@ -72,6 +72,16 @@ class StepSettings:
     Measured on the 740-hex tongue over the reference tasks: 10–30× below the step's own discretisation
     error (results/lagged_step/). The first step, and any step from a state set by hand (a replay's
     first, a resumed run's first), use their own matrix."""
+    constraint_predictor: str = "extrapolated"
+    """Where the constraint iterations start. 'extrapolated': the step is solved with the volume shift
+    those iterations will add to its constraint rows predicted from the last two steps', s_k ≈ 2 s_{k−1}
+    − s_{k−2} (the nonlinear remainder of the volumes over a step, O(h u²), changes smoothly), in the
+    same back-solves as the step itself. On the 740-hex tongue's three tasks it leaves 1/40 to 1/65 of the
+    linearised step's volume error (medians; a tenth of the steps keep 1/4 or more), which saves about one
+    chord iteration, a back-solve, per step (results/bench_inverse.json). 'none': they start from
+    the linearised step. Both end at the same tolerances (``volume_tolerance`` and the solver's backward
+    error), so the two differ by those alone; the first step, and any step from a state set by hand,
+    have no history and start from the linearised step."""
 
     def __post_init__(self):
         from .. import validate as v
@@ -95,6 +105,9 @@ class StepSettings:
              "relative residual the implicit step is solved to", maximum=1e-3))
         v.choice("step_matrix", self.step_matrix, ("current", "lagged"),
                  "state the step matrix M̂ is assembled at: the step's own, or the previous step's")
+        v.choice("constraint_predictor", self.constraint_predictor, ("extrapolated", "none"),
+                 "start of the constraint iterations: the volume shift extrapolated from the last two steps, "
+                 "or none")
 
 
 @dataclass
@@ -195,6 +208,10 @@ class LinearisedStep:
         self.rhs0 = rhs if matrix is None else rhs + self._lag_correction()
         self._A = self._rhs_activation = None
         self._responses: dict[bool, tuple[np.ndarray, np.ndarray]] = {}
+        self.predicted_shift: np.ndarray | None = None
+        """(c,) the volume shift the constraint iterations are predicted to add to the constraint rows
+        (``StepSettings.constraint_predictor``; set by the simulator), or None."""
+        self._shift_solution: np.ndarray | None = None
         self.timings = StepTimings(assembly=time.perf_counter() - t0)
         t1 = time.perf_counter()
         self.solver = solver
@@ -312,10 +329,39 @@ class LinearisedStep:
         """
         cached = self._responses.get(refine)
         if cached is None:
-            X = self.solve(np.column_stack([self.rhs0, self.rhs_activation]), refine)
+            columns = [self.rhs0, self.rhs_activation]
+            shift = self._shift_column() if self._shift_solution is None else None
+            if shift is not None:  # the finish's predicted start, in the same back-solves
+                columns.append(shift)
+            X = self.solve(np.column_stack(columns), refine)
+            if shift is not None:
+                self._shift_solution, X = X[:, -1].copy(), X[:, :-1]
             X.flags.writeable = False  # shared by every caller of this step (controller, horizon, terms)
             cached = self._responses[refine] = (X[:, 0], X[:, 1:])
         return cached
+
+    def step_solution(self, a: np.ndarray) -> np.ndarray:
+        """The step's unrefined solution (u⁺, −λ) for activations ``a``, one solve (with the predicted
+        shift's in the same back-solves): what :meth:`Simulator.guarded` finishes."""
+        shift = self._shift_column() if self._shift_solution is None else None
+        if shift is None:
+            return self.solve(self.rhs(a), refine=False)
+        X = self.solve(np.column_stack([self.rhs(a), shift]), refine=False)
+        self._shift_solution = X[:, 1].copy()
+        return X[:, 0]
+
+    def _shift_column(self) -> np.ndarray | None:
+        if self.predicted_shift is None:
+            return None
+        column = np.zeros(self.disc.kkt_size)
+        column[self.disc.n:] = self.predicted_shift
+        return column
+
+    @property
+    def shift_solution(self) -> np.ndarray | None:
+        """K⁻¹ [0; ŝ] for the predicted shift ŝ, when a solve of this step computed it (else None):
+        :meth:`Simulator.guarded` starts the constraint iterations from the step's solution plus it."""
+        return self._shift_solution
 
     def rhs(self, a: np.ndarray) -> np.ndarray:
         """Right-hand side for activations a, from the fibre forces directly."""
@@ -358,6 +404,9 @@ class Simulator:
         self._implicit = None
         self._lagged = None
         self._committed = None  # (the step, the state it committed): what a lagged factorisation is for
+        # (state stepped from, state committed, volume shift its constraint iterations ended at) of the last
+        # two steps: the history ``constraint_predictor`` extrapolates
+        self._shifts: list[tuple[State, State, np.ndarray]] = []
 
     @property
     def m(self) -> int:
@@ -374,9 +423,28 @@ class Simulator:
                 from .lagged import LaggedFactorisation
 
                 self._lagged = LaggedFactorisation(self)
-            return self._lagged.linearise(self, aK, f_ext)
-        return LinearisedStep(self.disc, self.state, aK, self.settings.h, self.solver, f_ext,
-                              self.settings.fibre_stiffness)
+            ls = self._lagged.linearise(self, aK, f_ext)
+        else:
+            ls = LinearisedStep(self.disc, self.state, aK, self.settings.h, self.solver, f_ext,
+                                self.settings.fibre_stiffness)
+        ls.predicted_shift = self.predicted_shift()
+        return ls
+
+    def predicted_shift(self) -> np.ndarray | None:
+        """ŝ (c,): the volume shift the next step's constraint iterations are predicted to add to its
+        constraint rows, 2 s_{k−1} − s_{k−2} from the last two steps (s_{k−1} after one), or None: no
+        prediction (``constraint_predictor = 'none'``, no hard constraints, or no history for this state —
+        the first step, a state set by hand, a failed step)."""
+        s = self.settings
+        if s.constraint_predictor == "none" or not self.disc.n_constraints or not s.constraint_iterations:
+            return None
+        history = self._shifts
+        if not history or history[-1][1] is not self.state:
+            return None
+        last = history[-1][2]
+        if len(history) > 1 and history[-2][1] is history[-1][0]:
+            return 2.0 * last - history[-2][2]
+        return last.copy()
 
     def wait_for_factorisation(self) -> None:
         """Return once a lagged run's background factorisation (of the last step's matrix, for the next
@@ -399,7 +467,7 @@ class Simulator:
 
         def solve():
             ls = self.linearise(aK, f_ext)
-            return ls, ls.solve(ls.rhs(a), refine=False), a  # guarded() refines
+            return ls, ls.step_solution(a), a  # guarded() refines
 
         return self.guarded(solve)
 
@@ -433,27 +501,35 @@ class Simulator:
         try:
             with np.errstate(divide="raise", over="raise", invalid="raise"):
                 ls, sol, a = solve()
-                rhs = ls.rhs0 + ls.rhs_activation @ a if self.m else ls.rhs0
+                rhs = ls.rhs0 + ls.rhs_activation @ a if self.m else ls.rhs0.copy()
+                shift = None
+                if ls.shift_solution is not None:  # start where the constraint iterations are predicted to end
+                    sol = sol + ls.shift_solution
+                    shift = ls.predicted_shift
+                    rhs[self.disc.n:] += shift
+                geometry = None
                 if self.settings.integrator == "implicit":
                     try:
-                        sol = self._project_volumes(ls, sol, rhs)
+                        sol, shift, _ = self._project_volumes(ls, sol, rhs, shift)
                     except (FloatingPointError, ArithmeticError, np.linalg.LinAlgError, ValueError):
                         # one Newton iterate can overshoot where the root is still there (strongly activated
                         # fibres off the plateau): the implicit solve then starts from its own predictor
-                        sol = None
+                        sol = shift = None
                     sol = self._solve_implicit(ls, sol, a)
                 else:
-                    sol = self._project_volumes(ls, sol, rhs)
+                    sol, shift, geometry = self._project_volumes(ls, sol, rhs, shift)
             new = ls.advance(sol, a)
-            self._check(new)
+            self._check(new, geometry)
         except (FloatingPointError, ArithmeticError, RuntimeError, np.linalg.LinAlgError, ValueError) as e:
             self.state = good
+            self._shifts = []
             raise SimulationError(
                 f"step {self.steps_taken} (t = {good.t:.4f} s) failed: {e}; the simulator keeps the state at "
                 f"t = {good.t:.4f} s", self.steps_taken, good) from e
         self.state = new
         self.last_step = ls
         self._committed = (ls, new)
+        self._shifts = [] if shift is None else (self._shifts + [(ls.state, new, shift)])[-2:]
         self.steps_taken += 1
         return new
 
@@ -476,8 +552,11 @@ class Simulator:
             sol = np.concatenate([u, -st.constraint_impulse])
         return self._implicit.solve(st.x, u, a, st.t, guess=sol, f_ext=ls.f_ext).w
 
-    def _project_volumes(self, ls: LinearisedStep, sol: np.ndarray, rhs: np.ndarray | None = None) -> np.ndarray:
-        """Chord iterations on R_λ = (V(q + h u⁺) − V₀)/h = 0 with the step's factorisation.
+    def _project_volumes(self, ls: LinearisedStep, sol: np.ndarray, rhs: np.ndarray | None = None,
+                         shift: np.ndarray | None = None):
+        """Chord iterations on R_λ = (V(q + h u⁺) − V₀)/h = 0 with the step's factorisation:
+        (solution, the volume shift s they added to the constraint rows, (V, det J) at the solution's
+        positions or None).
 
         Each solves [M̂ Gᵀ; G 0] [δu; δμ] = [0; −R_λ]: the M̂-weighted smallest
         velocity correction that removes the remaining volume error. With
@@ -486,27 +565,35 @@ class Simulator:
         refinement), so refinement and chord iterations share their back-solves,
         and the result meets the solver's backward-error tolerance (a
         :class:`~hydrostat.fe.linsolve.SaddlePoint`'s, 1e-14) as a refined solve would.
+        ``shift``: the predicted shift that ``rhs`` and ``sol`` already hold (``constraint_predictor``);
+        s counts it. The geometry is the last evaluation's, when no correction followed it (the step's
+        inversion check then needs no second one).
         """
         disc, h, solver = self.disc, self.settings.h, ls.solver
         chords = self.settings.constraint_iterations if disc.n_constraints else 0
+        total = (np.zeros(disc.n_constraints) if shift is None else np.array(shift, dtype=float)) \
+            if disc.n_constraints else None
         if rhs is None and not chords:
-            return sol
+            return sol, total, None
         V0, x0, n = disc.V0, self.state.x, disc.n
         b = None if rhs is None else np.array(rhs, dtype=float)
         refinements = getattr(solver, "max_refinements", 0)
         tolerance = getattr(solver, "tolerance", 0.0)
         err = 0.0
+        geometry = None
         while True:
             volume_error = None
             if chords:
-                e = V0 - disc.element_geometry(x0 + h * disc.expand(sol[:n]).reshape(-1, 3))[0]
+                geometry = disc.element_geometry(x0 + h * disc.expand(sol[:n]).reshape(-1, 3))
+                e = V0 - geometry[0]
                 if np.abs(e / V0).max() > self.settings.volume_tolerance:
                     volume_error, chords = e / h, chords - 1
+                    total += volume_error
                 else:
                     chords = 0  # converged: the volumes are not looked at again
             if b is None:
                 if volume_error is None:
-                    return sol
+                    return sol, total, geometry
                 R = np.zeros(disc.kkt_size)
                 R[n:] = volume_error
             else:
@@ -518,18 +605,21 @@ class Simulator:
                         break
                     refinements -= 1
             sol = sol + ls.solve(R, refine=False)
+            geometry = None
         if err > 1e-9:
             raise np.linalg.LinAlgError(f"the step system did not converge under refinement (backward error "
                                         f"{err:.1e}): the constraints are (nearly) dependent or M̂ is not positive "
                                         "definite")
-        return sol
+        return sol, total, geometry
 
-    def _check(self, s: State):
+    def _check(self, s: State, geometry: tuple[np.ndarray, np.ndarray] | None = None):
+        """Raise FloatingPointError for a non-finite, inverted or diverging state ``s``; ``geometry``:
+        :meth:`Discretisation.element_geometry` at ``s.x`` when already known."""
         if not (np.isfinite(s.x).all() and np.isfinite(s.u).all()):
             node = int(np.flatnonzero(~np.isfinite(s.u).all(axis=1) | ~np.isfinite(s.x).all(axis=1))[0])
             raise FloatingPointError(f"non-finite position or velocity at node {self.model.mesh.node_name(node)}")
         mesh = self.model.mesh
-        det = self.disc.element_geometry(s.x)[1].min(axis=1)
+        det = (self.disc.element_geometry(s.x) if geometry is None else geometry)[1].min(axis=1)
         if (det <= 0).any():
             e = int(np.argmin(det))
             raise FloatingPointError(

@@ -28,6 +28,7 @@ def _synchronous_lagged(settings=StepSettings()) -> Simulator:
             aK = np.zeros(sim.m)
         ls = LinearisedStep(sim.disc, sim.state, aK, sim.settings.h, sim.solver, f_ext, sim.settings.fibre_stiffness,
                             matrix=previous[0] if previous else None)
+        ls.predicted_shift = sim.predicted_shift()  # as Simulator.linearise does
         previous[:] = [ls.own_matrix]
         return ls
 
@@ -66,9 +67,11 @@ def test_the_lag_changes_the_step():
 
 def test_first_step_and_a_state_set_by_hand_use_their_own_matrix():
     """Without a previous step for this state (the first step; a state assigned by hand) the lagged
-    simulator steps with the state's own matrix: the current-matrix step exactly."""
-    current = Simulator(MODEL, discretisation=DISC)
-    lagged = Simulator(MODEL, StepSettings(step_matrix="lagged"), discretisation=DISC)
+    simulator steps with the state's own matrix: the current-matrix step exactly. (Without the constraint
+    predictor: a hand-set state has no history for it, so the two runs would differ at the constraint
+    iterations' tolerance.)"""
+    current = Simulator(MODEL, StepSettings(constraint_predictor="none"), discretisation=DISC)
+    lagged = Simulator(MODEL, StepSettings(step_matrix="lagged", constraint_predictor="none"), discretisation=DISC)
     plan = _plan(current.m, 6)
     s1, s2 = current.step(plan[0]), lagged.step(plan[0])
     np.testing.assert_array_equal(s1.x, s2.x)
@@ -86,17 +89,19 @@ def test_first_step_and_a_state_set_by_hand_use_their_own_matrix():
 
 def test_a_linearisation_that_is_not_stepped_does_not_leak_into_the_next_step():
     """A look at the step (linearise without stepping, as a study does) leaves the next step correct:
-    the factorisation made for a step that was never taken is not used."""
+    the factorisation made for a step that was never taken is not used. (Without the constraint predictor,
+    as above: the hand-set state of the comparison has no history.)"""
     plan = _plan(Simulator(MODEL, discretisation=DISC).m, 5)
-    probe = Simulator(MODEL, StepSettings(step_matrix="lagged"), discretisation=DISC)
-    plain = Simulator(MODEL, StepSettings(step_matrix="lagged"), discretisation=DISC)
+    settings = StepSettings(step_matrix="lagged", constraint_predictor="none")
+    probe = Simulator(MODEL, settings, discretisation=DISC)
+    plain = Simulator(MODEL, settings, discretisation=DISC)
     for a in plan[:3]:
         probe.step(a), plain.step(a)
     before = probe.state.copy()
     probe.linearise(np.zeros(probe.m))  # consumes the lagged factorisation; submits its own
     s_probe = probe.step(plan[3])
     assert not probe.last_step.lagged  # the step falls back to its own matrix: the current-matrix step
-    current = Simulator(MODEL, discretisation=DISC)
+    current = Simulator(MODEL, StepSettings(constraint_predictor="none"), discretisation=DISC)
     current.state = before
     s_current = current.step(plan[3])
     np.testing.assert_allclose(s_probe.x, s_current.x, rtol=0, atol=1e-14 * np.abs(s_current.x).max())
