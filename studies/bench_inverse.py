@@ -27,6 +27,10 @@ matrix, and ``lagged``, the previous step's, factorised on a second thread while
 target points from the current-matrix run's (what the lag changes; results/lagged_step/ sets it beside
 the step's own discretisation error).
 
+Each case runs ``--repeats`` times (default 3), the step matrices alternating (current, lagged,
+current, …) so that they meet the same load: a row's figures are the medians over its runs of the
+per-run medians, and ``total_ms_runs`` lists each run's total (the spread is the machine's noise).
+
 The phases are those of :mod:`hydrostat.control.timing` (what ``hydrostat track
 --profile`` prints). ``artisynth-refined`` is the ArtiSynth tongue refined
 once (5920 hexes, ``refine=1``), run for ``--refined-steps`` steps; the
@@ -34,6 +38,7 @@ once (5920 hexes, ``refine=1``), run for ``--refined-steps`` steps; the
 
 Writes results/bench_inverse.json. Usage:
 python studies/bench_inverse.py [--artisynth PATH] [--models artisynth artisynth-refined tongue] [--step-matrices current lagged]
+                                [--repeats 3]
 """
 from __future__ import annotations
 
@@ -97,11 +102,30 @@ def run_case(name: str, m: int, artisynth: str | None, steps: int | None = None,
         "controller_over_forward": (t["h"] + t["qp"]) / forward,
         "total_over_forward": t["total"] / forward,
         "factorisation_ms": factor, "total_over_factorisation": t["total"] / factor,
-        "realtime_factor": t["total"] / (rec.h * 1e3),
+        "realtime_factor": t["total"] / (rec.h * 1e3), "time_step_ms": rec.h * 1e3,
         "rms_tip_error_m": rec.rms_tip_error,
         "solvers_used": sorted(set(rec.solvers)),
         "_actual": np.array(rec.actual),
     }
+
+
+#: per-run figures a row takes the median of (the ratios are formed again from the medians)
+TIMED = ("forward_ms", "h_ms", "qp_ms", "total_ms", "assembly_ms", "factor_ms", "finish_ms", "factorisation_ms")
+
+
+def _median_row(runs: list[dict]) -> dict:
+    """One row from repeated runs of a case: the medians of the timed fields, the ratios of those medians,
+    each run's total in ``total_ms_runs``; the rest (tracking, sizes) from the first run (the runs are
+    the same computation)."""
+    row = dict(runs[0])
+    for k in TIMED:
+        row[k] = float(np.median([r[k] for r in runs]))
+    row["total_ms_runs"] = [r["total_ms"] for r in runs]
+    forward, total = row["forward_ms"], row["total_ms"]
+    row.update(controller_over_forward=(row["h_ms"] + row["qp_ms"]) / forward, total_over_forward=total / forward,
+               total_over_factorisation=total / row["factorisation_ms"],
+               realtime_factor=total / row["time_step_ms"])
+    return row
 
 
 def main():
@@ -112,8 +136,12 @@ def main():
     p.add_argument("--step-matrices", nargs="+", default=["current", "lagged"], choices=["current", "lagged"],
                    help="StepSettings.step_matrix of the runs (lagged: the previous step's matrix, "
                         "factorised on a second thread; results/lagged_step/)")
+    p.add_argument("--repeats", type=int, default=3,
+                   help="runs of each case, the step matrices alternating; a row holds the medians over them")
     p.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results" / "bench_inverse.json"))
     args = p.parse_args()
+    if args.repeats < 1:
+        p.error(f"--repeats must be at least 1, got {args.repeats}")
     load_start = os.getloadavg()
     rows = []
     for name in args.models:
@@ -121,9 +149,14 @@ def main():
             print("skipping the ArtiSynth tongue: pass --artisynth PATH or set HYDROSTAT_ARTISYNTH_DIR")
             continue
         for m in (11, 22):
+            runs = {sm: [] for sm in args.step_matrices}
+            for _ in range(args.repeats):
+                for step_matrix in args.step_matrices:
+                    runs[step_matrix].append(run_case(name, m, args.artisynth,
+                                                      args.refined_steps if name.endswith("-refined") else None,
+                                                      step_matrix))
             for step_matrix in args.step_matrices:
-                r = run_case(name, m, args.artisynth, args.refined_steps if name.endswith("-refined") else None,
-                             step_matrix)
+                r = _median_row(runs[step_matrix])
                 current = [c for c in rows if (c["model"], c["activations"], c["step_matrix"]) == (name, m, "current")]
                 if step_matrix != "current" and current:
                     d = np.linalg.norm((r["_actual"] - current[0]["_actual"]).reshape(len(r["_actual"]), -1, 3), axis=2)

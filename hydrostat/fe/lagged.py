@@ -18,12 +18,15 @@ which share their pattern. The constraint iterations still drive every volume to
 
 Why: step k's own matrix is known as soon as its kernels have run, and is not needed until step k + 1,
 so its factorisation (P = H + Gᵀ D⁻¹ G and the numeric Cholesky) runs on a worker thread while step k
-solves, chooses its activations and finishes with the previous one. PARDISO and scipy's sparse
-products release the GIL, and the main thread rarely waits: on the two-core machine the factorisation
-leaves the critical path. Measured on the 740-hex tongue, the three tasks interleaved in one process:
-20.8–23.6 against 15.5–16.5 ms per controlled step (results/lagged_step/). Assembling P on the
-calling thread instead cost 2 ms more; submitting the factorisation only when the step commits (to
-overlap the next step's kernels) made the next step wait for it whole, as CasADi's map held the GIL.
+solves, chooses its activations and finishes with the previous one, and while step k + 1 assembles
+its own matrix and right-hand side: that step waits for the factorisation only then, before its lag
+correction and its first solve. PARDISO and scipy's sparse products release the GIL, and on the two-core
+machine the factorisation leaves the critical path. Measured on the 740-hex tongue, the three tasks
+interleaved in one process: 21.1–21.8 against 14.5–17.8 ms per controlled step (results/lagged_step/);
+waiting at the start of the next step's assembly instead, 0.5–2.7 ms more per step where the worker
+was the longer thread (protrusion, upward bending). Assembling P on the calling thread instead cost 2 ms
+more; submitting the factorisation before the step's right-hand side and lag correction (1 ms earlier)
+moved the wait into contention, gaining nothing.
 Not on large models: where PARDISO factorises on both cores (the refined tongue) the worker and the
 solves contend, and the lagged step is slower.
 
@@ -74,20 +77,20 @@ class LaggedFactorisation:
             return False
         return True
 
-    def _ready(self, sim) -> tuple[tuple[object, StepMatrix] | None, float]:
-        """(solver, matrix) of the factorisation made for the simulator's current state, or None; and the
-        seconds spent waiting for the worker. No solver is busy after it."""
+    def _ready(self, sim) -> tuple[object, StepMatrix, Future | None] | None:
+        """(solver, matrix, the worker's Future or None) of the factorisation made for the simulator's
+        current state, not waited for (the step waits once it has assembled its own matrix); or None,
+        with no solver busy after it."""
         pending, self._next = self._next, None
         if pending is None:
-            return None, 0.0
+            return None
         owner, solver, matrix, future = pending
-        t0 = time.perf_counter()
-        ok = future is None or self._finished(future)
-        waited = time.perf_counter() - t0
         committed = sim._committed
-        if not ok or committed is None or committed[0] is not owner or committed[1] is not sim.state:
-            return None, waited
-        return (solver, matrix), waited
+        if committed is None or committed[0] is not owner or committed[1] is not sim.state:
+            if future is not None:
+                self._finished(future)
+            return None
+        return solver, matrix, future
 
     def linearise(self, sim, stiffness_activation, f_ext) -> LinearisedStep:
         """The step from the simulator's state with the previous step's factorised matrix (when there is
@@ -95,7 +98,7 @@ class LaggedFactorisation:
 
         The step's ``timings.factor`` is the time spent waiting for the worker (none in a run whose
         steps take longer than a factorisation)."""
-        ready, waited = self._ready(sim)
+        ready = self._ready(sim)
         args = (sim.disc, sim.state, stiffness_activation, sim.settings.h)
         kw = dict(f_ext=f_ext, fibre_stiffness=sim.settings.fibre_stiffness)
         if ready is None:
@@ -103,9 +106,16 @@ class LaggedFactorisation:
             ls = LinearisedStep(*args, solver, **kw)
             self._next = (ls, solver, ls.own_matrix, None)
             return ls
-        solver, matrix = ready
-        ls = LinearisedStep(*args, solver, **kw, matrix=matrix, factorised=True)
-        ls.timings.factor += waited
+        solver, matrix, future = ready
+        try:
+            ls = LinearisedStep(*args, solver, **kw, matrix=matrix, factorised=True, pending=future)
+        except BaseException:
+            if future is not None:  # (a failure before the step waited: no solver may stay busy)
+                self._finished(future)
+            raise
+        if not ls.lagged:  # the worker's factorisation failed: the step factorised its own into ``solver``
+            self._next = (ls, solver, ls.own_matrix, None)
+            return ls
         other = self._solvers[1] if solver is self._solvers[0] else self._solvers[0]
         self._next = (ls, other, ls.own_matrix, self._worker().submit(ls.own_matrix.factorize, sim.disc, other))
         self.lagged_steps += 1

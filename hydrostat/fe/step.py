@@ -165,9 +165,12 @@ class LinearisedStep:
 
     def __init__(self, disc: Discretisation, state: State, stiffness_activation: np.ndarray, h: float,
                  solver, f_ext: np.ndarray | None = None, fibre_stiffness: str = "exact",
-                 matrix: StepMatrix | None = None, factorised: bool = False):
+                 matrix: StepMatrix | None = None, factorised: bool = False, pending=None):
         """``matrix``: the step matrix to use instead of this state's own (a lagged step,
-        ``StepSettings.step_matrix = 'lagged'``); ``factorised``: ``solver`` holds it factorised already."""
+        ``StepSettings.step_matrix = 'lagged'``); ``factorised``: ``solver`` holds it factorised already;
+        ``pending``: a Future still factorising ``matrix`` into ``solver`` (a lagged run's worker), waited
+        for once this step's own matrix and right-hand side are assembled, so that the assembly overlaps
+        it; if it failed, the step takes its own matrix."""
         t0 = time.perf_counter()
         self.disc, self.state, self.h, self.f_ext = disc, state, h, f_ext
         model = disc.model
@@ -205,6 +208,14 @@ class LinearisedStep:
         rhs[: disc.n] = Mu + h * disc.reduce(f)
         if hard:
             rhs[disc.n :] = (disc.V0 - tissue.V) / h
+        waited = 0.0
+        if pending is not None:
+            t_wait = time.perf_counter()
+            try:
+                pending.result()
+            except Exception:  # the previous matrix could not be factorised: this step's own is
+                self.step_matrix, matrix, factorised = self.own_matrix, None, False
+            waited = time.perf_counter() - t_wait
         self.rhs0 = rhs if matrix is None else rhs + self._lag_correction()
         self._A = self._rhs_activation = None
         self._responses: dict[bool, tuple[np.ndarray, np.ndarray]] = {}
@@ -212,12 +223,12 @@ class LinearisedStep:
         """(c,) the volume shift the constraint iterations are predicted to add to the constraint rows
         (``StepSettings.constraint_predictor``; set by the simulator), or None."""
         self._shift_solution: np.ndarray | None = None
-        self.timings = StepTimings(assembly=time.perf_counter() - t0)
+        self.timings = StepTimings(assembly=time.perf_counter() - t0 - waited)
         t1 = time.perf_counter()
         self.solver = solver
         if not factorised:
             self.step_matrix.factorize(disc, solver)
-        self.timings.factor = time.perf_counter() - t1
+        self.timings.factor = time.perf_counter() - t1 + waited
 
     def _lag_correction(self) -> np.ndarray:
         """(K_lag − K) x_p, x_p = (u, −λ) of the state (the previous step's solution): with it on the

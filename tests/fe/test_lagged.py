@@ -109,6 +109,43 @@ def test_a_linearisation_that_is_not_stepped_does_not_leak_into_the_next_step():
     assert plain.last_step.lagged
 
 
+def test_a_failed_background_factorisation_falls_back_to_the_steps_own_matrix():
+    """When the worker cannot factorise a step's matrix, the step that would have used it takes its own
+    matrix (the current-matrix step from that state, to rounding), and the run lags again after it."""
+    import threading
+
+    from hydrostat.fe.step import StepMatrix
+
+    settings = StepSettings(step_matrix="lagged", constraint_predictor="none")
+    sim = Simulator(MODEL, settings, discretisation=DISC)
+    plan = _plan(sim.m, 6)
+    for a in plan[:3]:
+        sim.step(a)
+    factorize = StepMatrix.factorize
+    failed = []
+
+    def failing(self, disc, solver):
+        if threading.current_thread().name.startswith("hydrostat-factor") and not failed:
+            failed.append(self.t)
+            raise np.linalg.LinAlgError("injected")
+        return factorize(self, disc, solver)
+
+    StepMatrix.factorize = failing
+    try:
+        sim.step(plan[3])  # its own matrix goes to the worker, which fails
+        before = sim.state.copy()
+        s = sim.step(plan[4])
+    finally:
+        StepMatrix.factorize = factorize
+    assert failed and not sim.last_step.lagged
+    current = Simulator(MODEL, StepSettings(constraint_predictor="none"), discretisation=DISC)
+    current.state = before
+    expected = current.step(plan[4])
+    np.testing.assert_allclose(s.x, expected.x, rtol=0, atol=1e-14 * np.abs(expected.x).max())
+    sim.step(plan[5])
+    assert sim.last_step.lagged
+
+
 def test_lagged_step_meets_the_volume_tolerance():
     """The constraint iterations drive the volumes to rest with the previous step's G as they do with the
     current one (the same fixed point)."""
