@@ -36,6 +36,15 @@ def _synchronous_lagged(settings=StepSettings()) -> Simulator:
     return sim
 
 
+def _assert_is_the_current_step(state, before, a):
+    """``state`` is the current-matrix step with activations ``a`` from the hand-set state ``before``, to
+    rounding (no constraint predictor: a hand-set state has no history for it)."""
+    current = Simulator(MODEL, StepSettings(constraint_predictor="none"), discretisation=DISC)
+    current.state = before
+    expected = current.step(a)
+    np.testing.assert_allclose(state.x, expected.x, rtol=0, atol=1e-14 * np.abs(expected.x).max())
+
+
 def test_lagged_run_equals_the_lagged_step_taken_on_one_thread():
     """The pipelined run (worker thread, two alternating solvers) is the W-method step to rounding: the same
     states as a run that factorises the previous step's matrix itself before each step."""
@@ -101,10 +110,7 @@ def test_a_linearisation_that_is_not_stepped_does_not_leak_into_the_next_step():
     probe.linearise(np.zeros(probe.m))  # consumes the lagged factorisation; submits its own
     s_probe = probe.step(plan[3])
     assert not probe.last_step.lagged  # the step falls back to its own matrix: the current-matrix step
-    current = Simulator(MODEL, StepSettings(constraint_predictor="none"), discretisation=DISC)
-    current.state = before
-    s_current = current.step(plan[3])
-    np.testing.assert_allclose(s_probe.x, s_current.x, rtol=0, atol=1e-14 * np.abs(s_current.x).max())
+    _assert_is_the_current_step(s_probe, before, plan[3])
     plain.step(plan[3])
     assert plain.last_step.lagged
 
@@ -138,10 +144,7 @@ def test_a_failed_background_factorisation_falls_back_to_the_steps_own_matrix():
     finally:
         StepMatrix.factorize = factorize
     assert failed and not sim.last_step.lagged
-    current = Simulator(MODEL, StepSettings(constraint_predictor="none"), discretisation=DISC)
-    current.state = before
-    expected = current.step(plan[4])
-    np.testing.assert_allclose(s.x, expected.x, rtol=0, atol=1e-14 * np.abs(expected.x).max())
+    _assert_is_the_current_step(s, before, plan[4])
     sim.step(plan[5])
     assert sim.last_step.lagged
 
