@@ -78,7 +78,8 @@ class StepSettings:
     − s_{k−2} (the nonlinear remainder of the volumes over a step, O(h u²), changes smoothly), in the
     same back-solves as the step itself. On the 740-hex tongue's three tasks it leaves 1/40 to 1/65 of the
     linearised step's volume error (medians; a tenth of the steps keep 1/4 or more), which saves about one
-    chord iteration, a back-solve, per step (results/bench_inverse.json). 'none': they start from
+    chord iteration, a back-solve, per step (the step's finish 4.2–4.4 → 3.4–3.5 ms, interleaved; the
+    README's performance section). 'none': they start from
     the linearised step. Both end at the same tolerances (``volume_tolerance`` and the solver's backward
     error), so the two differ by those alone; the first step, and any step from a state set by hand,
     have no history and start from the linearised step."""

@@ -1,0 +1,27 @@
+"""studies/bench_inverse.py: a row from repeated runs holds the medians, and its ratios are those of the medians."""
+import pytest
+
+from conftest import load_study
+
+
+def _run(total, forward, h=3.0, qp=1.0, factorisation=8.0):
+    fields = dict(forward_ms=forward, h_ms=h, qp_ms=qp, total_ms=total, assembly_ms=5.0, factor_ms=8.5,
+                  finish_ms=4.0, factorisation_ms=factorisation)
+    return {**fields, "time_step_ms": 10.0, "model": "artisynth", "rms_tip_error_m": 1e-3,
+            "controller_over_forward": (h + qp) / forward, "total_over_forward": total / forward,
+            "total_over_factorisation": total / factorisation, "realtime_factor": total / 10.0}
+
+
+def test_median_row_takes_medians_and_forms_the_ratios_again():
+    study = load_study("bench_inverse")
+    runs = [_run(20.0, 18.0, h=3.0), _run(30.0, 14.0, h=5.0), _run(16.0, 20.0, h=4.0, factorisation=10.0)]
+    row = study._median_row(runs)
+    assert row["total_ms"] == 20.0 and row["forward_ms"] == 18.0 and row["h_ms"] == 4.0
+    assert row["factorisation_ms"] == 8.0
+    assert row["total_ms_runs"] == [20.0, 30.0, 16.0]
+    # the ratio of the medians, 5/18; the median of the runs' own ratios (0.222, 0.429, 0.25) would be 0.25
+    assert row["controller_over_forward"] == pytest.approx((4.0 + 1.0) / 18.0, rel=1e-15)
+    assert row["total_over_factorisation"] == pytest.approx(20.0 / 8.0, rel=1e-15)
+    assert row["realtime_factor"] == pytest.approx(2.0, rel=1e-15)
+    assert row["rms_tip_error_m"] == 1e-3 and runs[0]["total_ms"] == 20.0  # the first run's, left as it was
+    assert row["total_over_forward"] == pytest.approx(20.0 / 18.0, rel=1e-15)
