@@ -178,7 +178,8 @@ def figure(results: list[dict], path: Path) -> None:
 def main(argv=None) -> list[dict]:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
-    p.add_argument("--model", default=None, help="artisynth (default when its data are given), tongue or beam")
+    p.add_argument("--model", default=None, choices=("artisynth", "tongue", "beam"),
+                   help="artisynth (default when its data are given), tongue or beam")
     p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--reps", type=int, default=2)
@@ -196,6 +197,8 @@ def main(argv=None) -> list[dict]:
     v.integer("--steps", args.steps, "steps per task", minimum=2)
     v.integer("--reps", args.reps, "interleaved controlled runs per mode", minimum=1)
     model = args.model or ("artisynth" if args.artisynth else "tongue")
+    if model == "artisynth" and not args.artisynth:
+        p.error("--model artisynth needs the model's data: pass --artisynth PATH or set HYDROSTAT_ARTISYNTH_DIR")
     load_start = os.getloadavg()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

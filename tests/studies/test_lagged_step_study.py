@@ -59,3 +59,14 @@ def test_redraw_from_the_json(beam_run):
     (out / "lagged_step.png").unlink()
     _study().main(["--redraw", "--out", str(out)])
     assert (out / "lagged_step.png").stat().st_size > 10_000
+
+
+def test_an_unknown_model_or_missing_data_is_refused_by_the_command_line(capsys, monkeypatch):
+    monkeypatch.delenv("HYDROSTAT_ARTISYNTH_DIR", raising=False)
+    study = load_study("lagged_step")
+    with pytest.raises(SystemExit) as e:
+        study.main(["--model", "brain"])
+    assert e.value.code == 2 and "invalid choice: 'brain'" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        study.main(["--model", "artisynth", "--artisynth", ""])
+    assert e.value.code == 2 and "needs the model's data" in capsys.readouterr().err
