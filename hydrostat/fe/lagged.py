@@ -22,13 +22,13 @@ solves, chooses its activations and finishes with the previous one, and while st
 its own matrix and right-hand side: that step waits for the factorisation only then, before its lag
 correction and its first solve. PARDISO and scipy's sparse products release the GIL, and on the two-core
 machine the factorisation leaves the critical path. Measured on the 740-hex tongue, the three tasks
-interleaved in one process: 21.1–21.8 against 14.5–17.8 ms per controlled step (results/lagged_step/);
+interleaved in one process: 21.5–23.1 against 13.8–17.1 ms per controlled step (results/lagged_step/);
 waiting at the start of the next step's assembly instead, 0.5–2.7 ms more per step where the worker
 was the longer thread (protrusion, upward bending). Assembling P on the calling thread instead cost 2 ms
 more; submitting the factorisation before the step's right-hand side and lag correction (1 ms earlier)
 moved the wait into contention, gaining nothing.
 Not on large models: where PARDISO factorises on both cores (the refined tongue) the worker and the
-solves contend, and the lagged step is slower.
+solves contend, and the lagged step gains nothing outside the machine's noise (results/bench_inverse.json).
 
 Two solvers alternate: the one the current step solves with, and the one the worker fills. A
 factorisation is only used for the state that the step which made it committed (by identity); any
@@ -38,12 +38,11 @@ matrix, factorised at once, and that factorisation serves the next step.
 from __future__ import annotations
 
 import os
-import time
 import weakref
 from concurrent.futures import Future, ThreadPoolExecutor
 
 from .linsolve import make_solver
-from .step import LinearisedStep, StepMatrix
+from .step import LinearisedStep, StepMatrix, factorisation_finished
 
 
 class LaggedFactorisation:
@@ -67,16 +66,6 @@ class LaggedFactorisation:
             weakref.finalize(self, self._executor.shutdown, wait=False)
         return self._executor
 
-    @staticmethod
-    def _finished(future: Future) -> bool:
-        """Wait for ``future``; False when its factorisation failed (that matrix is then not used: the step
-        that would have used it factorises its own, and reports the failure if it persists)."""
-        try:
-            future.result()
-        except Exception:
-            return False
-        return True
-
     def _ready(self, sim) -> tuple[object, StepMatrix, Future | None] | None:
         """(solver, matrix, the worker's Future or None) of the factorisation made for the simulator's
         current state, not waited for (the step waits once it has assembled its own matrix); or None,
@@ -88,7 +77,7 @@ class LaggedFactorisation:
         committed = sim._committed
         if committed is None or committed[0] is not owner or committed[1] is not sim.state:
             if future is not None:
-                self._finished(future)
+                factorisation_finished(future)
             return None
         return solver, matrix, future
 
@@ -111,7 +100,7 @@ class LaggedFactorisation:
             ls = LinearisedStep(*args, solver, **kw, matrix=matrix, factorised=True, pending=future)
         except BaseException:
             if future is not None:  # (a failure before the step waited: no solver may stay busy)
-                self._finished(future)
+                factorisation_finished(future)
             raise
         if not ls.lagged:  # the worker's factorisation failed: the step factorised its own into ``solver``
             self._next = (ls, solver, ls.own_matrix, None)
@@ -124,4 +113,4 @@ class LaggedFactorisation:
     def wait(self) -> None:
         """Wait for the worker's factorisation, if one is running (the solvers are then all idle)."""
         if self._next is not None and self._next[3] is not None:
-            self._finished(self._next[3])
+            factorisation_finished(self._next[3])

@@ -134,6 +134,16 @@ class StepTimings:
     solve: float = 0.0
 
 
+def factorisation_finished(future) -> bool:
+    """Wait for a background factorisation's ``future``; False when it failed (that matrix is then not
+    used: the step that would have used it factorises its own, and reports the failure if it persists)."""
+    try:
+        future.result()
+    except Exception:
+        return False
+    return True
+
+
 @dataclass(frozen=True)
 class StepMatrix:
     """The step matrix [[M̂, Gᵀ], [G, 0]] of one state, in the pieces the solvers take.
@@ -212,9 +222,7 @@ class LinearisedStep:
         waited = 0.0
         if pending is not None:
             t_wait = time.perf_counter()
-            try:
-                pending.result()
-            except Exception:  # the previous matrix could not be factorised: this step's own is
+            if not factorisation_finished(pending):  # the previous matrix could not be factorised: this step's own is
                 self.step_matrix, matrix, factorised = self.own_matrix, None, False
             waited = time.perf_counter() - t_wait
         self.rhs0 = rhs if matrix is None else rhs + self._lag_correction()
@@ -502,7 +510,10 @@ class Simulator:
     def guarded(self, solve) -> State:
         """Run ``solve() -> (LinearisedStep, solution, a)``, finish the step and commit it.
 
-        The solution may be unrefined (``refine=False``): finishing refines it
+        ``solution`` solves the step for ``a``, rhs0 + rhs_activation a (``LinearisedStep.step_solution``,
+        or x₀ + H a from its activation response); where that solve also gave the predicted shift's
+        solution (``LinearisedStep.shift_solution``), it is added here, and the constraint iterations start
+        from there. The solution may be unrefined (``refine=False``): finishing refines it
         against the step's right-hand side for ``a`` while it drives the element
         volumes to rest (:meth:`_project_volumes`). Any numerical failure (non-finite numbers, a singular system, an
         inverted element, a diverging speed) raises :class:`SimulationError`
@@ -583,8 +594,9 @@ class Simulator:
         """
         disc, h, solver = self.disc, self.settings.h, ls.solver
         chords = self.settings.constraint_iterations if disc.n_constraints else 0
-        total = (np.zeros(disc.n_constraints) if shift is None else np.array(shift, dtype=float)) \
-            if disc.n_constraints else None
+        total = None  # the shift: the prediction plus every volume error added to the constraint rows
+        if disc.n_constraints:
+            total = np.zeros(disc.n_constraints) if shift is None else np.array(shift, dtype=float)
         if rhs is None and not chords:
             return sol, total, None
         V0, x0, n = disc.V0, self.state.x, disc.n
