@@ -27,8 +27,18 @@ waiting at the start of the next step's assembly instead, 0.5–2.7 ms more per 
 was the longer thread (protrusion, upward bending). Assembling P on the calling thread instead cost 2 ms
 more; submitting the factorisation before the step's right-hand side and lag correction (1 ms earlier)
 moved the wait into contention, gaining nothing.
-Not on large models: where PARDISO factorises on both cores (the refined tongue) the worker and the
-solves contend, and the lagged step gains nothing outside the machine's noise (results/bench_inverse.json).
+Both solvers keep to one MKL thread: the run's two threads, the step's and the worker's, take a core each.
+Where PARDISO would factorise on both cores (the refined tongue, 5920 hexes) the worker's factorisation
+and the step's solves otherwise contend for the two cores and the memory bus: interleaved in one process,
+protrusion / left lateral bending, mean ms per controlled step, PARDISO on both cores against one thread
+per solver 274 / 291 against 229 / 261 (the current matrix, on both cores: 275 / 304). The step then
+waits 63–68 ms for the worker (a one-thread factorisation of 220 ms against ~165 ms of the step's own
+work), so on large models the lagged step gains 0.83–0.86 of the current step's time, not the factorisation.
+Tried and dropped: one factorisation serving r steps (step j's matrix for steps j + r … j + 2r − 1, the
+worker given r steps for it). On the refined tongue's protrusion r = 2 took 220 against 252 ms per step
+with r = 1 (one thread each, same run), but the chord iterations contract more slowly with the older G
+(1/37 per iteration against 1/60) and the lag grows faster than the age: 5–9e-5 m at r = 2, 1.8e-3 m
+at r = 3, and at r = 4 an element inverted at step 36.
 
 Two solvers alternate: the one the current step solves with, and the one the worker fills. A
 factorisation is only used for the state that the step which made it committed (by identity); any
@@ -49,7 +59,7 @@ class LaggedFactorisation:
     """The two solvers and the worker thread of one :class:`~hydrostat.fe.step.Simulator`'s lagged run."""
 
     def __init__(self, sim):
-        self._solvers = [sim.solver, make_solver(sim.settings.linear_solver, n=sim.disc.n)]
+        self._solvers = [sim.solver, make_solver(sim.settings.linear_solver, n=sim.disc.n, threads=1)]
         self._executor: ThreadPoolExecutor | None = None
         self._pid = os.getpid()
         # (the step that made it, the solver it is (being) factorised into, its matrix, the worker's Future

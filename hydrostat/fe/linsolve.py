@@ -511,12 +511,14 @@ def available() -> list[str]:
     return names
 
 
-def make_solver(name: str = "auto", n: int | None = None) -> LinearSolver:
+def make_solver(name: str = "auto", n: int | None = None, threads: int | None = None) -> LinearSolver:
     """A fresh solver by name for a KKT matrix whose H block has size ``n``.
 
     'auto' (PARDISO if installed, else SuperLU), 'pardiso' and 'superlu' use
     :class:`SaddlePoint` and need ``n``; 'superlu-kkt' and 'mumps' factorise
-    the full matrix (reference solvers).
+    the full matrix (reference solvers). ``threads``: PARDISO's MKL threads
+    (:class:`PardisoCholesky`; None: by the matrix's size); the other solvers
+    run on one thread.
     """
     if name == "auto":
         name = "pardiso" if _has_pardiso() else "superlu"
@@ -525,7 +527,7 @@ def make_solver(name: str = "auto", n: int | None = None) -> LinearSolver:
             raise HydrostatError(f"solver {name!r} needs the size n of the KKT matrix's H block")
         if name == "pardiso":
             try:
-                inner = PardisoCholesky()
+                inner = PardisoCholesky(threads)
             except ImportError as e:
                 raise HydrostatError(
                     "solver 'pardiso' needs the package pypardiso (pip install pypardiso); "

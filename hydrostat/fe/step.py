@@ -415,7 +415,10 @@ class Simulator:
         self.settings = settings
         self.disc = discretisation or Discretisation(model, jit=jit)
         self.model = model
-        self.solver = make_solver(settings.linear_solver, n=self.disc.n)
+        # a lagged run has two threads of its own, the step's and the factorisation worker's, one core each:
+        # its solvers keep to one MKL thread (lagged.py says what that measured)
+        threads = 1 if settings.step_matrix == "lagged" else None
+        self.solver = make_solver(settings.linear_solver, n=self.disc.n, threads=threads)
         N = self.disc.n_nodes
         self.state = State(0.0, model.mesh.nodes.copy(), np.zeros((N, 3)), np.zeros(self.disc.m),
                            np.zeros(self.disc.n_constraints))

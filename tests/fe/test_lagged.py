@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 
 from hydrostat.fe.assembly import Discretisation
+from hydrostat.fe.linsolve import available
 from hydrostat.fe.step import LinearisedStep, Simulator, StepSettings
 from problems.beam import beam
 
@@ -157,6 +158,30 @@ def test_lagged_step_meets_the_volume_tolerance():
         s = sim.step(a)
     V = MODEL.mesh.element_volumes(s.x)
     assert np.abs(V / DISC.V0 - 1).max() < 1e-10
+
+
+@pytest.mark.skipif("pardiso" not in available(), reason="pypardiso is not installed")
+def test_lagged_solvers_keep_to_one_mkl_thread(monkeypatch):
+    """A lagged run's two solvers each factorise and solve on one MKL thread, whatever the matrix's size
+    (the step and the worker take a core each), while a current-matrix run's solver goes by size; both
+    lagged solvers are used, and PARDISO_THREADS still overrides."""
+    monkeypatch.delenv("PARDISO_THREADS", raising=False)
+    plan = _plan(Simulator(MODEL, discretisation=DISC).m, 4)
+    lagged = Simulator(MODEL, StepSettings(step_matrix="lagged"), discretisation=DISC)
+    current = Simulator(MODEL, discretisation=DISC)
+    for sim in (lagged, current):
+        for solver in [sim.solver] + (sim._lagged._solvers if sim._lagged else []):
+            solver.inner.SERIAL_BELOW_NNZ = 0  # as if the model were large
+        for a in plan:
+            sim.step(a)
+    lagged.wait_for_factorisation()
+    solvers = lagged._lagged._solvers
+    assert {solver.inner.threads for solver in solvers} == {1}
+    assert {solver.inner.requested_threads for solver in solvers} == {1}
+    assert current.solver.inner.threads == current.solver.inner.ps.libmkl.MKL_Get_Max_Threads()
+    assert current.solver.inner.requested_threads is None
+    monkeypatch.setenv("PARDISO_THREADS", "2")
+    assert solvers[0].inner._threads_for(solvers[0].inner.upper) == 2
 
 
 def test_step_matrix_is_validated():
