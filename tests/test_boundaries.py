@@ -241,13 +241,15 @@ def _rewrite_part(d, **changes):
     _edit_manifest(d, lambda m: m["parts"][0].update(sha256=file_hash(part)))
 
 
-@pytest.mark.parametrize("change", ["activation 1.5", "activation -0.5", "one position fewer", "NaN position"])
+@pytest.mark.parametrize("change", ["activation 1.5", "activation -0.5", "one position fewer", "NaN position",
+                                    "NaN constraint impulse"])
 def test_consistent_but_wrong_record_is_refused(change, beam_run, tmp_path, capsys):
     d = _copy(beam_run, tmp_path)
     fn = {"activation 1.5": {"activations": lambda a: a + 1.5},
           "activation -0.5": {"activations": lambda a: a - 0.5},
           "one position fewer": {"positions": lambda p: p[:-1]},
-          "NaN position": {"positions": lambda p: p * np.nan}}[change]
+          "NaN position": {"positions": lambda p: p * np.nan},
+          "NaN constraint impulse": {"continuation_constraint_impulse": lambda a: a * np.nan}}[change]
     _rewrite_part(d, **fn)
     assert main(["replay", str(d), "--quiet"]) == 2
     assert "damaged run record" in capsys.readouterr().err
@@ -291,6 +293,29 @@ def test_resume_refuses_a_different_setting(change, shown, beam_run, tmp_path, c
                "--out", str(d), "--resume"] + change)
     err = capsys.readouterr().err
     assert rc == 2 and shown in err and "cannot resume" in err
+
+
+def test_resume_takes_a_record_without_continuation_and_refuses_one_that_does_not_fit(beam_run, tmp_path, capsys):
+    """A record made before the continuation was saved resumes from its state alone; a continuation of the
+    wrong size (another model's) is refused, naming the entry."""
+    resume = ["track", "protrusion", "--model", "beam", "--steps", "6", "--quiet", "--no-figures", "--no-frames",
+              "--resume", "--out"]
+    assert set(RunRecord.load(beam_run).continuation) == {"constraint_impulse", "constraint_shifts"}
+    old = _copy(beam_run, tmp_path / "old")
+    from hydrostat.output.provenance import file_hash
+
+    part = sorted((old / "checkpoint").glob("part-*"))[0]
+    with np.load(part) as z:
+        arrays = {k: z[k] for k in z.files if not k.startswith("continuation_")}
+    np.savez(part, **arrays)
+    _edit_manifest(old, lambda m: m["parts"][0].update(sha256=file_hash(part)))
+    assert RunRecord.load(old).continuation == {}
+    assert main(resume + [str(old)]) in (0, 1) and RunRecord.load(old).n_steps == 6
+    wrong = _copy(beam_run, tmp_path / "wrong")
+    _rewrite_part(wrong, continuation_constraint_impulse=lambda a: a[:-1])
+    assert main(resume + [str(wrong)]) == 2
+    err = capsys.readouterr().err
+    assert "cannot resume: the saved constraint_impulse has shape" in err and "Traceback" not in err
 
 
 def test_resume_override_records_the_change(beam_run, tmp_path, capsys):

@@ -120,6 +120,26 @@ class LaggedFactorisation:
         self.lagged_steps += 1
         return ls
 
+    def next_matrix_step(self, sim) -> LinearisedStep | None:
+        """The step whose own matrix the simulator's next step will solve with (the last step, when it
+        committed the current state), or None."""
+        pending, committed = self._next, sim._committed
+        if pending is None or committed is None or pending[0] is not committed[0] or committed[1] is not sim.state:
+            return None
+        return pending[0]
+
+    def prime(self, sim, matrix_state, stiffness_activation) -> None:
+        """Make the simulator's next step solve with the matrix of ``matrix_state`` (a resumed run: the state
+        its last step started from, at that step's stiffness activation), factorised here: the step the
+        uninterrupted run would take. (:meth:`Simulator.resume`.)"""
+        self.wait()
+        self._next = None
+        solver = self._solvers[0]
+        ls = LinearisedStep(sim.disc, matrix_state, stiffness_activation, sim.settings.h, solver,
+                            fibre_stiffness=sim.settings.fibre_stiffness)
+        self._next = (ls, solver, ls.own_matrix, None)
+        sim._committed = (ls, sim.state)
+
     def wait(self) -> None:
         """Wait for the worker's factorisation, if one is running (the solvers are then all idle)."""
         if self._next is not None and self._next[3] is not None:

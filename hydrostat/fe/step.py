@@ -71,7 +71,7 @@ class StepSettings:
     one-step changes); the constraint iterations still drive the volumes to ``volume_tolerance``.
     Measured on the 740-hex tongue over the reference tasks: 10–30× below the step's own discretisation
     error (results/lagged_step/). The first step, and any step from a state set by hand (a replay's
-    first, a resumed run's first), use their own matrix."""
+    first), use their own matrix; a resumed run's first uses the saved one (:meth:`Simulator.resume`)."""
     constraint_predictor: str = "extrapolated"
     """Where the constraint iterations start. 'extrapolated': the step is solved with the volume shift
     those iterations will add to its constraint rows predicted from the last two steps', s_k ≈ 2 s_{k−1}
@@ -82,7 +82,8 @@ class StepSettings:
     README's performance section). 'none': they start from
     the linearised step. Both end at the same tolerances (``volume_tolerance`` and the solver's backward
     error), so the two differ by those alone; the first step, and any step from a state set by hand,
-    have no history and start from the linearised step."""
+    have no history and start from the linearised step (a resumed run has its saved one,
+    :meth:`Simulator.resume`)."""
 
     def __post_init__(self):
         from .. import validate as v
@@ -189,7 +190,7 @@ class LinearisedStep:
         x = state.x
         self.tissue = tissue = disc.tissue(x)
         self.fib = fib = disc.fibres(x)
-        aK = np.asarray(stiffness_activation, dtype=float)
+        self.stiffness_activation = aK = np.asarray(stiffness_activation, dtype=float)
         cM, cK = 1.0 + h * alpha, h * beta + h * h
         el_blocks, el_scale = tissue.K_upper, cK  # scaled inside the scatter
         if disc.mass_upper is not None:
@@ -468,6 +469,84 @@ class Simulator:
         if len(history) > 1 and history[-2][1] is history[-1][0]:
             return 2.0 * last - history[-2][2]
         return last.copy()
+
+    def continuation(self) -> dict[str, np.ndarray]:
+        """What the next step takes from the run beyond the state's positions, velocities and activations:
+        saved with them (a run record's checkpoint), :meth:`resume` continues the run exactly as this
+        simulator would, not at the tolerances' level. Arrays, each present only when the run has it for
+        the current state:
+
+        - ``constraint_impulse`` (c,): λ of the last step (the lagged step's x_p, the implicit step's guess);
+        - ``constraint_shifts`` (1 or 2, c): the constraint predictor's history, oldest first;
+        - ``matrix_positions`` (N, 3), ``matrix_stiffness_activation`` (m,), ``matrix_time`` (): the state of
+          the matrix a lagged run's next step solves with (the last step's own), rebuilt and factorised on
+          resuming.
+        """
+        out = {}
+        st = self.state
+        if len(st.constraint_impulse) == self.disc.n_constraints and self.disc.n_constraints:
+            out["constraint_impulse"] = st.constraint_impulse.copy()
+        history = self._shifts
+        if history and history[-1][1] is st:
+            shifts = [history[-1][2]]
+            if len(history) > 1 and history[-2][1] is history[-1][0]:
+                shifts.insert(0, history[-2][2])
+            out["constraint_shifts"] = np.array(shifts, dtype=float)
+        matrix_step = self._lagged.next_matrix_step(self) if self._lagged is not None else None
+        if matrix_step is not None:
+            out["matrix_positions"] = matrix_step.state.x.copy()
+            out["matrix_stiffness_activation"] = matrix_step.stiffness_activation.copy()
+            out["matrix_time"] = np.array(matrix_step.state.t)
+        return out
+
+    def resume(self, state: State, continuation: dict | None = None) -> None:
+        """Continue a run from ``state`` with what :meth:`continuation` saved there (None or {}: from the
+        state alone, as a state set by hand: the constraint predictor without history, a lagged run's next
+        step with its own matrix; the run then differs from an uninterrupted one at the volume
+        tolerance, or, lagged, by one step's lag). An array that does not fit this model is refused; a saved
+        matrix is not used by a current-matrix simulator (a lagged run continued with ``step_matrix='current'``
+        under ``--override``)."""
+        from ..errors import HydrostatError
+
+        c = continuation or {}
+        unknown = set(c) - {"constraint_impulse", "constraint_shifts", "matrix_positions",
+                            "matrix_stiffness_activation", "matrix_time"}
+        if unknown:
+            raise HydrostatError(f"cannot resume: unknown continuation entries {sorted(unknown)}")
+        nc, N, m = self.disc.n_constraints, self.disc.n_nodes, self.m
+        expected = {"constraint_impulse": (nc,), "matrix_positions": (N, 3), "matrix_stiffness_activation": (m,),
+                    "matrix_time": ()}
+        arrays = {k: np.asarray(v, dtype=float) for k, v in c.items()}
+        for key, a in arrays.items():
+            shape = expected.get(key)
+            fits = a.shape == shape if shape is not None else (a.ndim == 2 and a.shape[0] in (1, 2) and a.shape[1] == nc)
+            if not fits or not np.isfinite(a).all():
+                want = shape if shape is not None else f"(1 or 2, {nc})"
+                raise HydrostatError(f"cannot resume: the saved {key} has shape {a.shape}"
+                                     f"{'' if fits else f', this model needs {want}'}"
+                                     f"{'' if np.isfinite(a).all() else ' and holds a non-finite number'}")
+        impulse = arrays.get("constraint_impulse", np.zeros(nc))
+        self.wait_for_factorisation()
+        self.state = State(state.t, np.asarray(state.x, dtype=float).copy(), np.asarray(state.u, dtype=float).copy(),
+                           np.asarray(state.a, dtype=float).copy(), impulse.copy())
+        self._committed, self.last_step = None, None
+        self._shifts = []
+        if "constraint_shifts" in arrays:
+            # the history's links are states by identity; the saved steps' own states are not needed
+            starts = [object() for _ in arrays["constraint_shifts"]]
+            ends = starts[1:] + [self.state]
+            self._shifts = [(a, b, s.copy()) for a, b, s in zip(starts, ends, arrays["constraint_shifts"])]
+        if "matrix_positions" in arrays and self.settings.step_matrix == "lagged":
+            if not {"matrix_stiffness_activation", "matrix_time"} <= set(arrays):
+                raise HydrostatError("cannot resume: matrix_positions is saved without matrix_stiffness_activation "
+                                     "and matrix_time")
+            from .lagged import LaggedFactorisation
+
+            if self._lagged is None:
+                self._lagged = LaggedFactorisation(self)
+            matrix_state = State(float(arrays["matrix_time"]), arrays["matrix_positions"].copy(),
+                                 np.zeros((N, 3)), np.zeros(m), np.zeros(nc))
+            self._lagged.prime(self, matrix_state, arrays["matrix_stiffness_activation"])
 
     def wait_for_factorisation(self) -> None:
         """Return once a lagged run's background factorisation (of the last step's matrix, for the next

@@ -4,7 +4,9 @@ The record itself (what :meth:`RunRecord.load`, ``--resume`` and ``replay``
 read) is ``checkpoint/``: ``manifest.json`` plus parts ``part-A-B.npz``, each
 holding the steps A…B−1 that were new at one checkpoint (times, positions,
 targets, measured positions, activations, per-step solver and timings, the
-velocities at its end). A checkpoint writes its new part, then replaces the
+velocities at its end, and the simulator's continuation there: what its next
+step takes beyond the state, :meth:`~hydrostat.fe.step.Simulator.continuation`,
+so that a resumed run ends where the uninterrupted one does, to rounding). A checkpoint writes its new part, then replaces the
 manifest atomically; the manifest lists every part with its SHA-256, so a
 reader sees one consistent checkpoint — all of its files or, after a crash,
 the previous one — and a checkpoint costs O(new steps). Loading checks hashes,
@@ -59,6 +61,8 @@ _HEADER_KEYS = {"format": int, "model": str, "task": str, "exciter_names": list,
                 "target_nodes": list, "h": float, "settings": dict, "log": list, "steps": int, "parts": list,
                 "outputs": dict}
 _PART_KEYS = ("times", "positions", "targets", "actual", "activations", "velocity", "steps_meta")
+#: prefix of a part's optional arrays of :attr:`RunRecord.continuation` (the last part's are the record's)
+CONTINUATION = "continuation_"
 
 
 class RunRecordError(HydrostatError):
@@ -99,6 +103,10 @@ class RunRecord:
     log: list[str] = field(default_factory=list)
     velocity: np.ndarray | None = None
     """Nodal velocities at the last time (for resuming)."""
+    continuation: dict = field(default_factory=dict)
+    """What the simulator's next step takes beyond the last state (:meth:`Simulator.continuation`, arrays):
+    with it a resumed run continues exactly as the uninterrupted one; a record without it (made before it
+    was saved) resumes from the state alone."""
     _parts: list = field(default_factory=list, repr=False, compare=False)
     _saved_dir: Path | None = field(default=None, repr=False, compare=False)
 
@@ -212,7 +220,8 @@ class RunRecord:
                       targets=np.asarray(self.targets[t0:t1], dtype=float).reshape(t1 - t0, len(self.target_labels)),
                       actual=np.asarray(self.actual[t0:t1], dtype=float).reshape(t1 - t0, len(self.target_labels)),
                       activations=np.asarray(self.activations[s0:s1], dtype=float).reshape(s1 - s0, m),
-                      velocity=np.asarray(vel, dtype=float), steps_meta=np.array(strict_json(meta, "steps", None)))
+                      velocity=np.asarray(vel, dtype=float), steps_meta=np.array(strict_json(meta, "steps", None)),
+                      **{CONTINUATION + k: np.asarray(v, dtype=float) for k, v in self.continuation.items()})
             from .provenance import file_hash
 
             self._parts.append({"file": name, "sha256": file_hash(root / name), "times": [t0, t1], "steps": [s0, s1]})
@@ -335,6 +344,10 @@ class RunRecord:
             r.statuses += [str(x["status"]) for x in meta]
             r.timings += [x["timings"] for x in meta]
             r.velocity = z["velocity"] if z["velocity"].size else None
+            r.continuation = {k[len(CONTINUATION):]: z[k] for k in z if k.startswith(CONTINUATION)}
+            for k, a in r.continuation.items():
+                if a.dtype.kind != "f" or not np.isfinite(a).all():
+                    raise RunRecordError(path, f"{CONTINUATION + k} must be finite floats, got {a.dtype} {a.shape}")
             t_next, s_next = part["times"][1], part["steps"][1]
         if s_next != head["steps"]:
             raise RunRecordError(manifest, f"the parts hold {s_next} steps, the manifest says {head['steps']}")
@@ -521,12 +534,14 @@ def track(sim: Simulator, task, out: str | Path | None = None, settings: Control
                 bar.update(1)
             if out is not None and (k + 1) % checkpoint_every == 0:
                 record.log = list(dict.fromkeys(record.log + ctl.solver_log))
+                record.continuation = _continuation(sim, record)
                 record.checkpoint(out)
     finally:
         if bar is not None:
             bar.close()
         record.log = list(dict.fromkeys(record.log + ctl.solver_log))
         if out is not None:
+            record.continuation = _continuation(sim, record)
             record.save(out)
     peak = record.peak_displacement
     if peak > 0 and record.rms_tip_error > warn_ratio * peak:
@@ -604,6 +619,14 @@ def _compare_settings(record: RunRecord, now: dict, override: bool) -> None:
     record.log.append(f"resumed at step {record.n_steps} with overridden settings: {listing}")
 
 
+def _continuation(sim: Simulator, record: RunRecord) -> dict:
+    """The simulator's continuation when its state is the record's last (not after a step that was taken
+    but not recorded, e.g. Ctrl-C between the two: resuming then starts from the record's state alone)."""
+    if record.times and sim.state.t == record.times[-1] and np.array_equal(sim.state.x, record.positions[-1]):
+        return sim.continuation()
+    return {}
+
+
 def _restore(sim: Simulator, record: RunRecord, task) -> None:
     if record.task != task.name or record.model != sim.model.name:
         raise HydrostatError(f"cannot resume: the run directory holds {record.task} on {record.model}, "
@@ -611,8 +634,8 @@ def _restore(sim: Simulator, record: RunRecord, task) -> None:
     if record.velocity is None:
         raise HydrostatError("cannot resume: the run has no saved velocities")
     a = record.activations[-1] if record.activations else np.zeros(sim.m)
-    sim.state = State(record.times[-1], np.asarray(record.positions[-1]).copy(), record.velocity.copy(),
-                      np.asarray(a, dtype=float).copy(), np.zeros(sim.disc.n_constraints))
+    sim.resume(State(record.times[-1], np.asarray(record.positions[-1]), record.velocity, np.asarray(a, dtype=float)),
+               record.continuation)
     sim.steps_taken = record.n_steps
 
 

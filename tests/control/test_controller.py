@@ -7,7 +7,7 @@ import pytest
 from hydrostat.control.controller import ControllerSettings, TrackingController
 from hydrostat.errors import HydrostatError
 from hydrostat.control.qp import QP_SOLVERS, ActivationProblem, ActivationSolver
-from hydrostat.output.run import TrackingWarning, replay, track
+from hydrostat.output.run import RunRecord, TrackingWarning, replay, track
 from hydrostat.fe.step import Simulator, StepSettings
 from hydrostat.fe.symbolic import step_residual
 from hydrostat.control.targets import Targets
@@ -289,15 +289,22 @@ def test_unreachable_target_gives_bounded_activations_and_a_warning():
     assert A.max() == pytest.approx(1.0)  # it tries as hard as the bounds allow
 
 
-def test_interrupted_run_continues_to_the_same_result(tmp_path):
+@pytest.mark.parametrize("step_matrix", ["current", "lagged"])
+def test_interrupted_run_continues_to_the_same_result(tmp_path, step_matrix):
+    """A run stopped at step 12 and resumed from its directory ends where the uninterrupted run does, to
+    rounding: the record keeps the simulator's continuation (λ, the constraint predictor's history, a lagged
+    run's next matrix), not only positions, velocities and activations."""
     model = _beam_for_tracking()
     task = _CentreTask(get_task("upward-bending", model), _tip_centre(model))
-    full = track(Simulator(model), task, settings=BEAM, steps=30, progress=False, frames=False)
+    st = StepSettings(step_matrix=step_matrix)
+    full = track(Simulator(model, st), task, settings=BEAM, steps=30, progress=False, frames=False)
     out = tmp_path / "run"
-    track(Simulator(model), task, settings=BEAM, out=out, steps=12, progress=False, checkpoint_every=5)
-    resumed = track(Simulator(model), task, settings=BEAM, out=out, steps=30, progress=False, resume=True)
+    track(Simulator(model, st), task, settings=BEAM, out=out, steps=12, progress=False, checkpoint_every=5)
+    assert RunRecord.load(out).continuation["constraint_shifts"].shape[0] == 2
+    resumed = track(Simulator(model, st), task, settings=BEAM, out=out, steps=30, progress=False, resume=True)
     assert resumed.n_steps == 30
-    np.testing.assert_allclose(np.asarray(resumed.positions), np.asarray(full.positions), rtol=0, atol=1e-9)
+    P, Q = np.asarray(resumed.positions), np.asarray(full.positions)
+    np.testing.assert_allclose(P, Q, rtol=0, atol=1e-14 * np.abs(Q).max())
     header = (out / "activations.csv").read_text().splitlines()[0]
     assert header == "time," + ",".join(model.exciter_names)
     assert len((out / "activations.csv").read_text().splitlines()) == 31

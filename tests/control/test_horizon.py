@@ -254,7 +254,8 @@ def test_local_only_context_fields_say_what_to_use_instead(beam_case):
 @pytest.mark.parametrize("stride", [1, 3])
 def test_interrupted_horizon_run_continues_to_the_same_result(beam_case, tmp_path, stride):
     """Re-plans fall on steps k ≡ 0 (mod stride): a run stopped at step 12 and resumed re-plans where the
-    uninterrupted one did, and ends in the same state (to the solvers' warm-start noise)."""
+    uninterrupted one did, and ends in the same state (to rounding: the record keeps the simulator's
+    continuation)."""
     model, task, settings = beam_case
     horizon = HorizonSettings(n_stages=4, stride=stride)
 
@@ -270,7 +271,8 @@ def test_interrupted_horizon_run_continues_to_the_same_result(beam_case, tmp_pat
     resumed = track(c.sim, task, controller=c, out=out, steps=20, progress=False, frames=False, resume=True,
                     warn_ratio=10)
     assert resumed.n_steps == 20
-    np.testing.assert_allclose(np.asarray(resumed.positions), np.asarray(full.positions), rtol=0, atol=1e-9)
+    P, Q = np.asarray(resumed.positions), np.asarray(full.positions)
+    np.testing.assert_allclose(P, Q, rtol=0, atol=1e-14 * np.abs(Q).max())
     assert resumed.solvers == full.solvers  # the same steps were planned and the same applied the plan
 
 

@@ -130,3 +130,58 @@ def test_constraint_predictor_is_validated():
 
     with pytest.raises(ParameterError, match="constraint_predictor"):
         StepSettings(constraint_predictor="linear")
+
+
+# -- continuing a run (Simulator.continuation / resume) ---------------------------------------------------
+@pytest.mark.parametrize("step_matrix", ["current", "lagged"])
+def test_a_run_resumed_with_its_continuation_steps_as_the_uninterrupted_one(step_matrix):
+    """A second simulator given a saved state and its continuation (λ, the constraint predictor's history,
+    and, lagged, the matrix of the state the last step started from) takes the same steps as the simulator
+    that made them, to rounding; from the state alone it differs (at the volume tolerance, or by the lag),
+    so the comparison can fail."""
+    from hydrostat.fe.step import State, StepSettings
+
+    model = beam(divisions=(4, 2, 2))
+    settings = StepSettings(step_matrix=step_matrix)
+    sim = Simulator(model, settings)
+    plan = _ramp(sim.m, 12)
+    for a in plan[:6]:
+        sim.step(a)
+    saved = State(sim.state.t, sim.state.x.copy(), sim.state.u.copy(), sim.state.a.copy())  # as a record holds it
+    continuation = {k: v.copy() for k, v in sim.continuation().items()}
+    expected = {"constraint_impulse", "constraint_shifts"} | (
+        {"matrix_positions", "matrix_stiffness_activation", "matrix_time"} if step_matrix == "lagged" else set())
+    assert set(continuation) == expected and continuation["constraint_shifts"].shape == (2, sim.disc.n_constraints)
+    exact, bare = (Simulator(model, settings, discretisation=sim.disc) for _ in range(2))
+    exact.resume(saved, continuation)
+    bare.resume(saved)
+    for a in plan[6:]:
+        s, e, b = sim.step(a), exact.step(a), bare.step(a)
+        np.testing.assert_allclose(e.x, s.x, rtol=0, atol=1e-15 * np.abs(s.x).max())
+        np.testing.assert_allclose(e.u, s.u, rtol=0, atol=1e-12 * np.abs(s.u).max())
+    assert np.abs(b.x - s.x).max() > 1e-13 * np.abs(s.x).max()
+    if step_matrix == "lagged":
+        assert exact._lagged.lagged_steps == len(plan) - 6  # the first resumed step solved with the saved matrix
+
+
+def test_resume_refuses_a_continuation_that_does_not_fit_the_model():
+    from hydrostat.fe.step import State
+
+    model = beam(divisions=(4, 2, 2))
+    sim = Simulator(model)
+    for a in _ramp(sim.m, 3):
+        sim.step(a)
+    state, good = sim.state, sim.continuation()
+    c = sim.disc.n_constraints
+    cases = [({"constraint_impulse": np.zeros(c + 1)}, rf"constraint_impulse has shape \({c + 1},\), this model needs \({c},\)"),
+             ({"constraint_shifts": np.zeros((3, c))}, r"constraint_shifts has shape \(3, %d\)" % c),
+             ({"constraint_impulse": np.full(c, np.nan)}, "non-finite"),
+             ({"pressure": np.zeros(c)}, "unknown continuation entries"),
+             ({"matrix_positions": state.x}, None)]  # (a current-matrix run has no use for a saved matrix)
+    for bad, message in cases:
+        fresh = Simulator(model, discretisation=sim.disc)
+        if message is None:
+            fresh.resume(State(state.t, state.x, state.u, state.a), {**good, **bad})
+            continue
+        with pytest.raises(HydrostatError, match=message):
+            fresh.resume(State(state.t, state.x, state.u, state.a), {**good, **bad})
