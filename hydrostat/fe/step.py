@@ -378,6 +378,15 @@ class LinearisedStep:
         column[self.disc.n:] = self.predicted_shift
         return column
 
+    def solve_predicted_shift(self) -> np.ndarray | None:
+        """K⁻¹ [0; ŝ] solved on its own, when no solve of this step computed it yet (None without a
+        prediction): :meth:`Simulator.guarded` calls it for a caller that solved the step itself (e.g.
+        ``solve(rhs(a))``), so that such a controller keeps the prediction at one back-solve; the library's
+        controllers get it in the same back-solves as the step (``tests/control/test_horizon.py``)."""
+        if self._shift_solution is None and self.predicted_shift is not None:
+            self._shift_solution = self.solve(self._shift_column(), refine=False)
+        return self._shift_solution
+
     @property
     def shift_solution(self) -> np.ndarray | None:
         """K⁻¹ [0; ŝ] for the predicted shift ŝ, when a solve of this step computed it (else None):
@@ -593,9 +602,10 @@ class Simulator:
         """Run ``solve() -> (LinearisedStep, solution, a)``, finish the step and commit it.
 
         ``solution`` solves the step for ``a``, rhs0 + rhs_activation a (``LinearisedStep.step_solution``,
-        or x₀ + H a from its activation response); where that solve also gave the predicted shift's
-        solution (``LinearisedStep.shift_solution``), it is added here, and the constraint iterations start
-        from there. The solution may be unrefined (``refine=False``): finishing refines it
+        or x₀ + H a from its activation response); the predicted shift's solution
+        (``LinearisedStep.shift_solution``, which those solves give in the same back-solves, or one more
+        back-solve here for a caller that solved the step otherwise) is added, and the constraint iterations
+        start from there. The solution may be unrefined (``refine=False``): finishing refines it
         against the step's right-hand side for ``a`` while it drives the element
         volumes to rest (:meth:`_project_volumes`). Any numerical failure (non-finite numbers, a singular system, an
         inverted element, a diverging speed) raises :class:`SimulationError`
@@ -608,7 +618,7 @@ class Simulator:
                 ls, sol, a = solve()
                 rhs = ls.rhs0 + ls.rhs_activation @ a if self.m else ls.rhs0.copy()
                 shift = None
-                if ls.shift_solution is not None:  # start where the constraint iterations are predicted to end
+                if ls.solve_predicted_shift() is not None:  # start where the constraint iterations are predicted to end
                     sol = sol + ls.shift_solution
                     shift = ls.predicted_shift
                     rhs[self.disc.n:] += shift

@@ -508,3 +508,33 @@ def test_stiffness_cost_over_a_horizon_is_the_frozen_model_at_every_stage(beam_c
         stages.stage_data(V, P, sim.state.t, None, a_prev)
     with pytest.raises(HydrostatError, match=f"step_activations has {sim.m - 1} entries"):
         stages.stage_data(V, P, sim.state.t, data, a_prev[1:])
+
+
+@pytest.mark.parametrize("controller", ["local", "horizon", "horizon-stride"])
+def test_every_controller_solves_the_predicted_shift_in_its_own_back_solves(beam_case, monkeypatch, controller):
+    """The constraint predictor's start K⁻¹ [0; ŝ] comes in the same back-solves as the step for the
+    library's controllers (the activation response, or the plan's step solution): Simulator.guarded never has
+    to solve it alone, and every step after the first two has it. A caller that solves the step itself gets it
+    from guarded at one back-solve more (tests/fe/test_step.py)."""
+    from hydrostat.fe.step import LinearisedStep
+
+    model, task, settings = beam_case
+    alone, with_prediction = [], []
+    solve_alone = LinearisedStep.solve_predicted_shift
+
+    def counted(ls):
+        with_prediction.append(ls.predicted_shift is not None)
+        alone.append(ls.predicted_shift is not None and ls.shift_solution is None)
+        return solve_alone(ls)
+
+    monkeypatch.setattr(LinearisedStep, "solve_predicted_shift", counted)
+    sim = Simulator(model)
+    if controller == "local":
+        ctl = TrackingController.for_task(sim, task, settings=settings)
+    else:
+        horizon = HorizonSettings(n_stages=3, stride=1 if controller == "horizon" else 3)
+        ctl = HorizonController.for_task(sim, task, settings=settings, horizon=horizon, n_steps=8)
+    for k in range(8):
+        ctl.step(k)
+    assert len(alone) == 8 and not any(alone)
+    assert all(with_prediction[2:])

@@ -185,3 +185,20 @@ def test_resume_refuses_a_continuation_that_does_not_fit_the_model():
             continue
         with pytest.raises(HydrostatError, match=message):
             fresh.resume(State(state.t, state.x, state.u, state.a), {**good, **bad})
+
+
+def test_a_caller_that_solves_the_step_itself_keeps_the_constraint_prediction():
+    """guarded() solves K⁻¹ [0; ŝ] itself for a solve that did not give it: the step starts from the
+    prediction as Simulator.step's does and ends at the same state, to the volume tolerance."""
+    model = beam(divisions=(4, 2, 2))
+    own, library = Simulator(model), Simulator(model, discretisation=None)
+    plan = _ramp(own.m, 6)
+    for a in plan:
+        def solve(a=a):
+            ls = own.linearise(a)
+            return ls, ls.solve(ls.rhs(a), refine=False), a
+
+        s = own.guarded(solve)
+        r = library.step(a)
+        np.testing.assert_allclose(s.x, r.x, rtol=0, atol=10 * own.settings.volume_tolerance * np.abs(r.x).max())
+    assert own.last_step.predicted_shift is not None and own.last_step.shift_solution is not None
