@@ -16,8 +16,9 @@ over the run (first step excluded: one-off symbolic analysis) of
   controller/forward ratio: 386/104 = 3.7 with 11 and 643/104 = 6.2 with 22
   activations; the ideal is the cost of m + 1 back-solves, far below 1);
 - ``realtime_factor``: total_ms / 10 ms (below 1 is faster than real time);
-- ``factorisation_ms``: one numeric factorisation of the last step's matrix by the step's own path,
-  repeated after the run in the same process (median), and
+- ``factorisation_ms``: one numeric factorisation of the last step's matrix by the step's own path, into
+  a default solver (PARDISO's threads by size, for either step matrix: a lagged run's own solvers keep to
+  one thread), repeated after the run in the same process (median), and
   ``total_over_factorisation`` = total_ms / factorisation_ms, a figure that
   depends little on the machine;
 
@@ -53,6 +54,7 @@ import numpy as np
 from hydrostat.output.io import write_json
 from hydrostat.output.provenance import machine
 from hydrostat.output.run import replay, track
+from hydrostat.fe.linsolve import make_solver
 from hydrostat.fe.step import Simulator, StepSettings
 from hydrostat.control.timing import factorisation_ms
 
@@ -77,7 +79,8 @@ def run_case(name: str, m: int, artisynth: str | None, steps: int | None = None,
         warnings.simplefilter("ignore")
         rec = track(sim, task, progress=True, frames=False, steps=steps)
     sim.wait_for_factorisation()  # a lagged run's worker must not share the machine with the timing below
-    factor = factorisation_ms(sim.last_step)
+    # the unit: a default solver's factorisation (a lagged run's own solvers keep to one MKL thread)
+    factor = factorisation_ms(sim.last_step, solver=make_solver(sim.settings.linear_solver, n=sim.disc.n))
     # the forward step with the same activations, timed step by step
     fwd = Simulator(model, settings, discretisation=sim.disc)
     times = []

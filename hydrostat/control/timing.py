@@ -87,14 +87,18 @@ def format_profile(timings: list[dict], skip_first: bool = True) -> str:
     return "\n".join(lines)
 
 
-def factorisation_ms(step, reps: int = 10) -> float:
+def factorisation_ms(step, reps: int = 10, solver=None) -> float:
     """Median milliseconds of ``reps`` numeric factorisations of a factorised step's matrix, by the step's own
     path (:meth:`hydrostat.fe.step.LinearisedStep.refactorize`: the fused SPD parts where the solver takes
-    them; the symbolic analysis, done before, is not counted): the unit of the benchmarks'
-    machine-independent ``total_over_factorisation``."""
+    them; the symbolic analysis is not counted): the unit of the benchmarks' machine-independent
+    ``total_over_factorisation``. ``solver``: factorise into that one (after one untimed factorisation
+    for its analysis) instead of the step's own, e.g. a fresh default solver, so that runs whose solvers
+    differ (a lagged run's keep to one MKL thread) share one unit."""
+    if solver is not None:
+        step.refactorize(solver)
     times = []
     for _ in range(reps):
         t0 = time.perf_counter()
-        step.refactorize()
+        step.refactorize(solver)
         times.append(time.perf_counter() - t0)
     return 1e3 * float(np.median(times))

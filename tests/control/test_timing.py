@@ -18,3 +18,20 @@ def test_factorisation_unit_refactorises_the_same_matrix():
     after = ls.solve(rhs)
     assert ms > 0
     np.testing.assert_allclose(after, before, rtol=0, atol=1e-12 * np.abs(before).max())
+
+
+def test_factorisation_unit_into_another_solver_leaves_the_steps_own():
+    """With ``solver`` the unit factorises into that solver: the step's own factorisation is not touched
+    (a lagged step's solver keeps serving the run), and the other solver then answers the same system."""
+    from hydrostat.fe.linsolve import make_solver
+
+    sim = Simulator(beam(divisions=(4, 2, 2)))
+    sim.step(np.full(sim.m, 0.3))
+    ls = sim.linearise(np.full(sim.m, 0.3))
+    rhs = ls.rhs(np.full(sim.m, 0.5))
+    before = ls.solve(rhs)
+    own, inner = ls.solver, ls.solver.inner
+    other = make_solver(sim.settings.linear_solver, n=sim.disc.n)
+    assert factorisation_ms(ls, reps=2, solver=other) > 0
+    assert ls.solver is own and own.inner is inner
+    np.testing.assert_allclose(other.solve(rhs), before, rtol=0, atol=1e-12 * np.abs(before).max())
