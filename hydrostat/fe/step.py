@@ -515,25 +515,8 @@ class Simulator:
         tolerance, or, lagged, by one step's lag). An array that does not fit this model is refused; a saved
         matrix is not used by a current-matrix simulator (a lagged run continued with ``step_matrix='current'``
         under ``--override``)."""
-        from ..errors import HydrostatError
-
-        c = continuation or {}
-        unknown = set(c) - {"constraint_impulse", "constraint_shifts", "matrix_positions",
-                            "matrix_stiffness_activation", "matrix_time"}
-        if unknown:
-            raise HydrostatError(f"cannot resume: unknown continuation entries {sorted(unknown)}")
+        arrays = self._continuation_arrays(continuation or {})
         nc, N, m = self.disc.n_constraints, self.disc.n_nodes, self.m
-        expected = {"constraint_impulse": (nc,), "matrix_positions": (N, 3), "matrix_stiffness_activation": (m,),
-                    "matrix_time": ()}
-        arrays = {k: np.asarray(v, dtype=float) for k, v in c.items()}
-        for key, a in arrays.items():
-            shape = expected.get(key)
-            fits = a.shape == shape if shape is not None else (a.ndim == 2 and a.shape[0] in (1, 2) and a.shape[1] == nc)
-            if not fits or not np.isfinite(a).all():
-                want = shape if shape is not None else f"(1 or 2, {nc})"
-                raise HydrostatError(f"cannot resume: the saved {key} has shape {a.shape}"
-                                     f"{'' if fits else f', this model needs {want}'}"
-                                     f"{'' if np.isfinite(a).all() else ' and holds a non-finite number'}")
         impulse = arrays.get("constraint_impulse", np.zeros(nc))
         self.wait_for_factorisation()
         self.state = State(state.t, np.asarray(state.x, dtype=float).copy(), np.asarray(state.u, dtype=float).copy(),
@@ -544,11 +527,9 @@ class Simulator:
             # the history's links are states by identity; the saved steps' own states are not needed
             starts = [object() for _ in arrays["constraint_shifts"]]
             ends = starts[1:] + [self.state]
-            self._shifts = [(a, b, s.copy()) for a, b, s in zip(starts, ends, arrays["constraint_shifts"])]
+            self._shifts = [(start, end, shift.copy())
+                            for start, end, shift in zip(starts, ends, arrays["constraint_shifts"])]
         if "matrix_positions" in arrays and self.settings.step_matrix == "lagged":
-            if not {"matrix_stiffness_activation", "matrix_time"} <= set(arrays):
-                raise HydrostatError("cannot resume: matrix_positions is saved without matrix_stiffness_activation "
-                                     "and matrix_time")
             from .lagged import LaggedFactorisation
 
             if self._lagged is None:
@@ -556,6 +537,34 @@ class Simulator:
             matrix_state = State(float(arrays["matrix_time"]), arrays["matrix_positions"].copy(),
                                  np.zeros((N, 3)), np.zeros(m), np.zeros(nc))
             self._lagged.prime(self, matrix_state, arrays["matrix_stiffness_activation"])
+
+    _CONTINUATION_SHAPES = {"constraint_impulse": ("c",), "constraint_shifts": ("1 or 2", "c"),
+                            "matrix_positions": ("N", 3), "matrix_stiffness_activation": ("m",), "matrix_time": ()}
+
+    def _continuation_arrays(self, continuation: dict) -> dict[str, np.ndarray]:
+        """:meth:`resume`'s continuation as float arrays, each checked against this model (finite, of the
+        shape :meth:`continuation` gives), or a HydrostatError naming the entry."""
+        from ..errors import HydrostatError
+
+        unknown = sorted(set(continuation) - set(self._CONTINUATION_SHAPES))
+        if unknown:
+            raise HydrostatError(f"cannot resume: unknown continuation entries {unknown}; known: "
+                                 f"{', '.join(self._CONTINUATION_SHAPES)}")
+        sizes = {"c": self.disc.n_constraints, "N": self.disc.n_nodes, "m": self.m}
+        arrays = {}
+        for key, value in continuation.items():
+            a = arrays[key] = np.asarray(value, dtype=float)
+            want = tuple(sizes.get(d, d) for d in self._CONTINUATION_SHAPES[key])
+            fits = a.ndim == len(want) and all(n in (1, 2) if w == "1 or 2" else n == w for n, w in zip(a.shape, want))
+            if not fits:
+                raise HydrostatError(f"cannot resume: the saved {key} has shape {a.shape}, this model needs "
+                                     f"({', '.join(map(str, want))})")
+            if not np.isfinite(a).all():
+                raise HydrostatError(f"cannot resume: the saved {key} holds a non-finite number")
+        if "matrix_positions" in arrays and not {"matrix_stiffness_activation", "matrix_time"} <= set(arrays):
+            raise HydrostatError("cannot resume: matrix_positions is saved without matrix_stiffness_activation "
+                                 "and matrix_time")
+        return arrays
 
     def wait_for_factorisation(self) -> None:
         """Return once a lagged run's background factorisation (of the last step's matrix, for the next

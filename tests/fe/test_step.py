@@ -173,11 +173,13 @@ def test_resume_refuses_a_continuation_that_does_not_fit_the_model():
         sim.step(a)
     state, good = sim.state, sim.continuation()
     c = sim.disc.n_constraints
-    cases = [({"constraint_impulse": np.zeros(c + 1)}, rf"constraint_impulse has shape \({c + 1},\), this model needs \({c},\)"),
+    cases = [({"constraint_impulse": np.zeros(c + 1)}, rf"constraint_impulse has shape \({c + 1},\), this model needs \({c}\)"),
              ({"constraint_shifts": np.zeros((3, c))}, r"constraint_shifts has shape \(3, %d\)" % c),
              ({"constraint_impulse": np.full(c, np.nan)}, "non-finite"),
              ({"pressure": np.zeros(c)}, "unknown continuation entries"),
-             ({"matrix_positions": state.x}, None)]  # (a current-matrix run has no use for a saved matrix)
+             ({"matrix_positions": state.x}, "saved without matrix_stiffness_activation and matrix_time"),
+             # a lagged run's matrix, continued with the current matrix (--override): not needed, not refused
+             ({"matrix_positions": state.x, "matrix_stiffness_activation": state.a, "matrix_time": state.t}, None)]
     for bad, message in cases:
         fresh = Simulator(model, discretisation=sim.disc)
         if message is None:
