@@ -51,6 +51,8 @@ import os
 import weakref
 from concurrent.futures import Future, ThreadPoolExecutor
 
+import numpy as np
+
 from .linsolve import make_solver
 from .step import LinearisedStep, StepMatrix, factorisation_finished
 
@@ -121,22 +123,31 @@ class LaggedFactorisation:
         return ls
 
     def next_matrix_step(self, sim) -> LinearisedStep | None:
-        """The step whose own matrix the simulator's next step will solve with (the last step, when it
-        committed the current state), or None."""
-        pending, committed = self._next, sim._committed
-        if pending is None or committed is None or pending[0] is not committed[0] or committed[1] is not sim.state:
+        """The step whose own matrix the simulator's next step will solve with: the last step, when it
+        committed the current state (also when a later linearisation was begun and never committed, e.g. a
+        step stopped by Ctrl-C), unless the worker's factorisation of that matrix failed (the next step
+        then takes its own); else None."""
+        committed, pending = sim._committed, self._next
+        if committed is None or committed[1] is not sim.state:
             return None
-        return pending[0]
+        if pending is not None and pending[0] is committed[0] and pending[3] is not None and pending[3].done() \
+                and pending[3].exception() is not None:
+            return None
+        return committed[0]
 
     def prime(self, sim, matrix_state, stiffness_activation) -> None:
         """Make the simulator's next step solve with the matrix of ``matrix_state`` (a resumed run: the state
         its last step started from, at that step's stiffness activation), factorised here: the step the
-        uninterrupted run would take. (:meth:`Simulator.resume`.)"""
+        uninterrupted run would take. A matrix that cannot be factorised leaves the next step its own, as
+        the uninterrupted run's worker failure would. (:meth:`Simulator.resume`.)"""
         self.wait()
         self._next = None
         solver = self._solvers[0]
-        ls = LinearisedStep(sim.disc, matrix_state, stiffness_activation, sim.settings.h, solver,
-                            fibre_stiffness=sim.settings.fibre_stiffness)
+        try:
+            ls = LinearisedStep(sim.disc, matrix_state, stiffness_activation, sim.settings.h, solver,
+                                fibre_stiffness=sim.settings.fibre_stiffness)
+        except (np.linalg.LinAlgError, FloatingPointError, ArithmeticError, ValueError):
+            return
         self._next = (ls, solver, ls.own_matrix, None)
         sim._committed = (ls, sim.state)
 

@@ -482,8 +482,9 @@ class Simulator:
     def continuation(self) -> dict[str, np.ndarray]:
         """What the next step takes from the run beyond the state's positions, velocities and activations:
         saved with them (a run record's checkpoint), :meth:`resume` continues the run exactly as this
-        simulator would, not at the tolerances' level. Arrays, each present only when the run has it for
-        the current state:
+        simulator would, not at the tolerances' level (with ``integrator='implicit'``, whose factorisation
+        carried from step to step is not saved, to its ``implicit_tol``). Arrays, each present only when
+        the run has it for the current state:
 
         - ``constraint_impulse`` (c,): λ of the last step (the lagged step's x_p, the implicit step's guess);
         - ``constraint_shifts`` (1 or 2, c): the constraint predictor's history, oldest first;
@@ -509,19 +510,21 @@ class Simulator:
         return out
 
     def resume(self, state: State, continuation: dict | None = None) -> None:
-        """Continue a run from ``state`` with what :meth:`continuation` saved there (None or {}: from the
-        state alone, as a state set by hand: the constraint predictor without history, a lagged run's next
+        """Continue a run from ``state`` with what :meth:`continuation` saved there (λ from the continuation,
+        else the state's own; None or {}: from the state alone, as a state set by hand: the constraint predictor without history, a lagged run's next
         step with its own matrix; the run then differs from an uninterrupted one at the volume
         tolerance, or, lagged, by one step's lag). An array that does not fit this model is refused; a saved
         matrix is not used by a current-matrix simulator (a lagged run continued with ``step_matrix='current'``
         under ``--override``)."""
         arrays = self._continuation_arrays(continuation or {})
         nc, N, m = self.disc.n_constraints, self.disc.n_nodes, self.m
-        impulse = arrays.get("constraint_impulse", np.zeros(nc))
+        own = np.asarray(state.constraint_impulse, dtype=float)
+        impulse = arrays.get("constraint_impulse", own if own.shape == (nc,) else np.zeros(nc))
         self.wait_for_factorisation()
         self.state = State(state.t, np.asarray(state.x, dtype=float).copy(), np.asarray(state.u, dtype=float).copy(),
                            np.asarray(state.a, dtype=float).copy(), impulse.copy())
         self._committed, self.last_step = None, None
+        self._implicit = None  # (its carried factorisation belongs to the run it was stepping)
         self._shifts = []
         if "constraint_shifts" in arrays:
             # the history's links are states by identity; the saved steps' own states are not needed
@@ -548,8 +551,8 @@ class Simulator:
 
         unknown = sorted(set(continuation) - set(self._CONTINUATION_SHAPES))
         if unknown:
-            raise HydrostatError(f"cannot resume: unknown continuation entries {unknown}; known: "
-                                 f"{', '.join(self._CONTINUATION_SHAPES)}")
+            raise HydrostatError(f"cannot resume: unknown continuation entries {unknown} (a record written by a "
+                                 f"newer hydrostat?); this version knows {', '.join(self._CONTINUATION_SHAPES)}")
         sizes = {"c": self.disc.n_constraints, "N": self.disc.n_nodes, "m": self.m}
         arrays = {}
         for key, value in continuation.items():
@@ -561,9 +564,9 @@ class Simulator:
                                      f"({', '.join(map(str, want))})")
             if not np.isfinite(a).all():
                 raise HydrostatError(f"cannot resume: the saved {key} holds a non-finite number")
-        if "matrix_positions" in arrays and not {"matrix_stiffness_activation", "matrix_time"} <= set(arrays):
-            raise HydrostatError("cannot resume: matrix_positions is saved without matrix_stiffness_activation "
-                                 "and matrix_time")
+        missing = sorted({"matrix_stiffness_activation", "matrix_time"} - set(arrays))
+        if "matrix_positions" in arrays and missing:
+            raise HydrostatError(f"cannot resume: matrix_positions is saved without {' and '.join(missing)}")
         return arrays
 
     def wait_for_factorisation(self) -> None:

@@ -346,8 +346,10 @@ class RunRecord:
             r.velocity = z["velocity"] if z["velocity"].size else None
             r.continuation = {k[len(CONTINUATION):]: z[k] for k in z if k.startswith(CONTINUATION)}
             for k, a in r.continuation.items():
-                if a.dtype.kind != "f" or not np.isfinite(a).all():
-                    raise RunRecordError(path, f"{CONTINUATION + k} must be finite floats, got {a.dtype} {a.shape}")
+                if a.dtype.kind != "f":
+                    raise RunRecordError(path, f"{CONTINUATION + k} must be floats, got {a.dtype}")
+                if not np.isfinite(a).all():
+                    raise RunRecordError(path, f"{CONTINUATION + k} holds a non-finite number")
             t_next, s_next = part["times"][1], part["steps"][1]
         if s_next != head["steps"]:
             raise RunRecordError(manifest, f"the parts hold {s_next} steps, the manifest says {head['steps']}")

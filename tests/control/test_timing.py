@@ -30,8 +30,11 @@ def test_factorisation_unit_into_another_solver_leaves_the_steps_own():
     ls = sim.linearise(np.full(sim.m, 0.3))
     rhs = ls.rhs(np.full(sim.m, 0.5))
     before = ls.solve(rhs)
-    own, inner = ls.solver, ls.solver.inner
+    own, calls = ls.solver, []
+    factorize_split = own.factorize_split
+    own.factorize_split = lambda *a: calls.append(1) or factorize_split(*a)
     other = make_solver(sim.settings.linear_solver, n=sim.disc.n)
     assert factorisation_ms(ls, reps=2, solver=other) > 0
-    assert ls.solver is own and own.inner is inner
+    assert ls.solver is own and not calls
+    assert factorisation_ms(ls, reps=2) > 0 and len(calls) == 2  # (without ``solver``: the step's own)
     np.testing.assert_allclose(other.solve(rhs), before, rtol=0, atol=1e-12 * np.abs(before).max())

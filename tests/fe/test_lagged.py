@@ -170,9 +170,11 @@ def test_lagged_solvers_keep_to_one_mkl_thread(monkeypatch):
     lagged = Simulator(MODEL, StepSettings(step_matrix="lagged"), discretisation=DISC)
     current = Simulator(MODEL, discretisation=DISC)
     for sim in (lagged, current):
-        for solver in [sim.solver] + (sim._lagged._solvers if sim._lagged else []):
-            solver.inner.SERIAL_BELOW_NNZ = 0  # as if the model were large
-        for a in plan:
+        sim.solver.inner.SERIAL_BELOW_NNZ = 0  # as if the model were large
+        sim.step(plan[0])  # (a lagged run makes its second solver here; it first factorises at the next step)
+        if sim._lagged is not None:
+            sim._lagged._solvers[1].inner.SERIAL_BELOW_NNZ = 0
+        for a in plan[1:]:
             sim.step(a)
     lagged.wait_for_factorisation()
     solvers = lagged._lagged._solvers

@@ -164,6 +164,39 @@ def test_a_run_resumed_with_its_continuation_steps_as_the_uninterrupted_one(step
         assert exact._lagged.lagged_steps == len(plan) - 6  # the first resumed step solved with the saved matrix
 
 
+def test_a_lagged_run_stopped_in_the_middle_of_a_step_keeps_its_next_matrix():
+    """Ctrl-C after a step's linearisation (which has begun the next factorisation) but before its commit:
+    the continuation still names the matrix the stopped step was solving with, and a resumed run takes the
+    uninterrupted run's steps; a state's own λ is kept when no continuation gives one."""
+    from hydrostat.fe.step import State, StepSettings
+
+    model = beam(divisions=(4, 2, 2))
+    settings = StepSettings(step_matrix="lagged")
+    plan = _ramp(Simulator(model).m, 10)
+    uninterrupted, stopped = Simulator(model, settings), Simulator(model, settings)
+    for a in plan[:5]:
+        uninterrupted.step(a), stopped.step(a)
+
+    def interrupted():
+        stopped.linearise(plan[5])
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        stopped.guarded(interrupted)
+    st = stopped.state
+    continuation = stopped.continuation()
+    assert {"matrix_positions", "matrix_stiffness_activation", "matrix_time"} <= set(continuation)
+    resumed = Simulator(model, settings, discretisation=stopped.disc)
+    resumed.resume(State(st.t, st.x, st.u, st.a), continuation)
+    for a in plan[5:]:
+        e, r = uninterrupted.step(a), resumed.step(a)
+        np.testing.assert_allclose(r.x, e.x, rtol=0, atol=1e-15 * np.abs(e.x).max())
+    kept = Simulator(model, settings, discretisation=stopped.disc)
+    kept.resume(st)
+    np.testing.assert_array_equal(kept.state.constraint_impulse, st.constraint_impulse)
+    assert np.abs(st.constraint_impulse).max() > 0
+
+
 def test_resume_refuses_a_continuation_that_does_not_fit_the_model():
     from hydrostat.fe.step import State
 
