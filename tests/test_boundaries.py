@@ -316,6 +316,10 @@ def test_resume_takes_a_record_without_continuation_and_refuses_one_that_does_no
     assert main(resume + [str(wrong)]) == 2
     err = capsys.readouterr().err
     assert "cannot resume: the saved constraint_impulse has shape" in err and "Traceback" not in err
+    assert "--override" in err
+    assert main(resume + [str(wrong), "--override"]) in (0, 1)  # from the state alone, and the log says so
+    r = RunRecord.load(wrong)
+    assert r.n_steps == 6 and any("without the saved continuation" in line for line in r.log)
 
 
 def test_resume_override_records_the_change(beam_run, tmp_path, capsys):

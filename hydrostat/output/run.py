@@ -508,7 +508,7 @@ def track(sim: Simulator, task, out: str | Path | None = None, settings: Control
                                        or (Path(out) / "trajectory.npz").is_file()):
         record = RunRecord.load(out)
         _compare_settings(record, run_settings, override)
-        _restore(sim, record, task)
+        _restore(sim, record, task, override)
     if record is None:
         record = RunRecord(sim.model.name, task.name, list(sim.model.exciter_names), list(ctl.targets.labels),
                            ctl.targets.nodes, h, run_settings)
@@ -629,15 +629,23 @@ def _continuation(sim: Simulator, record: RunRecord) -> dict:
     return {}
 
 
-def _restore(sim: Simulator, record: RunRecord, task) -> None:
+def _restore(sim: Simulator, record: RunRecord, task, override: bool = False) -> None:
     if record.task != task.name or record.model != sim.model.name:
         raise HydrostatError(f"cannot resume: the run directory holds {record.task} on {record.model}, "
                              f"not {task.name} on {sim.model.name}")
     if record.velocity is None:
         raise HydrostatError("cannot resume: the run has no saved velocities")
     a = record.activations[-1] if record.activations else np.zeros(sim.m)
-    sim.resume(State(record.times[-1], np.asarray(record.positions[-1]), record.velocity, np.asarray(a, dtype=float)),
-               record.continuation)
+    state = State(record.times[-1], np.asarray(record.positions[-1]), record.velocity, np.asarray(a, dtype=float))
+    try:
+        sim.resume(state, record.continuation)
+    except HydrostatError as e:
+        if not override:
+            raise HydrostatError(f"{e}; pass --override (override=True) to resume from the state alone, "
+                                 "at the tolerances' level of the uninterrupted run") from None
+        sim.resume(state)
+        record.log.append(f"resumed at step {record.n_steps} from the state alone, without the saved continuation "
+                          f"({e})")
     sim.steps_taken = record.n_steps
 
 
