@@ -9,6 +9,11 @@ three tasks:
   one process (``--reps`` each), medians over the steps (first excluded).
 - **Controlled result.** The target points' positions of the lagged run against the current run's
   (RMS and max over the run), beside each run's tracking error.
+- **The chosen activations.** The lagged run's activations against the current run's (RMS and max over
+  steps and exciters), beside their own discretisation error: the current run's against the controller
+  at h/2, whose two sub-steps per step are averaged. (The chord correction makes the step's solution for
+  given activations O(h²)-close, but the controller chooses them from the lagged matrix's response,
+  which is O(h) off.)
 - **The forward map against the step's own error.** The current run's activations replayed open loop
   with the current matrix, the lagged matrix, and the current matrix at h/4 (each activation held over
   four sub-steps). ``lag`` = |x_lagged − x_current| and ``own`` = |x_current − x_{h/4}| at the target
@@ -49,8 +54,8 @@ def _model_and_task(model_name: str, task_name: str, artisynth: str | None):
     return model, task
 
 
-def _controlled(model, disc, task, mode: str, steps: int, progress) -> dict:
-    sim = Simulator(model, StepSettings(step_matrix=mode), discretisation=disc)
+def _controlled(model, disc, task, mode: str, steps: int, progress, h: float = StepSettings().h) -> dict:
+    sim = Simulator(model, StepSettings(step_matrix=mode, h=h), discretisation=disc)
     ctl = TrackingController.for_task(sim, task)
     actual, target, acts, timings = [], [], [], []
     for k in range(steps):
@@ -82,6 +87,11 @@ def _replay(model, disc, activations, settings: StepSettings, sub: int, targets,
     return np.array(xs), np.array(points)
 
 
+def _activation_norms(d: np.ndarray) -> dict:
+    """RMS and max over steps and exciters of a difference of activations (steps, m)."""
+    return {"rms": float(np.sqrt((d ** 2).mean())), "max": float(np.abs(d).max())}
+
+
 def _norms(d: np.ndarray) -> dict:
     """RMS and max over time of a difference of positions (steps, points·3 or nodes, 3)."""
     d = d.reshape(d.shape[0], -1, 3)
@@ -95,7 +105,7 @@ def run_task(model_name: str, task_name: str, artisynth: str | None, steps: int,
     model, task = _model_and_task(model_name, task_name, artisynth)
     steps = min(steps, int(round(task.duration / 0.01)))
     disc = Discretisation(model)
-    total = 2 * reps * steps + 6 * steps
+    total = 2 * reps * steps + 8 * steps
     with tqdm(total=total, desc=f"{task_name} on {model.name}", unit="step") as bar:
         runs = {"current": [], "lagged": []}
         for _ in range(reps):  # interleaved: the machine's load falls on both alike
@@ -107,6 +117,9 @@ def run_task(model_name: str, task_name: str, artisynth: str | None, steps: int,
         x_cur, p_cur = _replay(model, disc, cur["a"], StepSettings(), 1, targets, bar.update)
         x_lag, p_lag = _replay(model, disc, cur["a"], StepSettings(step_matrix="lagged"), 1, targets, bar.update)
         x_ref, p_ref = _replay(model, disc, cur["a"], StepSettings(h=h / 4), 4, targets, bar.update)
+        # the activations' own discretisation error: the controller at h/2, each pair of its steps averaged
+        half = _controlled(model, disc, task, "current", 2 * steps, bar.update, h=h / 2)["a"]
+        a_half = 0.5 * (half[0::2] + half[1::2])
     phases = {}
     for mode, rs in runs.items():
         rows = [t for r in rs for t in r["timings"]]
@@ -121,6 +134,11 @@ def run_task(model_name: str, task_name: str, artisynth: str | None, steps: int,
             "lagged_vs_current": _norms(lag["actual"] - cur["actual"]),
             "tracking_error_current": _norms(cur["actual"] - cur["target"]),
             "tracking_error_lagged": _norms(lag["actual"] - lag["target"]),
+        },
+        "activations": {
+            "lagged_vs_current": _activation_norms(lag["a"] - cur["a"]),
+            "current_h_vs_half_h": _activation_norms(cur["a"] - a_half),
+            "peak_current": float(cur["a"].max()),
         },
         "open_loop": {
             "lag_points": lag_points, "own_points": own_points,
@@ -213,7 +231,9 @@ def main(argv=None) -> list[dict]:
         o = r["open_loop"]
         print(f"{r['task']:22s} step {ph['current']['total']:.1f} → {ph['lagged']['total']:.1f} ms  "
               f"controlled Δ RMS {r['controlled']['lagged_vs_current']['rms_m']:.2e} m  "
-              f"open loop lag {o['lag_points']['rms_m']:.2e} vs own {o['own_points']['rms_m']:.2e} m", flush=True)
+              f"open loop lag {o['lag_points']['rms_m']:.2e} vs own {o['own_points']['rms_m']:.2e} m  "
+              f"activations Δ RMS {r['activations']['lagged_vs_current']['rms']:.1e} vs h → h/2 "
+              f"{r['activations']['current_h_vs_half_h']['rms']:.1e}", flush=True)
     return results
 
 

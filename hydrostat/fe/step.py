@@ -70,7 +70,9 @@ class StepSettings:
     (:mod:`hydrostat.fe.lagged`). It differs from the current step by O(h²) per step (a product of two
     one-step changes); the constraint iterations still drive the volumes to ``volume_tolerance``.
     Measured on the 740-hex tongue over the reference tasks: 10–30× below the step's own discretisation
-    error (results/lagged_step/). The first step, and any step from a state set by hand (a replay's
+    error (results/lagged_step/). A controller sees the lagged matrix's activation response, O(h) off
+    (activations 4–50× below their own change from h to h/2 on those tasks; on a problem whose muscles
+    the tracking does not determine, e.g. weak regularisation, it may choose other activations). The first step, and any step from a state set by hand (a replay's
     first), use their own matrix; a resumed run's first uses the saved one (:meth:`Simulator.resume`)."""
     constraint_predictor: str = "extrapolated"
     """Where the constraint iterations start. 'extrapolated': the step is solved with the volume shift

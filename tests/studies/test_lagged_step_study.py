@@ -39,6 +39,15 @@ def test_the_lag_is_far_below_the_steps_own_error_and_not_zero(beam_run):
     assert 0 < o["lag_nodes"]["max_m"] < 0.1 * o["own_nodes"]["max_m"]
 
 
+def test_the_activation_comparison_is_of_different_runs(beam_run):
+    """Both activation differences are of different runs (neither is zero) and within the bounds."""
+    _, r = beam_run
+    a = r["activations"]
+    assert 0 < a["lagged_vs_current"]["rms"] <= a["lagged_vs_current"]["max"] <= 1
+    assert 0 < a["current_h_vs_half_h"]["rms"] <= a["current_h_vs_half_h"]["max"] <= 1
+    assert 0 < a["peak_current"] <= 1
+
+
 def test_the_replay_reproduces_the_controlled_run(beam_run):
     """The open-loop replay with the current matrix starts where the controller did and takes its steps: the
     replayed target points equal the controlled run's (so ``own`` and ``lag`` are about the controlled
