@@ -57,6 +57,21 @@ from .linsolve import make_solver
 from .step import LinearisedStep, StepMatrix, factorisation_finished
 
 
+#: every lagged run of this process, so that a fork waits for their workers first (:func:`_settle_before_fork`)
+_RUNS: "weakref.WeakSet[LaggedFactorisation]" = weakref.WeakSet()
+
+
+def _settle_before_fork() -> None:
+    """Before this process forks (a process pool of a study), let every worker finish its factorisation: a
+    child inherits the memory but not the thread, so a factorisation in flight would stay half-written in
+    its solver and its Future would never complete there (the child's next step would wait forever)."""
+    for run in list(_RUNS):
+        run.wait()
+
+
+os.register_at_fork(before=_settle_before_fork)
+
+
 class LaggedFactorisation:
     """The two solvers and the worker thread of one :class:`~hydrostat.fe.step.Simulator`'s lagged run."""
 
@@ -64,6 +79,7 @@ class LaggedFactorisation:
         self._solvers = [sim.solver, make_solver(sim.settings.linear_solver, n=sim.disc.n, threads=1)]
         self._executor: ThreadPoolExecutor | None = None
         self._pid = os.getpid()
+        _RUNS.add(self)
         # (the step that made it, the solver it is (being) factorised into, its matrix, the worker's Future
         # or None when it was factorised on the calling thread)
         self._next: tuple[LinearisedStep, object, StepMatrix, Future | None] | None = None

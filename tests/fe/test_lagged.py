@@ -265,13 +265,31 @@ def test_a_lagged_tracked_run_replays_open_loop_to_rounding():
 
 def test_a_forked_child_steps_with_its_own_worker():
     """A lagged simulator used in a forked child (a process pool) gets a worker thread there: the
-    inherited executor has none, and a job submitted to it would never run."""
+    inherited executor has none, and a job submitted to it would never run. The fork comes while the
+    worker is still factorising (made slow here): the parent lets it finish first, else the child would
+    wait for it forever (this failed once in CI, under load, before the fork hook)."""
     import multiprocessing as mp
+
+    import threading
+    import time
+
+    from hydrostat.fe.step import StepMatrix
 
     sim = Simulator(MODEL, StepSettings(step_matrix="lagged"), discretisation=DISC)
     plan = _plan(sim.m, 6)
-    for a in plan[:3]:
-        sim.step(a)
+    factorize = StepMatrix.factorize
+
+    def slow_on_the_worker(self, disc, solver):  # the fork falls inside the worker's factorisation
+        if threading.current_thread().name.startswith("hydrostat-factor"):
+            time.sleep(0.5)
+        return factorize(self, disc, solver)
+
+    StepMatrix.factorize = slow_on_the_worker
+    try:
+        for a in plan[:3]:
+            sim.step(a)
+    finally:
+        StepMatrix.factorize = factorize
 
     def child(q):
         for a in plan[3:]:
@@ -282,8 +300,12 @@ def test_a_forked_child_steps_with_its_own_worker():
     q = ctx.Queue()
     p = ctx.Process(target=child, args=(q,))
     p.start()
-    x_child = q.get(timeout=60)
-    p.join(timeout=60)
+    try:
+        x_child = q.get(timeout=60)
+    finally:  # (a child that hangs must not hang the test session at exit)
+        p.join(timeout=10)
+        if p.is_alive():
+            p.kill()
     for a in plan[3:]:
         sim.step(a)
     np.testing.assert_allclose(x_child, sim.state.x, rtol=0, atol=1e-13 * np.abs(sim.state.x).max())
