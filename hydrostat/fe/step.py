@@ -72,8 +72,9 @@ class StepSettings:
     Measured on the 740-hex tongue over the reference tasks: 10–30× below the step's own discretisation
     error (results/lagged_step/). A controller sees the lagged matrix's activation response, O(h) off
     (activations 4–50× below their own change from h to h/2 on those tasks; on a problem whose muscles
-    the tracking does not determine, e.g. weak regularisation, it may choose other activations). The first step, and any step from a state set by hand (a replay's
-    first), use their own matrix; a resumed run's first uses the saved one (:meth:`Simulator.resume`)."""
+    the tracking does not determine, e.g. weak regularisation, it may choose other activations). The
+    first step, and any step from a state set by hand (a replay's first), use their own matrix; a resumed
+    run's first uses the saved one (:meth:`Simulator.resume`)."""
     constraint_predictor: str = "extrapolated"
     """Where the constraint iterations start. 'extrapolated': the step is solved with the volume shift
     those iterations will add to its constraint rows predicted from the last two steps', s_k ≈ 2 s_{k−1}
@@ -473,13 +474,20 @@ class Simulator:
         s = self.settings
         if s.constraint_predictor == "none" or not self.disc.n_constraints or not s.constraint_iterations:
             return None
+        shifts = self._shift_history()
+        if not shifts:
+            return None
+        return 2.0 * shifts[1] - shifts[0] if len(shifts) == 2 else shifts[0].copy()
+
+    def _shift_history(self) -> list[np.ndarray]:
+        """The shifts of the last steps that led to the current state, linked by identity (0–2 of them,
+        oldest first): what the predictor extrapolates and a continuation saves."""
         history = self._shifts
         if not history or history[-1][1] is not self.state:
-            return None
-        last = history[-1][2]
+            return []
         if len(history) > 1 and history[-2][1] is history[-1][0]:
-            return 2.0 * last - history[-2][2]
-        return last.copy()
+            return [history[-2][2], history[-1][2]]
+        return [history[-1][2]]
 
     def continuation(self) -> dict[str, np.ndarray]:
         """What the next step takes from the run beyond the state's positions, velocities and activations:
@@ -498,11 +506,8 @@ class Simulator:
         st = self.state
         if len(st.constraint_impulse) == self.disc.n_constraints and self.disc.n_constraints:
             out["constraint_impulse"] = st.constraint_impulse.copy()
-        history = self._shifts
-        if history and history[-1][1] is st:
-            shifts = [history[-1][2]]
-            if len(history) > 1 and history[-2][1] is history[-1][0]:
-                shifts.insert(0, history[-2][2])
+        shifts = self._shift_history()
+        if shifts:
             out["constraint_shifts"] = np.array(shifts, dtype=float)
         matrix_step = self._lagged.next_matrix_step(self) if self._lagged is not None else None
         if matrix_step is not None:
@@ -513,11 +518,11 @@ class Simulator:
 
     def resume(self, state: State, continuation: dict | None = None) -> None:
         """Continue a run from ``state`` with what :meth:`continuation` saved there (λ from the continuation,
-        else the state's own; None or {}: from the state alone, as a state set by hand: the constraint predictor without history, a lagged run's next
-        step with its own matrix; the run then differs from an uninterrupted one at the volume
-        tolerance, or, lagged, by one step's lag). An array that does not fit this model is refused; a saved
-        matrix is not used by a current-matrix simulator (a lagged run continued with ``step_matrix='current'``
-        under ``--override``)."""
+        else the state's own; None or {}: from the state alone, as a state set by hand: the constraint
+        predictor without history, a lagged run's next step with its own matrix; the run then differs from
+        an uninterrupted one at the volume tolerance, or, lagged, by one step's lag). An array that does not
+        fit this model is refused; a saved matrix is not used by a current-matrix simulator (a lagged run
+        continued with ``step_matrix='current'`` under ``--override``)."""
         arrays = self._continuation_arrays(continuation or {})
         nc, N, m = self.disc.n_constraints, self.disc.n_nodes, self.m
         own = np.asarray(state.constraint_impulse, dtype=float)

@@ -6,8 +6,9 @@ holding the steps A…B−1 that were new at one checkpoint (times, positions,
 targets, measured positions, activations, per-step solver and timings, the
 velocities at its end, and the simulator's continuation there: what its next
 step takes beyond the state, :meth:`~hydrostat.fe.step.Simulator.continuation`,
-so that a resumed run ends where the uninterrupted one does, to rounding). A checkpoint writes its new part, then replaces the
-manifest atomically; the manifest lists every part with its SHA-256, so a
+so that a resumed run ends where the uninterrupted one does, to rounding). A
+checkpoint writes its new part, then replaces the manifest atomically; the
+manifest lists every part with its SHA-256, so a
 reader sees one consistent checkpoint — all of its files or, after a crash,
 the previous one — and a checkpoint costs O(new steps). Loading checks hashes,
 keys, shapes, lengths, dtypes and ranges and reports ``damaged run record: …``.
