@@ -5,10 +5,17 @@ r"""The per-step activation problem, built once from terms, solved by name.
 with parameters p = (vec H_m, J_m u₀, v̄, a_prev, p_k, p*(t_{k+1}), t_k, d) that change
 every step (the stage of :class:`~hydrostat.control.terms.StageContext`; d the
 terms' per-step data, :class:`~hydrostat.control.terms.StepData`). The problem
-is built symbolically once and handed to a CasADi solver once; each step
-only passes new parameter values (and the previous solution as a warm
-start). Solvers are chosen by name; when one fails, the next in the
-fallback list is tried and the event is recorded.
+is built symbolically once. A quadratic one (every term quadratic in x, every
+constraint affine) is also compiled into its data p ↦ (Q, c, f₀, C, g₀):
+
+    min_x ½ xᵀQx + cᵀx + f₀   s.t.  lbg ≤ C x + g₀ ≤ ubg,  lower ≤ x ≤ upper,
+
+evaluated once per step and handed to the QP solver (CasADi's conic), which also
+gives the objective's scale and value without evaluating the expressions again
+(the whole solve 0.51 → 0.37 ms alone, 22 activations). Ipopt takes the problem
+as written, also a non-quadratic one. Each step passes only new values and the
+previous solution as a warm start. Solvers are chosen by name; when one fails,
+the next in the fallback list is tried and the event is recorded.
 """
 from __future__ import annotations
 
@@ -67,6 +74,25 @@ class QPResult:
     auxiliary: np.ndarray | None = None
     """The terms' auxiliary decision variables (empty when none): in declaration order (local QP), or
     each stage's own then the shared ones (horizon, :class:`~hydrostat.control.horizon.CondensedQP`)."""
+
+
+@dataclass(frozen=True)
+class QuadraticData:
+    """One step's quadratic problem, min ½ xᵀQx + cᵀx + f₀ s.t. lbg ≤ C x + g₀ ≤ ubg and the bounds on x
+    (:meth:`ActivationProblem.quadratic`)."""
+
+    Q: ca.DM
+    Q_dense: np.ndarray
+    c: np.ndarray
+    f0: float
+    C: ca.DM
+    g0: np.ndarray
+    scale: float
+    """1 / the largest diagonal entry of Q: the solvers get the objective times this (their tolerances
+    are absolute, the data's units are not)."""
+
+    def objective(self, x: np.ndarray) -> float:
+        return float(0.5 * x @ self.Q_dense @ x + self.c @ x + self.f0)
 
 
 @contextlib.contextmanager
@@ -172,6 +198,19 @@ class ActivationProblem:
         self.ubg = np.concatenate(ubg) if g else np.zeros(0)
         self.objective = ca.Function("objective", [x, p], [f])
         """Objective at (x, p); x = a when no term declares auxiliary variables."""
+        self.qp_data: ca.Function | None = None
+        """p ↦ (Q, c, f₀, C, g₀) of a quadratic problem, f(x) = ½ xᵀQx + cᵀx + f₀ and constraints
+        g(x) = C x + g₀ (None when a term is not quadratic): one evaluation per step gives the QP
+        solvers their data, the objective's scale and its value (:meth:`quadratic`)."""
+        if not self.nonquadratic:
+            gv = ca.vertcat(*g) if g else ca.SX(0, 1)
+            zero = ca.SX.zeros(x.sparsity())
+            Q, c = ca.hessian(f, x)
+            # at x = 0 (exact for a quadratic f and an affine g): the data depend on p only
+            outs = [ca.substitute(e, x, zero) for e in (Q, c, f, ca.jacobian(gv, x), gv)]
+            self.qp_data = ca.Function("qp_data", [p], outs, ["p"], ["Q", "c", "f0", "C", "g0"], {"cse": True})
+            self.qp_structure = {"h": outs[0].sparsity(), "a": outs[3].sparsity()}
+            """Sparsity of Q and C, as :func:`casadi.conic` takes it."""
 
     @property
     def needs_step_data(self) -> bool:
@@ -201,6 +240,14 @@ class ActivationProblem:
             raise HydrostatError("non-finite data in the activation problem (response, targets or previous "
                                  "activations): the simulation or the reference produced NaN/inf")
         return p
+
+    def quadratic(self, p: np.ndarray) -> "QuadraticData":
+        """The quadratic problem at parameters p (:attr:`qp_data`; a quadratic problem only)."""
+        Q, c, f0, C, g0 = self.qp_data(p)
+        Q_dense = np.asarray(Q)
+        peak = np.abs(np.diag(Q_dense)).max(initial=0.0)
+        return QuadraticData(Q, Q_dense, np.asarray(c, dtype=float).ravel(), float(f0), C,
+                             np.asarray(g0, dtype=float).ravel(), 1.0 / peak if peak > 0 else 1.0)
 
     def scale(self, p: np.ndarray, a: np.ndarray | None = None) -> float:
         """1 / the largest Hessian diagonal entry of the objective at parameters p (and decision vector a)."""
@@ -304,18 +351,25 @@ class ActivationSolver(SolverChain):
         self.problem = problem
 
     def _build(self, name, opts):
+        # Ipopt takes the problem as the terms wrote it (also a non-quadratic one); a QP solver its
+        # numeric data, evaluated once per step (:meth:`ActivationProblem.quadratic`): handed the symbolic
+        # problem (qpsol), it would evaluate the same expressions again inside every call
         if name == "ipopt":
             return ca.nlpsol(f"activations_{name}", "ipopt", self.problem.nlp, opts)
-        return ca.qpsol(f"activations_{name}", name, self.problem.nlp, opts)
+        return ca.conic(f"activations_{name}", name, self.problem.qp_structure, opts)
 
-    def _arguments(self, name, p, scale):
+    def _arguments(self, name, p, data: QuadraticData | None, scale: float):
         pb = self.problem
-        return dict(p=np.r_[p, scale], lbx=pb.x_lower, ubx=pb.x_upper, lbg=pb.lbg, ubg=pb.ubg)
+        if name == "ipopt":
+            return dict(p=np.r_[p, scale], lbx=pb.x_lower, ubx=pb.x_upper, lbg=pb.lbg, ubg=pb.ubg)
+        return dict(h=scale * data.Q, g=scale * data.c, a=data.C, lba=pb.lbg - data.g0, uba=pb.ubg - data.g0,
+                    lbx=pb.x_lower, ubx=pb.x_upper)
 
     def _warm_start(self, sol):
         warm = {"x0": sol["x"], "lam_x0": sol["lam_x"]}
         if self.problem.lbg.size:
-            warm["lam_g0"] = sol["lam_g"]
+            multipliers = "lam_a" if "lam_a" in sol else "lam_g"  # (a QP solver's; Ipopt's)
+            warm[multipliers + "0"] = sol[multipliers]
         return warm
 
     def solve(self, H_m, v_bar, a_prev, step: int | None = None, **stage) -> QPResult:
@@ -324,7 +378,9 @@ class ActivationSolver(SolverChain):
         pb = self.problem
         p = pb.parameters(H_m, v_bar, a_prev, **stage)
         t0 = time.perf_counter()
-        name, sol, status, failures = self._solve_chain(step, p, pb.scale(p))
+        data = pb.quadratic(p) if pb.qp_data is not None else None
+        scale = data.scale if data is not None else pb.scale(p)
+        name, sol, status, failures = self._solve_chain(step, p, data, scale)
         x = np.clip(np.asarray(sol["x"], dtype=float).ravel(), pb.x_lower, pb.x_upper)
-        return QPResult(x[: pb.m], name, status, time.perf_counter() - t0, failures, float(pb.objective(x, p)),
-                        auxiliary=x[pb.m:])
+        objective = data.objective(x) if data is not None else float(pb.objective(x, p))
+        return QPResult(x[: pb.m], name, status, time.perf_counter() - t0, failures, objective, auxiliary=x[pb.m:])

@@ -126,6 +126,43 @@ def test_qp_solvers_agree_with_qpoases(qp_data, solver):
     np.testing.assert_allclose(out.a, ref.a, rtol=0, atol=1e-6)
 
 
+def test_quadratic_data_are_the_problem_the_terms_wrote(qp_data):
+    """The QP solvers' numeric data (one evaluation per step) reproduce the symbolic problem: objective,
+    constraints and the objective's scale at random points, identities to rounding (1e-12 relative)."""
+    sim, targets, H_m, v_bar = qp_data
+    terms = [MotionTarget(1.0), L2(1e-4), Effort(1e-6), MotionTarget(0.0, mode="constraint", lower=-1.0, upper=2.0)]
+    pb = ActivationProblem(terms, sim.model.exciter_names, np.linspace(1.0, 3.0, sim.m), targets, 0.01)
+    rng = np.random.default_rng(3)
+    p = pb.parameters(H_m, v_bar, rng.uniform(size=sim.m), v0=rng.standard_normal(pb.k),
+                      p0=rng.standard_normal(pb.k), p_star=rng.standard_normal(pb.k), t=0.3)
+    data = pb.quadratic(p)
+    g = ca.Function("g", [pb.nlp["x"], pb.nlp["p"]], [pb.nlp["g"]])
+    assert pb.lbg.size == pb.k
+    for _ in range(5):
+        x = rng.uniform(size=pb.n_x)
+        f = float(pb.objective(x, p))
+        assert abs(data.objective(x) - f) <= 1e-12 * abs(f)
+        gx = np.asarray(g(x, np.r_[p, 1.0])).ravel()
+        np.testing.assert_allclose(np.asarray(data.C @ x).ravel() + data.g0, gx, rtol=1e-12,
+                                   atol=1e-12 * np.abs(gx).max())
+    assert data.scale == pytest.approx(pb.scale(p), rel=1e-12)
+
+
+def test_qp_solvers_take_the_problem_as_data_and_ipopt_as_written(qp_data):
+    """A QP solver solves the numeric data, Ipopt the symbolic problem: two independent paths to one
+    minimiser (to 1e-6, the tolerances of hydrostat.control.qp), with the same objective value."""
+    sim, targets, H_m, v_bar = qp_data
+    free = _solve(qp_data, [MotionTarget(1.0), L2(1e-4)]).a
+    bound = 0.9 * np.abs(H_m @ free - v_bar).max()  # a tracking-error bound that acts on the solution
+    pb = ActivationProblem([MotionTarget(1.0), L2(1e-4), MotionTarget(0.0, mode="constraint", lower=-bound,
+                            upper=bound)], sim.model.exciter_names, np.ones(sim.m), targets, 0.01)
+    a_qp = ActivationSolver(pb, "qpoases", ()).solve(H_m, v_bar, np.zeros(sim.m))
+    a_ip = ActivationSolver(pb, "ipopt", ()).solve(H_m, v_bar, np.zeros(sim.m))
+    assert a_qp.a.max() > 0.05 and np.abs(a_qp.a - free).max() > 1e-3  # the constraint moved it
+    np.testing.assert_allclose(a_qp.a, a_ip.a, rtol=0, atol=1e-6)
+    assert a_qp.objective == pytest.approx(a_ip.objective, rel=1e-6)
+
+
 def test_qp_matches_the_kkt_conditions(qp_data):
     """Projected-gradient optimality of the box QP, independent of any solver:
     ∇f = 0 on free activations, ≥ 0 at the lower bound, ≤ 0 at the upper."""
@@ -209,7 +246,8 @@ def test_failing_solver_falls_back_and_logs(qp_data, monkeypatch):
     sim, targets, H_m, v_bar = qp_data
     pb = ActivationProblem([MotionTarget(1.0), L2(1e-4)], sim.model.exciter_names, np.ones(sim.m), targets, 0.01)
     s = ActivationSolver(pb, "osqp", fallbacks=("qpoases",))
-    broken = ca.qpsol("broken", "osqp", pb.nlp, {"osqp": {"verbose": False, "max_iter": 1}, "error_on_fail": False})
+    broken = ca.conic("broken", "osqp", pb.qp_structure, {"osqp": {"verbose": False, "max_iter": 1},
+                                                          "error_on_fail": False})
     s._solvers["osqp"] = broken
     out = s.solve(H_m, v_bar, np.zeros(sim.m), step=3)
     assert out.solver == "qpoases" and out.failures
