@@ -409,7 +409,16 @@ class SaddlePoint(LinearSolver):
     def _solve_regularised(self, R):
         n, G, w = self.n, self.G, self.w
         r1, r2 = R[:n], R[n:]
-        x1 = self.inner.solve(r1 + G.T @ (w[:, None] * r2))
+        # Gᵀ D⁻¹ r₂ only for the columns that have a constraint part: the activation columns of the response
+        # have none (22 of its 24 columns on the 740-hex tongue: 0.23 → 0.13 ms of a 4.0 ms solve, alone)
+        live = np.flatnonzero(np.any(r2, axis=0))
+        if live.size == R.shape[1]:
+            rhs = r1 + G.T @ (w[:, None] * r2)
+        else:
+            rhs = np.array(r1, order="F")  # (PARDISO's column-major layout)
+            if live.size:
+                rhs[:, live] += G.T @ (w[:, None] * r2[:, live])
+        x1 = self.inner.solve(rhs)
         return np.vstack([x1, w[:, None] * (G @ x1 - r2)])
 
     def _solve(self, B, refine):
