@@ -28,14 +28,18 @@ matrix, and ``lagged``, the previous step's, factorised on a second thread while
 target points from the current-matrix run's (what the lag changes; results/lagged_step/ sets it beside
 the step's own discretisation error).
 
-Each case runs ``--repeats`` times (default 3), the step matrices alternating (current, lagged,
-current, …) so that they meet the same load: a row's figures are the medians over its runs of the
-per-run medians, and ``total_ms_runs`` lists each run's total (the spread is the machine's noise).
+Each case runs ``--repeats`` times (default 3). Within one activation count the runs go round the
+models and step matrices in turn (repeat 1: artisynth current, artisynth lagged, refined current, refined
+lagged, tongue current, …; then repeat 2), so that the variants and both sizes meet the same load: a
+row's figures are the medians over its runs of the per-run medians, and ``total_ms_runs`` lists each
+run's total (the spread is the machine's noise).
 
 The phases are those of :mod:`hydrostat.control.timing` (what ``hydrostat track
 --profile`` prints). ``artisynth-refined`` is the ArtiSynth tongue refined
 once (5920 hexes, ``refine=1``), run for ``--refined-steps`` steps; the
-``growth`` entries give the exponent p of total ∝ hexes^p between the two.
+``growth`` entries give the exponent p of total ∝ hexes^p between the two: ``total_exponent`` from the
+rows' medians, and ``total_exponent_runs`` one per repeat, from the two sizes' runs of that repeat, which
+ran minutes apart (their median and range say how far the machine's noise moves the exponent).
 
 Writes results/bench_inverse.json. Usage:
 python studies/bench_inverse.py [--artisynth PATH] [--models artisynth artisynth-refined tongue] [--step-matrices current lagged]
@@ -116,6 +120,19 @@ def run_case(name: str, m: int, artisynth: str | None, steps: int | None = None,
 TIMED = ("forward_ms", "h_ms", "qp_ms", "total_ms", "assembly_ms", "factor_ms", "finish_ms", "factorisation_ms")
 
 
+def _growth(small: dict, large: dict) -> dict:
+    """The exponents p of cost ∝ hexes^p between two rows of one activation count and step matrix: from the
+    rows' medians per phase, and for the total also per repeat (``total_ms_runs`` paired in order: the
+    runs of one repeat went round the models together, so they met the same load)."""
+    ratio = np.log(large["hexes"] / small["hexes"])
+    return {"activations": small["activations"], "step_matrix": small["step_matrix"],
+            "hexes": [small["hexes"], large["hexes"]],
+            **{f"{k}_exponent": float(np.log(large[f"{k}_ms"] / small[f"{k}_ms"]) / ratio)
+               for k in ("total", "forward", "assembly", "factor", "h", "finish")},
+            "total_exponent_runs": [float(np.log(b / a) / ratio)
+                                    for a, b in zip(small["total_ms_runs"], large["total_ms_runs"])]}
+
+
 def _median_row(runs: list[dict]) -> dict:
     """One row from repeated runs of a case: the medians of the timed fields, the ratios of those medians,
     each run's total in ``total_ms_runs``; the rest (tracking, sizes) from the first run (the runs are
@@ -140,26 +157,26 @@ def main():
                    help="StepSettings.step_matrix of the runs (lagged: the previous step's matrix, "
                         "factorised on a second thread; results/lagged_step/)")
     p.add_argument("--repeats", type=int, default=3,
-                   help="runs of each case, the step matrices alternating; a row holds the medians over them")
+                   help="runs of each case, going round the models and step matrices; a row holds the medians over them")
     p.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results" / "bench_inverse.json"))
     args = p.parse_args()
     if args.repeats < 1:
         p.error(f"--repeats must be at least 1, got {args.repeats}")
     load_start = os.getloadavg()
     rows = []
-    for name in args.models:
-        if name.startswith("artisynth") and not args.artisynth:
-            print("skipping the ArtiSynth tongue: pass --artisynth PATH or set HYDROSTAT_ARTISYNTH_DIR")
-            continue
-        for m in (11, 22):
-            runs = {sm: [] for sm in args.step_matrices}
-            for _ in range(args.repeats):
-                for step_matrix in args.step_matrices:
-                    runs[step_matrix].append(run_case(name, m, args.artisynth,
-                                                      args.refined_steps if name.endswith("-refined") else None,
-                                                      step_matrix))
+    if not args.artisynth and any(name.startswith("artisynth") for name in args.models):
+        print("skipping the ArtiSynth tongue: pass --artisynth PATH or set HYDROSTAT_ARTISYNTH_DIR")
+    models = [name for name in args.models if args.artisynth or not name.startswith("artisynth")]
+    for m in (11, 22):
+        runs = {(name, sm): [] for name in models for sm in args.step_matrices}
+        for _ in range(args.repeats):
+            for name, step_matrix in runs:
+                runs[name, step_matrix].append(run_case(name, m, args.artisynth,
+                                                        args.refined_steps if name.endswith("-refined") else None,
+                                                        step_matrix))
+        for name in models:
             for step_matrix in args.step_matrices:
-                r = _median_row(runs[step_matrix])
+                r = _median_row(runs[name, step_matrix])
                 current = [c for c in rows if (c["model"], c["activations"], c["step_matrix"]) == (name, m, "current")]
                 if step_matrix != "current" and current:
                     d = np.linalg.norm((r["_actual"] - current[0]["_actual"]).reshape(len(r["_actual"]), -1, 3), axis=2)
@@ -178,11 +195,11 @@ def main():
                 and r["step_matrix"] == step_matrix]
         if len(pair) == 2:
             small, large = sorted(pair, key=lambda r: r["hexes"])
-            ratio = np.log(large["hexes"] / small["hexes"])
-            growth.append({"activations": m, "step_matrix": step_matrix, "hexes": [small["hexes"], large["hexes"]],
-                           **{f"{k}_exponent": float(np.log(large[f"{k}_ms"] / small[f"{k}_ms"]) / ratio)
-                              for k in ("total", "forward", "assembly", "factor", "h", "finish")}})
-            print(f"growth {small['hexes']} → {large['hexes']} hexes, m = {m}, {step_matrix}: total ∝ n^{growth[-1]['total_exponent']:.2f}")
+            growth.append(_growth(small, large))
+            g = growth[-1]
+            print(f"growth {small['hexes']} → {large['hexes']} hexes, m = {m}, {step_matrix}: total ∝ "
+                  f"n^{g['total_exponent']:.2f} (per repeat: median n^{np.median(g['total_exponent_runs']):.2f}, "
+                  f"{min(g['total_exponent_runs']):.2f}–{max(g['total_exponent_runs']):.2f})")
     write_json(Path(args.out), {
         "cases": [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows], "growth": growth, "paper": PAPER,
         "machine": machine(load_start),

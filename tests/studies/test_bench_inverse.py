@@ -1,4 +1,6 @@
-"""studies/bench_inverse.py: a row from repeated runs holds the medians, and its ratios are those of the medians."""
+"""studies/bench_inverse.py: a row from repeated runs holds the medians, and its ratios are those of the medians;
+the growth exponents pair the two sizes' runs repeat by repeat."""
+import numpy as np
 import pytest
 
 from conftest import load_study
@@ -25,3 +27,20 @@ def test_median_row_takes_medians_and_forms_the_ratios_again():
     assert row["realtime_factor"] == pytest.approx(2.0, rel=1e-15)
     assert row["rms_tip_error_m"] == 1e-3 and runs[0]["total_ms"] == 20.0  # the first run's, left as it was
     assert row["total_over_forward"] == pytest.approx(20.0 / 18.0, rel=1e-15)
+
+
+def test_growth_pairs_the_runs_of_each_repeat():
+    """p with cost ∝ hexes^p: from the medians, and per repeat from that repeat's two runs (which met the
+    same load), here constructed with known exponents 1.0, 1.5 and 1.2 over a factor of 8 in size."""
+    study = load_study("bench_inverse")
+    small_runs = [_run(20.0, 18.0), _run(30.0, 14.0), _run(16.0, 20.0)]
+    large_runs = [_run(r["total_ms"] * 8 ** p, f) for r, p, f in zip(small_runs, (1.0, 1.5, 1.2), (180.0, 150.0, 200.0))]
+    small, large = study._median_row(small_runs), study._median_row(large_runs)
+    for row, hexes in ((small, 740), (large, 5920)):
+        row.update(hexes=hexes, activations=11, step_matrix="current")
+    g = study._growth(small, large)
+    np.testing.assert_allclose(g["total_exponent_runs"], [1.0, 1.5, 1.2], rtol=1e-12)
+    # the medians (20 and 16·8^1.2 = 194.0 of 160, 678.8, 194.0) give another exponent (1.09) than any repeat
+    assert g["total_exponent"] == pytest.approx(np.log(16.0 * 8 ** 1.2 / 20.0) / np.log(8), rel=1e-12)
+    assert g["forward_exponent"] == pytest.approx(np.log(180.0 / 18.0) / np.log(8), rel=1e-12)
+    assert g["hexes"] == [740, 5920] and g["activations"] == 11
