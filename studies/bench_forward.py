@@ -9,9 +9,12 @@ back-solves (including refinement and the volume chord iterations) and total
 per 10 ms step, with peak memory, ``factorisation_ms`` (one numeric
 factorisation of the last step's matrix, repeated after the run) and
 ``total_over_factorisation``, and the growth exponent p of total ∝ hexes^p
-between each pair of sizes. Writes results/bench_forward.json and prints
-the paper's figure beside.
-Usage: python studies/bench_forward.py [--steps 20] [--linear-solver auto] [--artisynth PATH]
+between each pair of sizes. Each mesh runs ``--repeats`` times (default 3), going round the meshes
+repeat by repeat so that both sizes of a pair meet the same load: a row holds the medians over its runs
+(``total_ms_runs`` each run's), and a growth entry also ``total_exponent_runs``, one exponent per
+repeat from that repeat's two runs (how far the machine's noise moves it). Writes
+results/bench_forward.json and prints the paper's figure beside.
+Usage: python studies/bench_forward.py [--steps 20] [--repeats 3] [--linear-solver auto] [--artisynth PATH]
 """
 from __future__ import annotations
 
@@ -73,23 +76,50 @@ def run(label, model, active, steps, solver):
         "total_ms_iqr": [float(np.percentile(r[:, 3], 25)), float(np.percentile(r[:, 3], 75))],
         "factorisation_ms": factor, "total_over_factorisation": total / factor,
         "first_step_ms": float(rows[0][3] * 1e3), "peak_rss_mb": peak_rss_mb(), "steps": steps,
+        "_step_totals": r[:, 3],
     }
 
 
+#: per-run figures a row takes the median of (total_over_factorisation is formed again from the medians)
+TIMED = ("assembly_ms", "factor_ms", "solve_ms", "total_ms", "factorisation_ms")
+
+
+def median_row(runs: list[dict]) -> dict:
+    """One row from repeated runs of a mesh: the medians of the timed fields, each run's total in
+    ``total_ms_runs``, the interquartile range of all their steps; setup and first step from the first run
+    (the later ones find the kernels and the symbolic analysis made)."""
+    row = {k: v for k, v in runs[0].items() if not k.startswith("_")}
+    for k in TIMED:
+        row[k] = float(np.median([r[k] for r in runs]))
+    steps = np.concatenate([r["_step_totals"] for r in runs])
+    row.update(total_over_factorisation=row["total_ms"] / row["factorisation_ms"],
+               total_ms_runs=[r["total_ms"] for r in runs],
+               total_ms_iqr=[float(np.percentile(steps, 25)), float(np.percentile(steps, 75))],
+               peak_rss_mb=max(r["peak_rss_mb"] for r in runs))
+    return row
+
+
 def growth(small: dict, large: dict) -> dict:
+    """Exponents p of cost ∝ hexes^p between two rows: from the medians per phase, and for the total also
+    per repeat (``total_ms_runs`` paired in order: one repeat's runs met the same load)."""
     ratio = np.log(large["hexes"] / small["hexes"])
     return {"models": [small["model"], large["model"]], "hexes": [small["hexes"], large["hexes"]],
             **{f"{k}_exponent": float(np.log(large[f"{k}_ms"] / small[f"{k}_ms"]) / ratio)
-               for k in ("total", "assembly", "factor", "solve")}}
+               for k in ("total", "assembly", "factor", "solve")},
+            "total_exponent_runs": [float(np.log(b / a) / ratio)
+                                    for a, b in zip(small["total_ms_runs"], large["total_ms_runs"])]}
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--steps", type=int, default=20)
+    p.add_argument("--repeats", type=int, default=3, help="runs of each mesh, going round the meshes")
     p.add_argument("--linear-solver", default="auto")
     p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
     p.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results" / "bench_forward.json"))
     args = p.parse_args()
+    if args.repeats < 1:
+        p.error(f"--repeats must be at least 1, got {args.repeats}")
     load_start = os.getloadavg()
     cases = [("beam", lambda: beam_case((12, 8, 8))), ("beam-refined", lambda: beam_case((24, 16, 16)))]
     if args.artisynth:
@@ -97,9 +127,14 @@ def main():
                   ("artisynth-refined", lambda: tongue_case(args.artisynth, 1))]
     else:
         print("skipping the ArtiSynth tongue: pass --artisynth PATH or set HYDROSTAT_ARTISYNTH_DIR")
+    built = {label: build() for label, build in cases}
+    runs = {label: [] for label in built}
+    for _ in range(args.repeats):
+        for label, (model, active) in built.items():
+            runs[label].append(run(label, model, active, args.steps, args.linear_solver))
     meshes = []
-    for label, build in cases:
-        meshes.append(run(label, *build(), args.steps, args.linear_solver))
+    for label in built:
+        meshes.append(median_row(runs[label]))
         m = meshes[-1]
         print(f"{m['model']:18s} {m['hexes']:5d} hexes {m['dof']:6d} DOF: assembly {m['assembly_ms']:7.1f}  "
               f"factor {m['factor_ms']:7.1f}  solve {m['solve_ms']:6.1f}  total {m['total_ms']:7.1f} ms/step  "
@@ -107,7 +142,9 @@ def main():
     by = {m["model"]: m for m in meshes}
     growths = [growth(by[a], by[a + "-refined"]) for a in ("beam", "artisynth") if a in by and a + "-refined" in by]
     for g in growths:
-        print(f"growth {g['models'][0]}: {g['hexes'][0]} → {g['hexes'][1]} hexes, total ∝ n^{g['total_exponent']:.2f}")
+        e = g["total_exponent_runs"]
+        print(f"growth {g['models'][0]}: {g['hexes'][0]} → {g['hexes'][1]} hexes, total ∝ n^{g['total_exponent']:.2f} "
+              f"(per repeat: median n^{np.median(e):.2f}, {min(e):.2f}–{max(e):.2f})")
     print(f"paper (ArtiSynth, {PAPER['cpu']}): {PAPER['forward_ms']:.0f} ms/step at {PAPER['dof']} DOF")
     write_json(Path(args.out), {
         "meshes": meshes, "growth": growths, "paper": PAPER, "linear_solver": args.linear_solver,
