@@ -11,8 +11,8 @@ constraint affine) is also compiled into its data p ↦ (Q, c, f₀, C, g₀):
     min_x ½ xᵀQx + cᵀx + f₀   s.t.  lbg ≤ C x + g₀ ≤ ubg,  lower ≤ x ≤ upper,
 
 evaluated once per step and handed to the QP solver (CasADi's conic), which also
-gives the objective's scale and value without evaluating the expressions again
-(the whole solve 0.51 → 0.37 ms alone, 22 activations). Ipopt takes the problem
+gives the objective's scale without evaluating the expressions again; the
+reported value is the terms' own expression at the solution. Ipopt takes the problem
 as written, also a non-quadratic one. Each step passes only new values and the
 previous solution as a warm start. Solvers are chosen by name; when one fails,
 the next in the fallback list is tried and the event is recorded.
@@ -30,7 +30,7 @@ import casadi as ca
 import numpy as np
 
 from ..errors import HydrostatError
-from .terms import StageContext, StepData, Term, checked_terms, declared_variables
+from .terms import StageContext, StepData, Term, checked_terms, declared_variables, quadratic_in
 
 #: QP plugins that ship with casadi and solve this dense box-constrained QP,
 #: fastest first as measured (22 activations, 42 targets: daqp 0.14 ms,
@@ -92,6 +92,8 @@ class QuadraticData:
     are absolute, the data's units are not)."""
 
     def objective(self, x: np.ndarray) -> float:
+        """½ xᵀQx + cᵀx + f₀: the objective to an absolute error of ~eps·|f₀| (expanded about x = 0), so not
+        for values far below f₀ (:meth:`ActivationProblem.objective` evaluates the terms' expressions)."""
         return float(0.5 * x @ self.Q_dense @ x + self.c @ x + self.f0)
 
 
@@ -151,6 +153,7 @@ class ActivationProblem:
             target_axes=np.asarray(targets.directions), h=h, stage=0, time=time, n_stages=1, terminal=True,
             problem="local", _H_m=H_m, _v_bar=v_bar, _step_data=self.step.symbols(step_sym),
             _step_activations=a_prev, _variables=aux_vars)
+        parameters = ca.vertcat(ca.vec(H_m), v0, v_bar, a_prev, p0, p_star, time, step_sym)
         f = ca.SX(0)
         lower, upper = np.zeros(m), np.ones(m)
         g, lbg, ubg = [], [], []
@@ -164,14 +167,12 @@ class ActivationProblem:
                 lower = np.maximum(lower, c.lower)
             if c.upper is not None:
                 upper = np.minimum(upper, c.upper)
-            affine = True
             for con in c.constraints:
                 n = con.expr.numel()
                 g.append(ca.vec(con.expr))
                 lbg.append(np.broadcast_to(con.lower, (n,)))
                 ubg.append(np.broadcast_to(con.upper, (n,)))
-                affine &= not ca.depends_on(ca.jacobian(ca.vec(con.expr), x), x)
-            if not affine or ca.depends_on(ca.hessian(obj, x)[0], x):
+            if not quadratic_in(obj, [ca.vec(con.expr) for con in c.constraints], x, parameters):
                 self.nonquadratic.append(repr(t))
         empty = lower > upper
         if empty.any():
@@ -188,7 +189,7 @@ class ActivationProblem:
         # the objective is scaled per step so that its Hessian's largest diagonal
         # entry is 1: solver tolerances are absolute, the data's units are not
         scale = ca.SX.sym("scale")
-        p = ca.vertcat(ca.vec(H_m), v0, v_bar, a_prev, p0, p_star, time, step_sym)
+        p = parameters
         self.n_parameters = p.numel()
         self.hessian_diagonal = ca.Function("hessian_diagonal", [x, p], [ca.diag(ca.hessian(f, x)[0])])
         self.nlp = {"x": x, "p": ca.vertcat(p, scale), "f": scale * f}
@@ -294,8 +295,9 @@ class SolverChain:
             if qp:
                 raise HydrostatError(
                     f"the QP solver {qp[0]} needs objectives quadratic and constraints affine in the activations, "
-                    f"but {', '.join(nonquadratic)} is not: use solver='ipopt' (--solver ipopt) with no QP "
-                    "fallbacks")
+                    f"and smooth in them (no |·|, min, max, if_else or comparison of them), but "
+                    f"{', '.join(nonquadratic)} is not: write a kink with auxiliary variables and constraints "
+                    "(as MinMax does), or use solver='ipopt' (--solver ipopt) with no QP fallbacks")
         self.order = order
         self._solvers: dict[str, ca.Function] = {}
         self._warm: dict[str, dict] = {}
@@ -382,5 +384,7 @@ class ActivationSolver(SolverChain):
         scale = data.scale if data is not None else pb.scale(p)
         name, sol, status, failures = self._solve_chain(step, p, data, scale)
         x = np.clip(np.asarray(sol["x"], dtype=float).ravel(), pb.x_lower, pb.x_upper)
-        objective = data.objective(x) if data is not None else float(pb.objective(x, p))
-        return QPResult(x[: pb.m], name, status, time.perf_counter() - t0, failures, objective, auxiliary=x[pb.m:])
+        # the value from the terms' own expressions: the expanded ½xᵀQx + cᵀx + f₀ carries an error of
+        # eps·|f₀|, which near exact tracking (f ≪ f₀) can make a sum of squares come out negative
+        return QPResult(x[: pb.m], name, status, time.perf_counter() - t0, failures, float(pb.objective(x, p)),
+                        auxiliary=x[pb.m:])

@@ -32,7 +32,7 @@ import numpy as np
 
 from ..errors import HydrostatError
 from .qp import flat_variables
-from .terms import STEP_DATA_PROBLEMS, StageContext, StepData, Term, checked_terms, declared_variables
+from .terms import STEP_DATA_PROBLEMS, StageContext, StepData, Term, checked_terms, declared_variables, quadratic_in
 
 
 @dataclass
@@ -77,19 +77,17 @@ class _StageFunctions:
         for t in terms:
             c = t.contribute(ctx)
             f = f + c.objective
-            affine = True
             for con in c.constraints:
                 e = ca.vec(con.expr)
                 n = e.numel()
                 g.append(e)
                 lbg.append(np.broadcast_to(np.asarray(con.lower, dtype=float), (n,)))
                 ubg.append(np.broadcast_to(np.asarray(con.upper, dtype=float), (n,)))
-                affine &= not ca.depends_on(ca.jacobian(e, z), z)
             if c.lower is not None:
                 lower = np.maximum(lower, c.lower)
             if c.upper is not None:
                 upper = np.minimum(upper, c.upper)
-            if not affine or ca.depends_on(ca.hessian(c.objective, z)[0], z):
+            if not quadratic_in(c.objective, [ca.vec(con.expr) for con in c.constraints], z, pi):
                 self.nonquadratic.append(repr(t))
         self.lower, self.upper = lower, upper
         H, grad = ca.hessian(f, z)

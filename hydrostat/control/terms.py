@@ -67,8 +67,12 @@ all stages of the horizon share; the local problem's one stage has one
 copy either way. The local QP and the receding horizon's condensed QP
 carry them; the whole-movement problem does not, and refuses such a term
 by name. For the QP solvers, objectives must be at most
-quadratic and constraints affine in the stage quantities; a term that is not
-is refused by name. Ipopt accepts any smooth term.
+quadratic and constraints affine in the stage quantities, and smooth in them
+(:func:`quadratic_in`: CasADi differentiates |·|, min, max, if_else and
+comparisons piecewise, so such a term would pass for quadratic with the data
+of one piece); a term that is not is refused by name. Ipopt accepts any
+smooth term; a kink is written with auxiliary variables and constraints
+(as :class:`~hydrostat.control.criteria.MinMax` does).
 """
 from __future__ import annotations
 
@@ -401,6 +405,46 @@ class Variable:
     lower: np.ndarray
     upper: np.ndarray
     scope: str
+
+
+#: CasADi operations that are not smooth in their arguments: kinks (|·|, min, max), jumps (sign, floor,
+#: comparisons, if_else) and their logic
+_NONSMOOTH = frozenset(getattr(ca, f"OP_{name}") for name in (
+    "FABS", "SIGN", "FMIN", "FMAX", "IF_ELSE_ZERO", "FLOOR", "CEIL", "FMOD", "REMAINDER", "COPYSIGN",
+    "LT", "LE", "EQ", "NE", "NOT", "AND", "OR") if hasattr(ca, f"OP_{name}"))
+
+
+def nonsmooth_in(expr: ca.SX, x: ca.SX, parameters: ca.SX) -> bool:
+    """Whether ``expr`` applies a non-smooth operation (:data:`_NONSMOOTH`) to something that depends on the
+    decision variables ``x`` (``parameters``: every other symbol it holds). CasADi differentiates such an
+    expression piecewise, so Σ|a − a_prev| has a zero Hessian and would pass for quadratic, and its data at
+    a = 0 (gradient sign(−a_prev)) are not the term. Read from the expression's instructions, tracking
+    which work entries depend on x."""
+    f = ca.Function("nonsmooth_probe", [x, parameters], [ca.vec(expr)])
+    on_x: dict[int, bool] = {}
+    for k in range(f.n_instructions()):
+        op = f.instruction_id(k)
+        if op == ca.OP_OUTPUT:
+            continue
+        args, outs = f.instruction_input(k), f.instruction_output(k)
+        if op == ca.OP_INPUT:
+            depends = args[0] == 0  # (input index, nonzero): input 0 is x
+        else:
+            depends = any(on_x.get(i, False) for i in args)
+            if depends and op in _NONSMOOTH:
+                return True
+        for o in outs:
+            on_x[o] = depends
+    return False
+
+
+def quadratic_in(objective: ca.SX, constraints: Sequence[ca.SX], x: ca.SX, parameters: ca.SX) -> bool:
+    """Whether a term's objective is quadratic and its constraints affine in ``x`` (what a QP solver can
+    take): smooth in x (:func:`nonsmooth_in`), a Hessian and a Jacobian that do not depend on x."""
+    for e in constraints:
+        if ca.depends_on(ca.jacobian(e, x), x) or nonsmooth_in(e, x, parameters):
+            return False
+    return not (ca.depends_on(ca.hessian(objective, x)[0], x) or nonsmooth_in(objective, x, parameters))
 
 
 def declared_variables(terms: Sequence["Term"], m: int, k: int) -> list[Variable]:

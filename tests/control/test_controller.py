@@ -163,6 +163,40 @@ def test_qp_solvers_take_the_problem_as_data_and_ipopt_as_written(qp_data):
     assert a_qp.objective == pytest.approx(a_ip.objective, rel=1e-6)
 
 
+def test_warm_starts_reach_each_kind_of_solver_in_its_own_terms(qp_data):
+    """A constrained problem solved step after step: qpOASES (numeric data; warm start x0, lam_x0, lam_a0)
+    never fails on its own warm start; when it fails, Ipopt (symbolic; lam_g0) takes over and hands back,
+    and every answer is the minimiser (1e-6, their tolerances)."""
+    sim, targets, H_m, v_bar = qp_data
+    free = _solve(qp_data, [MotionTarget(1.0), L2(1e-4)]).a
+    bound = 0.9 * np.abs(H_m @ free - v_bar).max()
+    terms = [MotionTarget(1.0), L2(1e-4), MotionTarget(0.0, mode="constraint", lower=-bound, upper=bound)]
+    pb = ActivationProblem(terms, sim.model.exciter_names, np.ones(sim.m), targets, 0.01)
+    alone = ActivationSolver(pb, "qpoases", ())
+    chained = ActivationSolver(pb, "qpoases", ("ipopt",))
+    ref = []
+    for step, scale in enumerate((1.0, 0.9, 1.1)):
+        out = alone.solve(H_m, scale * v_bar, np.zeros(sim.m), step=step)
+        assert out.solver == "qpoases" and not out.failures, out.failures
+        ref.append(out.a)
+    good = chained._function("qpoases")
+    broken = ca.conic("broken", "osqp", pb.qp_structure, {"osqp": {"verbose": False, "max_iter": 1},
+                                                          "error_on_fail": False})
+    used = []
+    for step, scale in enumerate((1.0, 0.9, 1.1)):
+        chained._solvers["qpoases"] = broken if step == 1 else good
+        out = chained.solve(H_m, scale * v_bar, np.zeros(sim.m), step=step)
+        used.append(out.solver)
+        # Ipopt stops at its tolerance where the active set's answer is exact: 5.6e-6 measured in the
+        # activations, along directions only the weak regulariser (1e-4) holds; the objective agrees far better
+        np.testing.assert_allclose(out.a, ref[step], rtol=0, atol=1e-6 if out.solver == "qpoases" else 2e-5)
+        assert out.objective == pytest.approx(float(pb.objective(np.r_[ref[step]], pb.parameters(
+            H_m, scale * v_bar, np.zeros(sim.m)))), rel=1e-8)
+    assert used == ["qpoases", "ipopt", "qpoases"]
+    assert set(chained._warm) == {"qpoases", "ipopt"} and "lam_g0" in chained._warm["ipopt"] \
+        and "lam_a0" in chained._warm["qpoases"]
+
+
 def test_qp_matches_the_kkt_conditions(qp_data):
     """Projected-gradient optimality of the box QP, independent of any solver:
     ∇f = 0 on free activations, ≥ 0 at the lower bound, ≤ 0 at the upper."""
