@@ -6,7 +6,8 @@ with parameters p = (vec H_m, J_m u₀, v̄, a_prev, p_k, p*(t_{k+1}), t_k, d) t
 every step (the stage of :class:`~hydrostat.control.terms.StageContext`; d the
 terms' per-step data, :class:`~hydrostat.control.terms.StepData`). The problem
 is built symbolically once. A quadratic one (every term quadratic in x, every
-constraint affine) is also compiled into its data p ↦ (Q, c, f₀, C, g₀):
+constraint affine, both smooth in x: :func:`~hydrostat.control.terms.quadratic_in`)
+is also compiled into its data p ↦ (Q, c, f₀, C, g₀):
 
     min_x ½ xᵀQx + cᵀx + f₀   s.t.  lbg ≤ C x + g₀ ≤ ubg,  lower ≤ x ≤ upper,
 
@@ -202,7 +203,9 @@ class ActivationProblem:
         self.qp_data: ca.Function | None = None
         """p ↦ (Q, c, f₀, C, g₀) of a quadratic problem, f(x) = ½ xᵀQx + cᵀx + f₀ and constraints
         g(x) = C x + g₀ (None when a term is not quadratic): one evaluation per step gives the QP
-        solvers their data, the objective's scale and its value (:meth:`quadratic`)."""
+        solvers their data and the objective's scale (:meth:`quadratic`)."""
+        self.qp_structure: dict | None = None
+        """Sparsity of Q and C, as :func:`casadi.conic` takes it (None when a term is not quadratic)."""
         if not self.nonquadratic:
             gv = ca.vertcat(*g) if g else ca.SX(0, 1)
             zero = ca.SX.zeros(x.sparsity())
@@ -211,7 +214,6 @@ class ActivationProblem:
             outs = [ca.substitute(e, x, zero) for e in (Q, c, f, ca.jacobian(gv, x), gv)]
             self.qp_data = ca.Function("qp_data", [p], outs, ["p"], ["Q", "c", "f0", "C", "g0"], {"cse": True})
             self.qp_structure = {"h": outs[0].sparsity(), "a": outs[3].sparsity()}
-            """Sparsity of Q and C, as :func:`casadi.conic` takes it."""
 
     @property
     def needs_step_data(self) -> bool:
