@@ -194,7 +194,7 @@ class StageTerms:
         for t in self.terms:
             part = t.contribute_trajectory(ctxs)
             if not (part.is_constant() and float(part) == 0.0):
-                if ca.depends_on(ca.hessian(part, ca.vec(Z))[0], ca.vec(Z)):
+                if not quadratic_in(part, [], ca.vec(Z), ca.vec(P)):
                     self.nonquadratic.append(repr(t))
                 f = f + part
         if f.is_constant() and float(f) == 0.0:

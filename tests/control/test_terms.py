@@ -28,6 +28,13 @@ class SwitchedWeight(Term):
         return 0.5 * (ca.fabs(ctx.a_prev[0]) + 1.0) * ca.dot(ctx.a, ctx.a)
 
 
+class PeakChange(Term):
+    """The largest |a_j − a_{j−1}| of any exciter over the whole trajectory: non-smooth across stages."""
+
+    def _trajectory(self, stages):
+        return ca.mmax(ca.vertcat(*[ca.fabs(s.a - s.a_prev) for s in stages]))
+
+
 class CappedSum(Term):
     """Σa ≤ 1 written with min(): an affine-looking constraint that is not affine."""
 
@@ -68,3 +75,8 @@ def test_a_kink_in_a_parameter_leaves_the_term_quadratic_and_exact():
         for x in np.random.default_rng(1).uniform(size=(3, 3)):
             f = float(pb.objective(x, p))
             assert abs(data.objective(x) - f) <= 1e-12 * abs(f)
+
+
+def test_a_nonsmooth_trajectory_term_is_refused_in_horizons():
+    stages = StageTerms([MotionTarget(), PeakChange()], NAMES, np.ones(3), TARGETS, 0.01, 3, "horizon")
+    assert repr(PeakChange()) in stages.nonquadratic
