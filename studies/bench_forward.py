@@ -29,7 +29,7 @@ import numpy as np
 from hydrostat.output.io import write_json
 from hydrostat.output.provenance import machine
 from hydrostat.fe.step import Simulator, StepSettings
-from hydrostat.control.timing import factorisation_ms
+from hydrostat.control.timing import factorisation_ms, growth_exponents
 from problems.beam import beam
 
 PAPER = {"forward_ms": 104.0, "dof": 2493, "cpu": "2.2 GHz Core i7 (2012)"}
@@ -102,12 +102,8 @@ def median_row(runs: list[dict]) -> dict:
 def growth(small: dict, large: dict) -> dict:
     """Exponents p of cost ∝ hexes^p between two rows: from the medians per phase, and for the total also
     per repeat (``total_ms_runs`` paired in order: one repeat's runs met the same load)."""
-    ratio = np.log(large["hexes"] / small["hexes"])
     return {"models": [small["model"], large["model"]], "hexes": [small["hexes"], large["hexes"]],
-            **{f"{k}_exponent": float(np.log(large[f"{k}_ms"] / small[f"{k}_ms"]) / ratio)
-               for k in ("total", "assembly", "factor", "solve")},
-            "total_exponent_runs": [float(np.log(b / a) / ratio)
-                                    for a, b in zip(small["total_ms_runs"], large["total_ms_runs"])]}
+            **growth_exponents(small, large, ("total", "assembly", "factor", "solve"))}
 
 
 def main():

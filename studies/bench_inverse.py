@@ -60,7 +60,7 @@ from hydrostat.output.provenance import machine
 from hydrostat.output.run import replay, track
 from hydrostat.fe.linsolve import make_solver
 from hydrostat.fe.step import Simulator, StepSettings
-from hydrostat.control.timing import factorisation_ms
+from hydrostat.control.timing import factorisation_ms, growth_exponents
 
 PAPER = {"forward_ms": 104.0, "controller_ms": {"11": 386.0, "22": 643.0}, "dof": 2493,
          "cpu": "2.2 GHz Core i7 (2012)"}
@@ -124,13 +124,9 @@ def _growth(small: dict, large: dict) -> dict:
     """The exponents p of cost ∝ hexes^p between two rows of one activation count and step matrix: from the
     rows' medians per phase, and for the total also per repeat (``total_ms_runs`` paired in order: the
     runs of one repeat went round the models together, so they met the same load)."""
-    ratio = np.log(large["hexes"] / small["hexes"])
     return {"activations": small["activations"], "step_matrix": small["step_matrix"],
             "hexes": [small["hexes"], large["hexes"]],
-            **{f"{k}_exponent": float(np.log(large[f"{k}_ms"] / small[f"{k}_ms"]) / ratio)
-               for k in ("total", "forward", "assembly", "factor", "h", "finish")},
-            "total_exponent_runs": [float(np.log(b / a) / ratio)
-                                    for a, b in zip(small["total_ms_runs"], large["total_ms_runs"])]}
+            **growth_exponents(small, large, ("total", "forward", "assembly", "factor", "h", "finish"))}
 
 
 def _median_row(runs: list[dict]) -> dict:

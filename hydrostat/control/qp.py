@@ -83,7 +83,6 @@ class QuadraticData:
     (:meth:`ActivationProblem.quadratic`)."""
 
     Q: ca.DM
-    Q_dense: np.ndarray
     c: np.ndarray
     f0: float
     C: ca.DM
@@ -95,7 +94,7 @@ class QuadraticData:
     def objective(self, x: np.ndarray) -> float:
         """½ xᵀQx + cᵀx + f₀: the objective to an absolute error of ~eps·|f₀| (expanded about x = 0), so not
         for values far below f₀ (:meth:`ActivationProblem.objective` evaluates the terms' expressions)."""
-        return float(0.5 * x @ self.Q_dense @ x + self.c @ x + self.f0)
+        return float(0.5 * x @ np.asarray(self.Q) @ x + self.c @ x + self.f0)
 
 
 @contextlib.contextmanager
@@ -154,7 +153,7 @@ class ActivationProblem:
             target_axes=np.asarray(targets.directions), h=h, stage=0, time=time, n_stages=1, terminal=True,
             problem="local", _H_m=H_m, _v_bar=v_bar, _step_data=self.step.symbols(step_sym),
             _step_activations=a_prev, _variables=aux_vars)
-        parameters = ca.vertcat(ca.vec(H_m), v0, v_bar, a_prev, p0, p_star, time, step_sym)
+        p = ca.vertcat(ca.vec(H_m), v0, v_bar, a_prev, p0, p_star, time, step_sym)
         f = ca.SX(0)
         lower, upper = np.zeros(m), np.ones(m)
         g, lbg, ubg = [], [], []
@@ -173,7 +172,7 @@ class ActivationProblem:
                 g.append(ca.vec(con.expr))
                 lbg.append(np.broadcast_to(con.lower, (n,)))
                 ubg.append(np.broadcast_to(con.upper, (n,)))
-            if not quadratic_in(obj, [ca.vec(con.expr) for con in c.constraints], x, parameters):
+            if not quadratic_in(obj, [ca.vec(con.expr) for con in c.constraints], x, p):
                 self.nonquadratic.append(repr(t))
         empty = lower > upper
         if empty.any():
@@ -190,7 +189,6 @@ class ActivationProblem:
         # the objective is scaled per step so that its Hessian's largest diagonal
         # entry is 1: solver tolerances are absolute, the data's units are not
         scale = ca.SX.sym("scale")
-        p = parameters
         self.n_parameters = p.numel()
         self.hessian_diagonal = ca.Function("hessian_diagonal", [x, p], [ca.diag(ca.hessian(f, x)[0])])
         self.nlp = {"x": x, "p": ca.vertcat(p, scale), "f": scale * f}
@@ -247,9 +245,8 @@ class ActivationProblem:
     def quadratic(self, p: np.ndarray) -> "QuadraticData":
         """The quadratic problem at parameters p (:attr:`qp_data`; a quadratic problem only)."""
         Q, c, f0, C, g0 = self.qp_data(p)
-        Q_dense = np.asarray(Q)
-        peak = np.abs(np.diag(Q_dense)).max(initial=0.0)
-        return QuadraticData(Q, Q_dense, np.asarray(c, dtype=float).ravel(), float(f0), C,
+        peak = np.abs(np.asarray(ca.diag(Q))).max(initial=0.0)
+        return QuadraticData(Q, np.asarray(c, dtype=float).ravel(), float(f0), C,
                              np.asarray(g0, dtype=float).ravel(), 1.0 / peak if peak > 0 else 1.0)
 
     def scale(self, p: np.ndarray, a: np.ndarray | None = None) -> float:

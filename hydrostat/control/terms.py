@@ -441,10 +441,9 @@ def nonsmooth_in(expr: ca.SX, x: ca.SX, parameters: ca.SX) -> bool:
 def quadratic_in(objective: ca.SX, constraints: Sequence[ca.SX], x: ca.SX, parameters: ca.SX) -> bool:
     """Whether a term's objective is quadratic and its constraints affine in ``x`` (what a QP solver can
     take): smooth in x (:func:`nonsmooth_in`), a Hessian and a Jacobian that do not depend on x."""
-    for e in constraints:
-        if ca.depends_on(ca.jacobian(e, x), x) or nonsmooth_in(e, x, parameters):
-            return False
-    return not (ca.depends_on(ca.hessian(objective, x)[0], x) or nonsmooth_in(objective, x, parameters))
+    if any(ca.depends_on(ca.jacobian(e, x), x) for e in constraints) or ca.depends_on(ca.hessian(objective, x)[0], x):
+        return False
+    return not nonsmooth_in(ca.vertcat(objective, *constraints), x, parameters)
 
 
 def declared_variables(terms: Sequence["Term"], m: int, k: int) -> list[Variable]:

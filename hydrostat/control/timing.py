@@ -102,3 +102,14 @@ def factorisation_ms(step, reps: int = 10, solver=None) -> float:
         step.refactorize(solver)
         times.append(time.perf_counter() - t0)
     return 1e3 * float(np.median(times))
+
+
+def growth_exponents(small: dict, large: dict, phases) -> dict:
+    """Exponents p of cost ∝ hexes^p between two benchmark rows of the same case on two meshes (rows with
+    ``hexes``, ``{phase}_ms`` medians and ``total_ms_runs``): ``{phase}_exponent`` from the medians, and
+    ``total_exponent_runs`` one per repeat, the two rows' runs paired in order (the benchmarks run the
+    meshes of one repeat together, so each pair met the same load)."""
+    ratio = np.log(large["hexes"] / small["hexes"])
+    return {**{f"{k}_exponent": float(np.log(large[f"{k}_ms"] / small[f"{k}_ms"]) / ratio) for k in phases},
+            "total_exponent_runs": [float(np.log(b / a) / ratio)
+                                    for a, b in zip(small["total_ms_runs"], large["total_ms_runs"])]}
