@@ -21,6 +21,10 @@ over the run (first step excluded: one-off symbolic analysis) of
   one thread), repeated after the run in the same process (median), and
   ``total_over_factorisation`` = total_ms / factorisation_ms, a figure that
   depends little on the machine;
+- ``factor_mflop`` and ``ordering``: PARDISO's count of that factorisation's operations and the
+  fill-reducing ordering the solver kept (:mod:`hydrostat.fe.ordering`); ``factorisation_pardiso_ordering_ms``
+  and ``factor_mflop_pardiso_ordering``: the same factorisation in PARDISO's own ordering, the unit the
+  real-time issue's targets were set in, and ``total_over_factorisation_pardiso_ordering`` against it;
 
 Each case runs with each ``--step-matrices`` (``step_matrix`` in its row): ``current``, the step's own
 matrix, and ``lagged``, the previous step's, factorised on a second thread while that step finishes
@@ -84,7 +88,11 @@ def run_case(name: str, m: int, artisynth: str | None, steps: int | None = None,
         rec = track(sim, task, progress=True, frames=False, steps=steps)
     sim.wait_for_factorisation()  # a lagged run's worker must not share the machine with the timing below
     # the unit: a default solver's factorisation (a lagged run's own solvers keep to one MKL thread)
-    factor = factorisation_ms(sim.last_step, solver=make_solver(sim.settings.linear_solver, n=sim.disc.n))
+    unit = make_solver(sim.settings.linear_solver, n=sim.disc.n)
+    factor = factorisation_ms(sim.last_step, solver=unit)
+    # and one in PARDISO's own ordering, the unit the issue's targets were set in
+    own = _pardiso_own_ordering(sim.disc.n) if getattr(unit, "inner", None) is not None else None
+    factor_own = factorisation_ms(sim.last_step, solver=own) if own is not None else None
     # the forward step with the same activations, timed step by step
     fwd = Simulator(model, settings, discretisation=sim.disc)
     times = []
@@ -109,6 +117,11 @@ def run_case(name: str, m: int, artisynth: str | None, steps: int | None = None,
         "controller_over_forward": (t["h"] + t["qp"]) / forward,
         "total_over_forward": t["total"] / forward,
         "factorisation_ms": factor, "total_over_factorisation": t["total"] / factor,
+        "total_over_factorisation_pardiso_ordering": t["total"] / factor_own if factor_own else None,
+        "factor_mflop": getattr(getattr(unit, "inner", None), "factor_mflop", None),
+        "ordering": getattr(getattr(unit, "inner", None), "ordering", None),
+        "factorisation_pardiso_ordering_ms": factor_own,
+        "factor_mflop_pardiso_ordering": own.inner.factor_mflop if own is not None else None,
         "realtime_factor": t["total"] / (rec.h * 1e3), "time_step_ms": rec.h * 1e3,
         "rms_tip_error_m": rec.rms_tip_error,
         "solvers_used": sorted(set(rec.solvers)),
@@ -116,8 +129,19 @@ def run_case(name: str, m: int, artisynth: str | None, steps: int | None = None,
     }
 
 
+def _pardiso_own_ordering(n: int):
+    """A default-threaded PARDISO solver of the step in PARDISO's own ordering (None without PARDISO)."""
+    from hydrostat.fe.linsolve import PardisoCholesky, SaddlePoint
+
+    try:
+        return SaddlePoint(n, PardisoCholesky(ordering="pardiso"))
+    except ImportError:
+        return None
+
+
 #: per-run figures a row takes the median of (the ratios are formed again from the medians)
-TIMED = ("forward_ms", "h_ms", "qp_ms", "total_ms", "assembly_ms", "factor_ms", "finish_ms", "factorisation_ms")
+TIMED = ("forward_ms", "h_ms", "qp_ms", "total_ms", "assembly_ms", "factor_ms", "finish_ms", "factorisation_ms",
+         "factorisation_pardiso_ordering_ms")
 
 
 def _growth(small: dict, large: dict) -> dict:
@@ -135,11 +159,13 @@ def _median_row(runs: list[dict]) -> dict:
     the same computation)."""
     row = dict(runs[0])
     for k in TIMED:
-        row[k] = float(np.median([r[k] for r in runs]))
+        values = [r[k] for r in runs]
+        row[k] = None if None in values else float(np.median(values))  # None: no PARDISO for that unit
     row["total_ms_runs"] = [r["total_ms"] for r in runs]
-    forward, total = row["forward_ms"], row["total_ms"]
+    forward, total, own = row["forward_ms"], row["total_ms"], row["factorisation_pardiso_ordering_ms"]
     row.update(controller_over_forward=(row["h_ms"] + row["qp_ms"]) / forward, total_over_forward=total / forward,
                total_over_factorisation=total / row["factorisation_ms"],
+               total_over_factorisation_pardiso_ordering=total / own if own else None,
                realtime_factor=total / row["time_step_ms"])
     return row
 

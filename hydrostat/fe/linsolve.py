@@ -36,6 +36,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from ..errors import HydrostatError
+from . import ordering
 
 # MKL's OpenMP threads (PARDISO) spin for 200 ms after each parallel region by default, on the core the
 # element kernels' second thread and other processes need next; let them sleep at once (must be set
@@ -153,7 +154,11 @@ class PardisoCholesky(SPDSolver):
     """Intel MKL PARDISO (through ``pypardiso``): supernodal, multithreaded.
 
     The ordering and symbolic analysis (phase 11) run once per pattern; each
-    step pays only the numeric factorisation (phase 22). If the matrix turns
+    step pays only the numeric factorisation (phase 22). The ordering is the
+    one with the fewest factorisation operations among PARDISO's own and
+    METIS's nested dissection of the matrix's supervariables (the mesh's nodes;
+    :mod:`hydrostat.fe.ordering`), as PARDISO's analysis counts them; on the
+    tongue it is METIS's, with ~30 % fewer operations. If the matrix turns
     out not to be positive definite (a strongly compressed fibre or tissue
     state), it switches to PARDISO's symmetric-indefinite mode (Bunch–Kaufman
     with pivot perturbation), whose small error the outer refinement removes.
@@ -164,16 +169,25 @@ class PardisoCholesky(SPDSolver):
     #: below this many nonzeros in P's upper triangle PARDISO runs on one thread (see :meth:`_threads_for`)
     SERIAL_BELOW_NNZ = 300_000
 
-    def __init__(self, threads: int | None = None):
+    #: the values of ``ordering``: the candidate with the fewest operations, or PARDISO's own METIS ordering
+    ORDERINGS = ("fewest-operations", "pardiso")
+
+    def __init__(self, threads: int | None = None, ordering: str = "fewest-operations"):
         import pypardiso  # noqa: F401  (raises ImportError when absent)
 
-        if threads is not None:
-            from ..validate import integer
+        from ..validate import choice, integer
 
+        if threads is not None:
             threads = integer("threads", threads, "MKL threads of PARDISO (None: by size)", minimum=1)
         self.requested_threads = threads
         """MKL threads for every phase of this solver; None: by size (:meth:`_threads_for`) or
         $PARDISO_THREADS."""
+        self.requested_ordering = choice("ordering", ordering, self.ORDERINGS, "fill-reducing ordering of PARDISO")
+        """How the ordering is chosen (:data:`ORDERINGS`; :meth:`_analyse`)."""
+        self.ordering: str | None = None
+        """The ordering kept for the current pattern (a name), after the first factorisation."""
+        self.factor_mflop: int | None = None
+        """PARDISO's count of the factorisation's operations in that ordering (Mflop)."""
         self.threads = None
         self._new(2)
 
@@ -236,15 +250,8 @@ class PardisoCholesky(SPDSolver):
                     self.ps.free_memory(everything=True)  # a new count starts a new handle, not new phases
                     self._new(self.ps.mtype)
                 self.threads = threads
-                self._phase(11, upper, zero)
+                self._analyse(upper, zero)
                 self.pattern = (upper.indptr.copy(), upper.indices.copy())
-                # no iterative refinement inside PARDISO: it would cost two more triangular solve pairs per
-                # right-hand side, and SaddlePoint refines against the true KKT matrix anyway. Set after the
-                # analysis because a first call with iparm(1) = 0 overwrites every iparm with MKL's defaults
-                # (iparm(8) = 2: set before, it never took effect). Measured on the 740-hex tongue: a 12-column
-                # solve 8.8 → 2.9 ms, backward error on P 4e-17 either way; 0 still refines automatically
-                # after perturbed pivots (the indefinite fallback)
-                self.ps.set_iparm(8, 0)
             self._phase(22, upper, zero)
         except PyPardisoError:
             if self.ps.mtype == -2:
@@ -255,8 +262,71 @@ class PardisoCholesky(SPDSolver):
             return
         self.upper = upper
 
+    def _analyse(self, upper, zero) -> None:
+        """Ordering and symbolic analysis (phase 11) of a new pattern, with the ordering of
+        :func:`hydrostat.fe.ordering.candidate_orderings` PARDISO counts fewest factorisation operations
+        for (iparm(19)); the choice is kept per pattern for the process, so a second solver of the same
+        pattern (a lagged run's worker, the indefinite fallback) analyses once."""
+        if self.requested_ordering == "pardiso":
+            key, chosen = None, ("solver's own", None)
+        else:
+            key = _pattern_key(upper)
+            chosen = _ORDERINGS.get(key)
+        candidates = [chosen] if chosen is not None else ordering.candidate_orderings(upper)
+        best = None
+        for name, perm in candidates:
+            self._set_parameters(perm)
+            self._phase(11, upper, zero)
+            flops = int(self.ps.iparm[18])
+            if best is None or flops < best[2]:
+                best = (name, perm, flops)
+        if len(candidates) > 1 and best[1] is not candidates[-1][1]:
+            self._set_parameters(best[1])
+            self._phase(11, upper, zero)
+        if key is not None:
+            _ORDERINGS[key] = best[:2]
+            while len(_ORDERINGS) > 16:  # a few models per process; the oldest goes
+                _ORDERINGS.pop(next(iter(_ORDERINGS)))
+        self.ordering, self.factor_mflop = best[0], best[2]
+
+    def _set_parameters(self, perm) -> None:
+        """iparm from MKL's defaults for the matrix type (``pardisoinit``), with: the permutation ``perm``
+        (iparm(5) = 1; perm[i] is the row placed i-th, which is what PARDISO takes: its inverse measured
+        15× the fill) or, None, PARDISO's own ordering; the operation count reported (iparm(19) = −1); and
+        no iterative refinement inside PARDISO (iparm(8) = 0): it would cost two more triangular solve pairs
+        per right-hand side, and SaddlePoint refines against the true KKT matrix anyway (measured on the
+        740-hex tongue: a 12-column solve 8.8 → 2.9 ms, backward error on P 4e-17 either way; 0 still
+        refines automatically after perturbed pivots, the indefinite fallback)."""
+        ps = self.ps
+        iparm = np.zeros(64, dtype=np.int32)
+        pt = np.zeros(64, dtype=np.int64)  # pardisoinit clears the handle it is given: not the live one
+        ps.libmkl.pardisoinit(pt.ctypes.data_as(ctypes.POINTER(ctypes.c_int64)),
+                              ctypes.byref(ctypes.c_int32(ps.mtype)),
+                              iparm.ctypes.data_as(ctypes.POINTER(ctypes.c_int32)))
+        iparm[0] = 1  # use these values, not the defaults again
+        iparm[7] = 0
+        iparm[18] = -1
+        if perm is None:
+            ps.perm = np.zeros(0, dtype=np.int32)
+        else:
+            iparm[4] = 1
+            ps.perm = (np.asarray(perm) + 1).astype(np.int32)  # one-based, as ia and ja
+        ps.iparm[:] = iparm
+
     def solve(self, B):
         return self._phase(33, self.upper, B)
+
+
+#: {pattern key: (name, perm)} of the orderings PardisoCholesky chose (see PardisoCholesky._analyse)
+_ORDERINGS: dict[tuple, tuple[str, np.ndarray | None]] = {}
+
+
+def _pattern_key(upper) -> tuple:
+    import hashlib
+
+    digest = hashlib.blake2b(np.ascontiguousarray(upper.indptr).tobytes(), digest_size=16)
+    digest.update(np.ascontiguousarray(upper.indices).tobytes())
+    return upper.shape, upper.nnz, digest.hexdigest()
 
 
 class SuperLUCholesky(SPDSolver):

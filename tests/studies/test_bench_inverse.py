@@ -6,9 +6,9 @@ import pytest
 from conftest import load_study
 
 
-def _run(total, forward, h=3.0, qp=1.0, factorisation=8.0):
+def _run(total, forward, h=3.0, qp=1.0, factorisation=8.0, own=11.0):
     fields = dict(forward_ms=forward, h_ms=h, qp_ms=qp, total_ms=total, assembly_ms=5.0, factor_ms=8.5,
-                  finish_ms=4.0, factorisation_ms=factorisation)
+                  finish_ms=4.0, factorisation_ms=factorisation, factorisation_pardiso_ordering_ms=own)
     return {**fields, "time_step_ms": 10.0, "model": "artisynth", "rms_tip_error_m": 1e-3,
             "controller_over_forward": (h + qp) / forward, "total_over_forward": total / forward,
             "total_over_factorisation": total / factorisation, "realtime_factor": total / 10.0}
@@ -24,9 +24,13 @@ def test_median_row_takes_medians_and_forms_the_ratios_again():
     # the ratio of the medians, 5/18; the median of the runs' own ratios (0.222, 0.429, 0.25) would be 0.25
     assert row["controller_over_forward"] == pytest.approx((4.0 + 1.0) / 18.0, rel=1e-15)
     assert row["total_over_factorisation"] == pytest.approx(20.0 / 8.0, rel=1e-15)
+    assert row["total_over_factorisation_pardiso_ordering"] == pytest.approx(20.0 / 11.0, rel=1e-15)
     assert row["realtime_factor"] == pytest.approx(2.0, rel=1e-15)
     assert row["rms_tip_error_m"] == 1e-3 and runs[0]["total_ms"] == 20.0  # the first run's, left as it was
     assert row["total_over_forward"] == pytest.approx(20.0 / 18.0, rel=1e-15)
+    # without PARDISO there is no factorisation in its own ordering: no figure, not a failure
+    row = study._median_row([_run(20.0, 18.0, own=None), _run(30.0, 14.0, own=None)])
+    assert row["factorisation_pardiso_ordering_ms"] is None and row["total_over_factorisation_pardiso_ordering"] is None
 
 
 def test_growth_pairs_the_runs_of_each_repeat():
