@@ -200,6 +200,7 @@ class PardisoCholesky(SPDSolver):
         os.environ.setdefault("PYPARDISO_MKL_RT", self.ps.libmkl._name)
         self.ps.msglvl = 0
         self.pattern = None
+        self._one_based = None  # the pattern's one-based index arrays, made at the analysis (_phase)
 
     def __del__(self):
         # pypardiso keeps MKL's factor and analysis until told otherwise: a solver dropped without this
@@ -229,15 +230,43 @@ class PardisoCholesky(SPDSolver):
         return 1 if upper.nnz < self.SERIAL_BELOW_NNZ else int(self.ps.libmkl.MKL_Get_Max_Threads())
 
     def _phase(self, phase: int, A, B) -> np.ndarray:
+        """PARDISO's ``phase`` on A (the CSR upper triangle) with right-hand sides B; the solution in Fortran
+        order (as PARDISO writes it).
+
+        Called through MKL directly rather than pypardiso's call, which converts the pattern to one-based
+        int32 arrays and copies the solution to C order on every call: 0.12–0.21 ms a solve on the 740-hex
+        tongue (1–24 columns, interleaved). The one-based pattern is made at the analysis (phase 11) and
+        kept, since the later phases of a factor see that pattern only (:meth:`factorize` checks it).
+        """
+        from pypardiso.pardiso_wrapper import PyPardisoError
+
+        ps = self.ps
+        if phase == 11 or self._one_based is None:
+            self._one_based = ((A.indptr + 1).astype(np.int32), (A.indices + 1).astype(np.int32))
+        ia, ja = self._one_based
+        data = np.ascontiguousarray(A.data, dtype=float)
+        B = np.asfortranarray(B, dtype=float)
+        X = np.empty_like(B, order="F")
+        i32, f64 = ctypes.POINTER(ctypes.c_int32), ctypes.POINTER(ctypes.c_double)
+        error = ctypes.c_int32(0)
         # the count is MKL's thread-local one, set around every call and the same for all phases of this
         # solver's factor (changing it between the phases of one factor crashed PARDISO)
-        lib = self.ps.libmkl
+        lib = ps.libmkl
         previous = lib.MKL_Set_Num_Threads_Local(ctypes.c_int(self.threads))
         try:
-            self.ps.set_phase(phase)
-            return self.ps._call_pardiso(A, np.asfortranarray(B))
+            ps._mkl_pardiso(ps.pt.ctypes.data_as(ctypes.POINTER(ps._pt_type[0])),
+                            ctypes.byref(ctypes.c_int32(1)), ctypes.byref(ctypes.c_int32(1)),  # maxfct, mnum
+                            ctypes.byref(ctypes.c_int32(ps.mtype)), ctypes.byref(ctypes.c_int32(phase)),
+                            ctypes.byref(ctypes.c_int32(A.shape[0])), data.ctypes.data_as(f64),
+                            ia.ctypes.data_as(i32), ja.ctypes.data_as(i32), ps.perm.ctypes.data_as(i32),
+                            ctypes.byref(ctypes.c_int32(1 if B.ndim == 1 else B.shape[1])),
+                            ps.iparm.ctypes.data_as(i32), ctypes.byref(ctypes.c_int32(0)),  # msglvl
+                            B.ctypes.data_as(f64), X.ctypes.data_as(f64), ctypes.byref(error))
         finally:
             lib.MKL_Set_Num_Threads_Local(ctypes.c_int(previous))
+        if error.value != 0:
+            raise PyPardisoError(error.value)
+        return X
 
     def factorize(self, upper):
         from pypardiso.pardiso_wrapper import PyPardisoError
