@@ -5,21 +5,23 @@ fill of L, and the fill by the order of the unknowns. P's unknowns come in
 *supervariables*: rows with one sparsity pattern, here a node's three displacement
 components. Nested dissection (George 1973; METIS's multilevel form, Karypis and
 Kumar 1998) on the graph of the supervariables, each weighted by its size, orders
-whole nodes and is ~30× cheaper to compute than on the unknowns themselves.
+whole nodes, with fewer operations than METIS on the unknowns themselves (PARDISO's
+own ordering) and in a third to a quarter of the time.
 
 Measured with PARDISO's own operation count (iparm(19)) and factor size (iparm(18)),
-in one process on two shared cores (interleaved, medians):
+one thread, in one process on two shared cores (interleaved, medians):
 
-=======================  ===========================  ==============================
-                         PARDISO's METIS on the dofs  METIS on the nodes (this module)
-=======================  ===========================  ==============================
-740-hex tongue, 2493²     163 Mflop, L 0.54 M, 6.5 ms  115 Mflop, L 0.47 M, 5.1 ms
-refined (5920), 18993²    7.7 Gflop, L 9.6 M, 276 ms   7.0 Gflop (6.2 with ufactor 300),
-                                                       L 9.3 M (8.8), 258 ms (233)
-=======================  ===========================  ==============================
+=========================  =============================  ===============================
+P                          PARDISO's METIS on the dofs    METIS on the nodes, ufactor 300
+=========================  =============================  ===============================
+740-hex tongue, 2493²      163 Mflop, L 0.54 M, 6.5 ms    107 Mflop, L 0.46 M, 5.1–5.4 ms
+refined (5920 hexes)       7.7 Gflop, L 9.6 M, 276 ms     6.1 Gflop, L 8.7 M, 233 ms
+=========================  =============================  ===============================
 
-(one thread; the 24-column triangular solves 2.7 → 2.45 ms and 60 → 56 ms.) No
-option of METIS wins on every mesh, so :func:`candidate_orderings` offers a few and
+(the 24-column triangular solves 2.7 → 2.5 ms and 60 → 56 ms). With METIS's default
+options the counts are 6.9 Gflop and 117 Mflop. No option set is best for every mesh
+(without the node weights the small tongue preferred the defaults; the seed moves the
+count by ±5 %), so :func:`candidate_orderings` offers a few and
 the solver keeps the one its analysis counts fewest operations for
 (:class:`~hydrostat.fe.linsolve.PardisoCholesky`). Any permutation gives the same
 solution up to rounding, so the choice moves speed only.
