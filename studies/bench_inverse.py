@@ -62,7 +62,7 @@ import numpy as np
 from hydrostat.output.io import write_json
 from hydrostat.output.provenance import machine
 from hydrostat.output.run import replay, track
-from hydrostat.fe.linsolve import make_solver
+from hydrostat.fe.linsolve import PardisoCholesky, make_solver
 from hydrostat.fe.step import Simulator, StepSettings
 from hydrostat.control.timing import factorisation_ms, growth_exponents
 
@@ -91,7 +91,7 @@ def run_case(name: str, m: int, artisynth: str | None, steps: int | None = None,
     unit = make_solver(sim.settings.linear_solver, n=sim.disc.n)
     factor = factorisation_ms(sim.last_step, solver=unit)
     # and one in PARDISO's own ordering, the unit the issue's targets were set in
-    own = _pardiso_own_ordering(sim.disc.n) if getattr(unit, "inner", None) is not None else None
+    own = _pardiso_own_ordering(sim.disc.n) if isinstance(getattr(unit, "inner", None), PardisoCholesky) else None
     factor_own = factorisation_ms(sim.last_step, solver=own) if own is not None else None
     # the forward step with the same activations, timed step by step
     fwd = Simulator(model, settings, discretisation=sim.disc)
@@ -131,7 +131,7 @@ def run_case(name: str, m: int, artisynth: str | None, steps: int | None = None,
 
 def _pardiso_own_ordering(n: int):
     """A default-threaded PARDISO solver of the step in PARDISO's own ordering (None without PARDISO)."""
-    from hydrostat.fe.linsolve import PardisoCholesky, SaddlePoint
+    from hydrostat.fe.linsolve import SaddlePoint
 
     try:
         return SaddlePoint(n, PardisoCholesky(ordering="pardiso"))

@@ -272,6 +272,7 @@ class PardisoCholesky(SPDSolver):
         from pypardiso.pardiso_wrapper import PyPardisoError
 
         zero = np.zeros((upper.shape[0], 1))
+        self.upper = None  # until this factorisation succeeds: no solve with a factor of another pattern
         try:
             if self.pattern is None or not _same_pattern(self.pattern, upper):
                 threads = self._threads_for(upper)
@@ -294,29 +295,41 @@ class PardisoCholesky(SPDSolver):
     def _analyse(self, upper, zero) -> None:
         """Ordering and symbolic analysis (phase 11) of a new pattern, with the ordering of
         :func:`hydrostat.fe.ordering.candidate_orderings` PARDISO counts fewest factorisation operations
-        for (iparm(19)); the choice is kept per pattern for the process, so a second solver of the same
-        pattern (a lagged run's worker, the indefinite fallback) analyses once."""
+        for (iparm(19), whole Mflop; ties by the factor's nonzeros, iparm(18)). A candidate PARDISO's
+        analysis refuses is passed over. The choice is kept per pattern for the process, so a second solver
+        of the pattern (a lagged run's worker, the indefinite fallback) analyses once; it is not weighed
+        again there (the count does not depend on the threads, and the symmetric-indefinite mode factorises
+        in the same order)."""
+        from pypardiso.pardiso_wrapper import PyPardisoError
+
         if self.requested_ordering == "pardiso":
             key, chosen = None, ("solver's own", None)
         else:
             key = _pattern_key(upper)
             chosen = _ORDERINGS.get(key)
         candidates = [chosen] if chosen is not None else ordering.candidate_orderings(upper)
-        best = None
+        best, analysed, refused = None, None, None
         for name, perm in candidates:
             self._set_parameters(perm)
-            self._phase(11, upper, zero)
-            flops = int(self.ps.iparm[18])
-            if best is None or flops < best[2]:
-                best = (name, perm, flops)
-        if len(candidates) > 1 and best[1] is not candidates[-1][1]:
+            try:
+                self._phase(11, upper, zero)
+            except PyPardisoError as e:
+                refused = e
+                continue
+            analysed = name
+            cost = (int(self.ps.iparm[18]), int(self.ps.iparm[17]))
+            if best is None or cost < best[2]:
+                best = (name, perm, cost)
+        if best is None:
+            raise refused
+        if best[0] != analysed:  # the handle holds the last candidate's analysis: redo the kept one's
             self._set_parameters(best[1])
             self._phase(11, upper, zero)
         if key is not None:
             _ORDERINGS[key] = best[:2]
             while len(_ORDERINGS) > 16:  # a few models per process; the oldest goes
                 _ORDERINGS.pop(next(iter(_ORDERINGS)))
-        self.ordering, self.factor_mflop = best[0], best[2]
+        self.ordering, self.factor_mflop = best[0], best[2][0]
 
     def _set_parameters(self, perm) -> None:
         """iparm from MKL's defaults for the matrix type (``pardisoinit``), with: the permutation ``perm``
@@ -343,6 +356,8 @@ class PardisoCholesky(SPDSolver):
         ps.iparm[:] = iparm
 
     def solve(self, B):
+        if getattr(self, "upper", None) is None:
+            raise np.linalg.LinAlgError("PARDISO has no factorisation to solve with (the last one failed)")
         return self._phase(33, self.upper, B)
 
 

@@ -130,7 +130,7 @@ def candidate_orderings(upper: sp.spmatrix) -> list[tuple[str, np.ndarray | None
     """(name, perm) pairs for a solver to choose among; perm None stands for the solver's own ordering,
     which is always offered, and the only one when METIS is absent."""
     out: list[tuple[str, np.ndarray | None]] = [("solver's own", None)]
-    if have_metis():
+    if have_metis() and upper.shape[0] > 1:  # (nothing to order in a 0×0 or 1×1 matrix)
         graph = SupervariableGraph(upper)
         for opts in METIS_OPTIONS:
             name = "METIS on supervariables" + "".join(f", {k}={v}" for k, v in opts.items())

@@ -35,6 +35,18 @@ def test_supervariables_are_the_rows_with_one_pattern(rng):
     assert np.array_equal(ordering.supervariables(ordering.symmetric_pattern(sp.triu(path))), np.arange(6))
 
 
+def test_supervariables_need_not_be_contiguous(rng):
+    """Unknowns numbered component by component (all x, then all y, then all z) still group by node."""
+    U = _grid_stiffness(3, rng)
+    N = 27
+    by_component = np.concatenate([np.arange(c, 3 * N, 3) for c in range(3)])  # new row i is old row by_component[i]
+    full = U + sp.triu(U, 1).T
+    permuted = sp.triu(full[by_component][:, by_component], format="csr")
+    labels = ordering.supervariables(ordering.symmetric_pattern(permuted))
+    assert labels.max() + 1 == N
+    assert np.array_equal(labels[:N], labels[N:2 * N]) and np.array_equal(labels[:N], labels[2 * N:])
+
+
 def test_a_hash_collision_splits_a_group_instead_of_merging_rows(monkeypatch):
     """Rows are grouped by hashes and then checked against their group's first row: with hashes that say
     every row of a length is alike, rows with other columns still come out alone."""
@@ -78,7 +90,7 @@ def test_pardiso_keeps_the_ordering_with_fewest_operations_and_solves_to_roundin
     fewer than its inverse: the permutation's sense is right); the solve is at rounding level (backward
     error on P, a check of the solution, not the ordering); a second solver of the pattern analyses once."""
     U = _grid_stiffness(9, rng)
-    linsolve._ORDERINGS.clear()
+    monkeypatch.setattr(linsolve, "_ORDERINGS", {})
     s = linsolve.PardisoCholesky(threads=1)
     s.factorize(U)
     own = _count_mflop(U, None)
@@ -105,7 +117,7 @@ def test_without_metis_pardiso_orders_itself_and_the_answer_is_the_same(rng, mon
     U = _grid_stiffness(5, rng)
     P = U + sp.triu(U, 1).T
     b = rng.standard_normal(U.shape[0])
-    linsolve._ORDERINGS.clear()
+    monkeypatch.setattr(linsolve, "_ORDERINGS", {})
     monkeypatch.setattr(ordering, "have_metis", lambda: False)
     s = linsolve.PardisoCholesky(threads=1)
     s.factorize(U)
@@ -113,4 +125,88 @@ def test_without_metis_pardiso_orders_itself_and_the_answer_is_the_same(rng, mon
     x = s.solve(b)
     x_ref = sp.linalg.spsolve(P.tocsc(), b)
     assert np.abs(x - x_ref).max() <= 1e-12 * np.abs(x_ref).max()
-    linsolve._ORDERINGS.clear()
+
+
+@needs_pardiso
+@pytest.mark.parametrize("kind", ["1x1", "diagonal", "dense"])
+def test_degenerate_patterns_are_ordered_and_solved(kind, rng, monkeypatch):
+    """One unknown, no off-diagonal entries, or one supervariable holding every row: still a valid order and
+    a solve at rounding level."""
+    monkeypatch.setattr(linsolve, "_ORDERINGS", {})
+    if kind == "1x1":
+        P = sp.csr_matrix(np.array([[4.0]]))
+    elif kind == "diagonal":
+        P = sp.diags(rng.uniform(1.0, 2.0, 7)).tocsr()
+    else:
+        A = rng.standard_normal((6, 6))
+        P = sp.csr_matrix(A @ A.T + 6 * np.eye(6))
+    U = sp.triu(P, format="csr")
+    for _, perm in ordering.candidate_orderings(U):
+        assert perm is None or np.array_equal(np.sort(perm), np.arange(U.shape[0]))
+    s = linsolve.PardisoCholesky(threads=1)
+    s.factorize(U)
+    b = rng.standard_normal(U.shape[0])
+    x = s.solve(b)
+    assert np.abs(P @ x - b).max() <= 1e-14 * np.abs(b).max()
+
+
+@needs_pardiso
+def test_pardiso_ordering_option_keeps_pardisos_own_and_is_checked(rng, monkeypatch):
+    monkeypatch.setattr(linsolve, "_ORDERINGS", {})
+    U = _grid_stiffness(5, rng)
+    s = linsolve.PardisoCholesky(threads=1, ordering="pardiso")
+    s.factorize(U)
+    assert s.ordering == "solver's own" and linsolve._ORDERINGS == {}
+    from hydrostat.errors import HydrostatError
+
+    with pytest.raises(HydrostatError, match="ordering"):
+        linsolve.PardisoCholesky(ordering="metis")
+
+
+@needs_pardiso
+def test_a_new_pattern_on_the_same_solver_is_analysed_again(rng, monkeypatch):
+    """Two patterns in turn on one solver (same threads): each solve is that pattern's, to rounding."""
+    monkeypatch.setattr(linsolve, "_ORDERINGS", {})
+    s = linsolve.PardisoCholesky(threads=1)
+    for U in (_grid_stiffness(4, rng), _grid_stiffness(5, rng), _grid_stiffness(4, rng)):
+        P = U + sp.triu(U, 1).T
+        s.factorize(U)
+        b = rng.standard_normal(U.shape[0])
+        x = s.solve(b)
+        assert np.abs(P @ x - b).max() / (abs(P).sum(axis=1).max() * np.abs(x).max()) < 1e-15
+
+
+@needs_metis
+@needs_pardiso
+def test_an_ordering_the_analysis_refuses_is_passed_over(rng, monkeypatch):
+    """With every user ordering refused at the analysis, the solver keeps PARDISO's own and still solves;
+    and a failed factorisation leaves nothing to solve with, rather than a factor of another pattern."""
+    from pypardiso.pardiso_wrapper import PyPardisoError
+
+    monkeypatch.setattr(linsolve, "_ORDERINGS", {})
+    original = linsolve.PardisoCholesky._phase
+
+    def refuse_user_orders(self, phase, A, B):
+        if phase == 11 and self.ps.iparm[4] == 1:
+            raise PyPardisoError(-3)
+        return original(self, phase, A, B)
+
+    monkeypatch.setattr(linsolve.PardisoCholesky, "_phase", refuse_user_orders)
+    U = _grid_stiffness(5, rng)
+    s = linsolve.PardisoCholesky(threads=1)
+    s.factorize(U)
+    assert s.ordering == "solver's own"
+    b = rng.standard_normal(U.shape[0])
+    P = U + sp.triu(U, 1).T
+    assert np.abs(P @ s.solve(b) - b).max() <= 1e-12 * np.abs(b).max()
+
+    def refuse_factor(self, phase, A, B):
+        if phase == 22:
+            raise PyPardisoError(-4)
+        return original(self, phase, A, B)
+
+    monkeypatch.setattr(linsolve.PardisoCholesky, "_phase", refuse_factor)
+    with pytest.raises(np.linalg.LinAlgError):
+        s.factorize(_grid_stiffness(4, rng))
+    with pytest.raises(np.linalg.LinAlgError, match="no factorisation"):
+        s.solve(b)
