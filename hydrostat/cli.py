@@ -267,6 +267,7 @@ def cmd_track(args) -> int:
         from .control.timing import format_profile
 
         print(format_profile(record.timings))
+        print(f"step matrix solver: {sim.solver.describe()}")
     return status
 
 

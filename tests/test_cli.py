@@ -76,6 +76,12 @@ def test_track_profile_prints_the_phase_medians(tmp_path, capsys):
     # the phases partition each step (medians are not additive, so compare step by step)
     for t in RunRecord.load(out).timings[1:]:
         assert t["total"] >= sum(t.get(p, 0.0) for p in PHASES) * 0.999
+    # and how the step matrix was factorised (with PARDISO: the ordering kept and its operation count)
+    solver_line = next(ln for ln in text.splitlines() if ln.startswith("step matrix solver: "))
+    from hydrostat.fe import linsolve
+
+    if "pardiso" in linsolve.available():
+        assert "PARDISO" in solver_line and "ordering: " in solver_line and "Mflop" in solver_line
 
 
 def test_track_unknown_task_lists_the_valid_ones(capsys):

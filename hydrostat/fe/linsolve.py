@@ -71,6 +71,10 @@ class LinearSolver:
                 self._norm_A = float(np.add.reduceat(np.abs(A.data), A.indptr[:-1]).max()) if A.nnz else 0.0
         return self._norm_A
 
+    def describe(self) -> str:
+        """One line on how this solver factorises (what ``hydrostat track --profile`` prints)."""
+        return self.name
+
     def backward_error(self, B: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(R = B − A X, the normwise backward error of each column ‖R‖∞ / (‖B‖∞ + ‖A‖∞ ‖X‖∞))."""
         R = B - self.A @ X
@@ -209,6 +213,13 @@ class PardisoCholesky(SPDSolver):
             self.ps.free_memory(everything=True)
         except Exception:  # interpreter shutdown, a half-built solver
             pass
+
+    def describe(self) -> str:
+        if self.ordering is None:
+            return "PARDISO (not factorised yet)"
+        mode = "Cholesky" if self.ps.mtype == 2 else "symmetric indefinite (Bunch–Kaufman)"
+        return (f"PARDISO {mode}, ordering: {self.ordering}, {self.factor_mflop} Mflop a factorisation, "
+                f"L {int(self.ps.iparm[17]) / 1e6:.2f} M nonzeros, {self.threads} MKL thread(s)")
 
     def _threads_for(self, upper) -> int:
         """MKL threads for a matrix: $PARDISO_THREADS or the constructor's count, else one thread below
@@ -458,6 +469,11 @@ class SaddlePoint(LinearSolver):
         self._plan = None
         self.refinements = 0
         """Refinement iterations the last solve needed (for diagnostics)."""
+
+    def describe(self) -> str:
+        inner = self.inner.describe() if hasattr(self.inner, "describe") else self.inner.name
+        return f"regularised saddle point (δ = {self.delta:g}) refined to a backward error of {self.tolerance:g}; " \
+               f"the SPD part by {inner}"
 
     def _factorize(self, A):
         if self._plan is None or not _same_pattern(self._plan["pattern"], A):
