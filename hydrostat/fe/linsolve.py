@@ -344,8 +344,8 @@ class PardisoCholesky(SPDSolver):
 
     def _set_parameters(self, perm) -> None:
         """iparm from MKL's defaults for the matrix type (``pardisoinit``), with: the permutation ``perm``
-        (iparm(5) = 1; perm[i] is the row placed i-th, which is what PARDISO takes: its inverse measured
-        15× the fill) or, None, PARDISO's own ordering; the operation count reported (iparm(19) = −1); and
+        (iparm(5) = 1; perm[i] is the row placed i-th, which is what PARDISO takes: its inverse gave 4.6× the
+        factor's nonzeros on the 740-hex tongue and 14× on the refined one) or, None, PARDISO's own ordering; the operation count reported (iparm(19) = −1); and
         no iterative refinement inside PARDISO (iparm(8) = 0): it would cost two more triangular solve pairs
         per right-hand side, and SaddlePoint refines against the true KKT matrix anyway (measured on the
         740-hex tongue: a 12-column solve 8.8 → 2.9 ms, backward error on P 4e-17 either way; 0 still
