@@ -337,16 +337,14 @@ class PardisoCholesky(SPDSolver):
             self._set_parameters(best[1])
             self._phase(11, upper, zero)
         if key is not None:
-            _ORDERINGS[key] = best[:2]
-            while len(_ORDERINGS) > 16:  # a few models per process; the oldest goes
-                _ORDERINGS.pop(next(iter(_ORDERINGS)))
+            _remember(_ORDERINGS, key, best[:2], limit=16)  # a few models per process
         self.ordering, self.factor_mflop = best[0], best[2][0]
 
     def _set_parameters(self, perm) -> None:
         """iparm from MKL's defaults for the matrix type (``pardisoinit``), with: the permutation ``perm``
         (iparm(5) = 1; perm[i] is the row placed i-th, which is what PARDISO takes: its inverse gave 4.6× the
-        factor's nonzeros on the 740-hex tongue and 14× on the refined one) or, None, PARDISO's own ordering; the operation count reported (iparm(19) = −1); and
-        no iterative refinement inside PARDISO (iparm(8) = 0): it would cost two more triangular solve pairs
+        factor's nonzeros on the 740-hex tongue and 14× on the refined one) or, None, PARDISO's own
+        ordering; the operation count reported (iparm(19) = −1); and no iterative refinement inside PARDISO (iparm(8) = 0): it would cost two more triangular solve pairs
         per right-hand side, and SaddlePoint refines against the true KKT matrix anyway (measured on the
         740-hex tongue: a 12-column solve 8.8 → 2.9 ms, backward error on P 4e-17 either way; 0 still
         refines automatically after perturbed pivots, the indefinite fallback)."""
@@ -376,12 +374,22 @@ class PardisoCholesky(SPDSolver):
 _ORDERINGS: dict[tuple, tuple[str, np.ndarray | None]] = {}
 
 
-def _pattern_key(upper) -> tuple:
+def _pattern_key(A) -> tuple:
+    """A process-wide key of a sparse matrix's pattern (shape, nonzeros and a hash of its index arrays), for
+    the per-pattern caches of this module."""
     import hashlib
 
-    digest = hashlib.blake2b(np.ascontiguousarray(upper.indptr).tobytes(), digest_size=16)
-    digest.update(np.ascontiguousarray(upper.indices).tobytes())
-    return upper.shape, upper.nnz, digest.hexdigest()
+    digest = hashlib.blake2b(np.ascontiguousarray(A.indptr).tobytes(), digest_size=16)
+    digest.update(np.ascontiguousarray(A.indices).tobytes())
+    return A.shape, A.nnz, digest.hexdigest()
+
+
+def _remember(cache: dict, key, value, limit: int):
+    """``cache[key] = value``, the oldest entries dropped beyond ``limit``; returns ``value``."""
+    cache[key] = value
+    while len(cache) > limit:
+        cache.pop(next(iter(cache)))
+    return value
 
 
 class SuperLUCholesky(SPDSolver):
@@ -575,14 +583,10 @@ _PLANS: dict = {}
 def _shared_plan(A: sp.csc_matrix, n: int) -> dict:
     """:func:`_penalty_plan` shared by all solvers of a process: a trajectory keeps one factorisation per
     step alive (for its adjoint), and each new solver would otherwise redo the 0.1–0.2 s analysis."""
-    import hashlib
-
-    key = (n, A.shape, A.nnz, hashlib.sha1(A.indptr.tobytes() + A.indices.tobytes()).hexdigest())
+    key = (n, *_pattern_key(A))
     plan = _PLANS.get(key)
-    if plan is None:
-        plan = _PLANS[key] = _penalty_plan(A, n)
-        while len(_PLANS) > 8:  # a few patterns at most (step matrix, exact Jacobian) per model
-            _PLANS.pop(next(iter(_PLANS)))
+    if plan is None:  # a few patterns at most (step matrix, exact Jacobian) per model
+        plan = _remember(_PLANS, key, _penalty_plan(A, n), limit=8)
     return plan
 
 

@@ -76,8 +76,7 @@ def quotient_graph(pattern: sp.csr_matrix, labels: np.ndarray) -> tuple[sp.csr_m
     """(adjacency of the supervariables without self-loops (CSR, sorted), size of each supervariable)."""
     g = int(labels.max()) + 1
     E = sp.csr_matrix((np.ones(labels.size), (np.arange(labels.size), labels)), shape=(labels.size, g))
-    first = np.full(g, labels.size)
-    np.minimum.at(first, labels, np.arange(labels.size))
+    first = np.unique(labels, return_index=True)[1]  # each supervariable's first row
     Q = (pattern[first] @ E).tocsr()
     Q.setdiag(0)
     Q.eliminate_zeros()
