@@ -135,18 +135,19 @@ class _Kernel:
         return self.out
 
 
-_VECTORISED: dict[tuple, object] = {}  # physics key → VectorKernel, or the reason it was refused (str)
+_VECTORISED: dict[tuple, object] = {}  # (physics key, lanes) → VectorKernel, or the reason it was refused (str)
 
 
 def _vectorised(factory, key: tuple, n: int):
     """The kernel vectorised across ``n`` elements, or None (the rewrite refused it: the reason is kept in
-    ``_VECTORISED``). Built once per physics and process."""
-    from .simd import SimdKernel, SimdUnsupported, VectorKernel
+    ``_VECTORISED``). Built once per physics, lane count (:func:`~hydrostat.fe.simd.native_lanes`) and process."""
+    from .simd import SimdKernel, SimdUnsupported, VectorKernel, native_lanes
 
+    key = (key, native_lanes())
     built = _VECTORISED.get(key)
     if built is None:
         try:
-            built = _VECTORISED[key] = VectorKernel.build(factory(), HOT_CFLAGS)
+            built = _VECTORISED[key] = VectorKernel.build(factory(), HOT_CFLAGS, key[1])
         except SimdUnsupported as e:
             built = _VECTORISED[key] = str(e)
     if isinstance(built, str):

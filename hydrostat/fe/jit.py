@@ -9,12 +9,15 @@ virtual machine (slower, same numbers) and a warning says so.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
+import platform
 import shutil
 import subprocess
 import tempfile
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import casadi as ca
@@ -48,12 +51,64 @@ def _compiler() -> str | None:
     return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
 
 
+@dataclass(frozen=True)
+class NativeTarget:
+    """What ``-march=native`` means to this machine's C compiler."""
+
+    digest: str
+    """SHA-256 (20 hex digits) of the compiler's predefined macros under ``-march=native``: its version and
+    every instruction-set feature it will use. Part of every cache key of code built for the native target,
+    so a cache shared by different machines (a home folder on a cluster's network file system) never hands
+    one machine a kernel built for another's instructions (an illegal-instruction crash at the first call)."""
+    vector_bytes: int
+    """Width of one vector register for doubles: 64 with AVX-512, 32 with AVX/AVX2, else 16 (SSE2, NEON)."""
+
+
+def vector_bytes_of(macros: str) -> int:
+    """The widest vector register for doubles that a compiler's predefined ``macros`` (``cc -dM -E``) enable."""
+    defined = {line.split()[1] for line in macros.splitlines() if line.startswith("#define ") and len(line.split()) > 1}
+    if "__AVX512F__" in defined:
+        return 64
+    if "__AVX__" in defined:
+        return 32
+    return 16
+
+
+@functools.lru_cache(maxsize=None)
+def _native_target(cc: str | None) -> NativeTarget:
+    macros = ""
+    if cc is not None:
+        try:
+            res = subprocess.run([cc, "-march=native", "-dM", "-E", "-x", "c", os.devnull],
+                                 capture_output=True, text=True, timeout=60)
+            macros = res.stdout if res.returncode == 0 else ""
+        except (OSError, subprocess.SubprocessError):
+            macros = ""
+    if not macros:  # (no compiler, or one without -march=native: nothing native is built, or it fails loudly)
+        macros = f"unknown compiler {cc!r} on {platform.machine()}"
+    digest = hashlib.sha256("\n".join(sorted(macros.splitlines())).encode()).hexdigest()[:20]
+    return NativeTarget(digest, vector_bytes_of(macros))
+
+
+def native_target() -> NativeTarget:
+    """The native target of the compiler that builds the kernels (``$CC``, else cc or gcc); asked once per
+    process and compiler (one preprocessor run, ~10 ms)."""
+    return _native_target(_compiler())
+
+
+def target_key(flags: tuple[str, ...]) -> bytes:
+    """What of the build target goes into a cache key besides the flags: the native target's digest when
+    the flags build for it (``-march=native``), else nothing (the flags then name the target)."""
+    return native_target().digest.encode() if any(f in ("-march=native", "-mcpu=native") for f in flags) else b""
+
+
 def compile_function(f: ca.Function, enabled: bool = True, flags: tuple[str, ...] = CFLAGS) -> ca.Function:
     """Return a compiled, cached equivalent of ``f`` (or ``f`` itself if disabled), built with ``flags``
     (:data:`CFLAGS`, or :data:`HOT_CFLAGS` for a kernel on every step's path).
 
-    The cache key is the SHA-256 of the generated C code plus the flags, so a
-    change to the physics or to the mesh size yields a new entry.
+    The cache key is the SHA-256 of the generated C code, the flags, CasADi's version and, for
+    ``-march=native``, the machine's native target (:class:`NativeTarget`), so a change to the physics or
+    to the mesh size yields a new entry, and so does another machine sharing the cache folder.
     """
     if not enabled or jit_disabled():
         return f
@@ -67,7 +122,8 @@ def compile_function(f: ca.Function, enabled: bool = True, flags: tuple[str, ...
         cg.add(f)
         cg.generate(tmp + os.sep)
         src = Path(tmp, f"{name}.c").read_bytes()
-        digest = hashlib.sha256(src + " ".join(flags).encode() + ca.__version__.encode()).hexdigest()[:20]
+        digest = hashlib.sha256(src + " ".join(flags).encode() + ca.__version__.encode()
+                                + target_key(flags)).hexdigest()[:20]
         so = cache_dir() / f"{name}-{digest}.so"
         if so.exists():
             loaded = _load(name, so)

@@ -16,6 +16,11 @@ The rewrite accepts only the statement forms it knows (listed in :data:`_RULES`)
 with :class:`SimdUnsupported`, and the caller then uses CasADi's own map, so an unknown construct costs
 speed, never correctness. Measured on the 740-hex tongue's hex kernel (B-matrix form, -O2, AVX-512):
 1.1 ms against CasADi's serial map's 4.8 ms.
+
+A block holds one vector register's worth of elements (:func:`native_lanes`). Wider vectors than the
+hardware's are correct too (the compiler splits each operation) but spill: on an AVX2 machine (AMD EPYC,
+no AVX-512) the hex kernel took 1.9 ms with 4 lanes against 2.5 ms with 8 and 3.8 ms with 2 (740 hexes,
+medians of 100 calls, each count in its own process, twice in turn).
 """
 from __future__ import annotations
 
@@ -31,9 +36,22 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-#: elements per vector: 8 doubles fill an AVX-512 register; on narrower hardware the compiler splits
-#: each operation, which is still correct
-LANES = 8
+#: the lane counts a vector kernel may be built with ($HYDROSTAT_SIMD_LANES)
+LANE_COUNTS = (1, 2, 4, 8, 16)
+
+
+def native_lanes() -> int:
+    """Elements per vector block: $HYDROSTAT_SIMD_LANES (one of :data:`LANE_COUNTS`), else the doubles in one
+    vector register of the compiler's native target (:func:`hydrostat.fe.jit.native_target`): 8 with AVX-512,
+    4 with AVX/AVX2, 2 otherwise."""
+    from ..validate import choice
+    from .jit import native_target
+
+    raw = os.environ.get("HYDROSTAT_SIMD_LANES", "").strip()
+    if raw:
+        return int(choice("$HYDROSTAT_SIMD_LANES", raw, tuple(str(n) for n in LANE_COUNTS),
+                          "elements per vector block of the vectorised kernels"))
+    return native_target().vector_bytes // 8
 
 _A = r"a\d+"
 _NUM = r"-?(?:\d+\.?\d*(?:e[+-]?\d+)?)"
@@ -112,10 +130,12 @@ def _body(f: ca.Function) -> list[str]:
     return lines[1:]
 
 
-def vector_source(f: ca.Function, lanes: int = LANES) -> str:
+def vector_source(f: ca.Function, lanes: int | None = None) -> str:
     """C source of ``f`` evaluated on ``lanes`` elements at once, exported as
     ``void run(long n, long first, long blocks, const double** arg, double** res)``: blocks
-    first … first + blocks − 1 of ``lanes`` elements, of element-major (n, size) inputs and outputs."""
+    first … first + blocks − 1 of ``lanes`` elements (default :func:`native_lanes`), of element-major (n, size)
+    inputs and outputs."""
+    lanes = native_lanes() if lanes is None else lanes
     if not all(f.sparsity_out(i).is_dense() for i in range(f.n_out())):
         if not f.is_a("SXFunction"):
             raise SimdUnsupported("a sparse output of a function that is not SX")
@@ -159,10 +179,11 @@ void run(long n, long first, long blocks, const double** arg, double** res) {{
         "\n".join(out) + "\n}\n" + driver
 
 
-def compile_vector_kernel(f: ca.Function, flags: tuple[str, ...], lanes: int = LANES) -> ctypes.CDLL:
+def compile_vector_kernel(f: ca.Function, flags: tuple[str, ...], lanes: int | None = None) -> ctypes.CDLL:
     """The compiled, cached (:func:`hydrostat.fe.jit.cache_dir`) library of :func:`vector_source`."""
     from .jit import _compiler
 
+    lanes = native_lanes() if lanes is None else lanes
     cc = _compiler()
     if cc is None:
         raise SimdUnsupported("no C compiler")
@@ -184,12 +205,14 @@ def compile_vector_kernel(f: ca.Function, flags: tuple[str, ...], lanes: int = L
     return ctypes.CDLL(str(so))
 
 
-def cache_path(f: ca.Function, flags: tuple[str, ...], lanes: int = LANES, source: str | None = None) -> Path:
-    """Where the compiled vector kernel of ``f`` is cached: named by the hash of its source and flags."""
-    from .jit import cache_dir
+def cache_path(f: ca.Function, flags: tuple[str, ...], lanes: int | None = None, source: str | None = None) -> Path:
+    """Where the compiled vector kernel of ``f`` is cached: named by the hash of its source, the flags and,
+    for ``-march=native``, the machine's native target (:func:`hydrostat.fe.jit.target_key`)."""
+    from .jit import cache_dir, target_key
 
+    lanes = native_lanes() if lanes is None else lanes
     src = vector_source(f, lanes) if source is None else source
-    digest = hashlib.sha256(src.encode() + " ".join(flags).encode()).hexdigest()[:20]
+    digest = hashlib.sha256(src.encode() + " ".join(flags).encode() + target_key(flags)).hexdigest()[:20]
     return cache_dir() / f"{f.name()}-simd{lanes}-{digest}.so"
 
 
@@ -216,14 +239,17 @@ class VectorKernel:
     out_sizes: tuple[int, ...]
     instructions: int
     """SX instructions of one element's evaluation (the measure threads are chosen by)."""
+    lanes: int
+    """Elements per block, as the code was generated (the caller's blocks must be of this many)."""
 
     @classmethod
-    def build(cls, f: ca.Function, flags: tuple[str, ...], lanes: int = LANES) -> "VectorKernel":
+    def build(cls, f: ca.Function, flags: tuple[str, ...], lanes: int | None = None) -> "VectorKernel":
+        lanes = native_lanes() if lanes is None else lanes
         lib = compile_vector_kernel(f, flags, lanes)
         lib.run.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_long, ctypes.POINTER(_PTR), ctypes.POINTER(_PTR)]
         lib.run.restype = None
         return cls(lib, tuple(f.size1_in(i) for i in range(f.n_in())),
-                   tuple(f.size1_out(i) for i in range(f.n_out())), int(f.n_instructions()))
+                   tuple(f.size1_out(i) for i in range(f.n_out())), int(f.n_instructions()), lanes)
 
 
 class SimdKernel:
@@ -236,12 +262,16 @@ class SimdKernel:
     fresh_outputs = True
 
     def __init__(self, kernel: "VectorKernel | ca.Function", n: int, flags: tuple[str, ...] = ("-O2", "-fPIC", "-shared"),
-                 lanes: int = LANES, threads: int = 1):
+                 lanes: int | None = None, threads: int = 1):
         """``kernel``: a built :class:`VectorKernel`, or a CasADi Function to build one from (with ``flags``,
-        ``lanes``); ``threads``: split the blocks over that many threads (the call releases the GIL;
-        elements are independent, so the split changes no bit)."""
+        ``lanes``, default :func:`native_lanes`; a built kernel has its own); ``threads``: split the blocks
+        over that many threads (the call releases the GIL; elements are independent, so the split changes
+        no bit)."""
         if not isinstance(kernel, VectorKernel):
             kernel = VectorKernel.build(kernel, flags, lanes)
+        elif lanes is not None and lanes != kernel.lanes:
+            raise ValueError(f"the kernel was built for {kernel.lanes} lanes, not {lanes}")
+        lanes = kernel.lanes
         self.kernel, self.n, self.lanes = kernel, n, lanes
         self.blocks = (n + lanes - 1) // lanes
         self._lib = kernel.lib

@@ -61,3 +61,42 @@ def test_hot_flags_build_their_own_cache_entry_with_the_same_numbers(tmp_path, m
     assert len(list((tmp_path / "cache").glob("jit_flags_probe-*.so"))) == 2
     v = np.array([0.3, -1.2, 2.0])
     np.testing.assert_allclose(np.asarray(hot(v)).ravel(), np.asarray(cold(v)).ravel(), rtol=1e-14)
+
+
+def test_another_machines_native_build_is_not_loaded(tmp_path, monkeypatch):
+    """A cache folder shared by machines with other instruction sets (a home folder on a cluster): the
+    native target's digest is in the key, so a machine builds its own entry instead of loading a kernel
+    made for another's instructions; flags without -march=native keep one entry for all."""
+    monkeypatch.setenv("HYDROSTAT_CACHE_DIR", str(tmp_path / "cache"))
+    x = ca.SX.sym("x", 2)
+    f = ca.Function("jit_target_probe", [x], [ca.sqrt(x + 2) * x])
+    here = jit.native_target()
+    targets = iter([jit.NativeTarget("a" * 20, 64), jit.NativeTarget("b" * 20, 32)])
+    for other in targets:
+        monkeypatch.setattr(jit, "native_target", lambda other=other: other)
+        jit.compile_function(f)
+        jit.compile_function(f, flags=("-O1", "-fPIC", "-shared"))
+    assert len(list((tmp_path / "cache").glob("jit_target_probe-*.so"))) == 3
+    assert jit.target_key(jit.CFLAGS) == b"b" * 20 and jit.target_key(("-O2",)) == b""
+    monkeypatch.setattr(jit, "native_target", lambda: here)
+    assert jit.target_key(jit.HOT_CFLAGS) == here.digest.encode()
+
+
+def test_vector_width_from_the_compilers_macros():
+    avx512 = "#define __AVX__ 1\n#define __AVX2__ 1\n#define __AVX512F__ 1\n#define __SSE2__ 1"
+    assert jit.vector_bytes_of(avx512) == 64
+    assert jit.vector_bytes_of("#define __AVX2__ 1\n#define __AVX__ 1\n#define __FMA__ 1") == 32
+    assert jit.vector_bytes_of("#define __SSE2__ 1\n#define __x86_64__ 1") == 16
+    assert jit.vector_bytes_of("#define __ARM_NEON 1\n#define __aarch64__ 1") == 16
+    assert jit.vector_bytes_of("#define __AVX512F_SOMETHING__ 1") == 16  # names match whole, not by prefix
+
+
+def test_native_target_is_this_compilers(monkeypatch):
+    """The digest follows the compiler (another $CC, another target); without a usable compiler the
+    target is named as unknown, never an error."""
+    t = jit.native_target()
+    assert len(t.digest) == 20 and t.vector_bytes in (16, 32, 64)
+    assert jit.native_target() is t  # asked once per compiler
+    monkeypatch.setenv("CC", "/nonexistent/cc")
+    missing = jit.native_target()
+    assert missing.digest != t.digest and missing.vector_bytes == 16

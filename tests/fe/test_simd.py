@@ -32,16 +32,21 @@ def _close(a, b):
     return np.abs(a - b).max() <= ROUNDING * scale
 
 
-@pytest.mark.parametrize("material, incomp", [
-    (MooneyRivlin(), Incompressibility()),
-    (NeoHookean(), Incompressibility(formulation="displacement", bulk_modulus=2e4)),
+@pytest.mark.parametrize("material, incomp, lanes", [
+    (MooneyRivlin(), Incompressibility(), None),
+    (MooneyRivlin(), Incompressibility(), "8"),
+    (NeoHookean(), Incompressibility(formulation="displacement", bulk_modulus=2e4), "2"),
 ])
-def test_hex_kernel_agrees_with_the_map_on_a_distorted_patch(material, incomp, rng, monkeypatch):
-    """27 hexes (not a multiple of the 8 lanes: the last block is padded), deformed non-affinely."""
+def test_hex_kernel_agrees_with_the_map_on_a_distorted_patch(material, incomp, lanes, rng, monkeypatch):
+    """27 hexes (no multiple of 2, 4 or 8 lanes: the last block is padded), deformed non-affinely; with the
+    machine's own lane count and with others (wider than the machine's registers is correct too)."""
+    if lanes is not None:
+        monkeypatch.setenv("HYDROSTAT_SIMD_LANES", lanes)
     mesh = distorted_patch(rng)
     model = Model(mesh, material=material, incompressibility=incomp)
     plain, vector = _discretisations(model, monkeypatch)
     assert vector.element_kernel.simd is not None and plain.element_kernel.simd is None
+    assert vector.element_kernel.simd.lanes == simd.native_lanes()
     x = mesh.nodes + 0.05 * mesh.edge_length_scale().mean() * rng.standard_normal(mesh.nodes.shape)
     a, b = plain.tissue(x), vector.tissue(x)
     for name in ("f", "K_upper", "V", "dV"):
@@ -49,9 +54,13 @@ def test_hex_kernel_agrees_with_the_map_on_a_distorted_patch(material, incomp, r
     assert b.energy == pytest.approx(a.energy, rel=ROUNDING)
 
 
-def test_segment_kernel_agrees_with_the_map(monkeypatch, rng):
+@pytest.mark.parametrize("lanes", [None, "1", "16"])
+def test_segment_kernel_agrees_with_the_map(lanes, monkeypatch, rng):
     """The fibre segments' kernel (comparisons and if_else of the force-length curve, a structurally zero
-    passive stiffness) on the beam, stretched and compressed so every branch of f_L is taken."""
+    passive stiffness) on the beam, stretched and compressed so every branch of f_L is taken; from one lane
+    to more segments than the beam has (one padded block)."""
+    if lanes is not None:
+        monkeypatch.setenv("HYDROSTAT_SIMD_LANES", lanes)
     model = beam(divisions=(4, 2, 2))
     plain, vector = _discretisations(model, monkeypatch)
     assert vector.segment_kernel.simd is not None
@@ -146,3 +155,26 @@ def test_hydrostat_simd_takes_only_0_or_1(value, monkeypatch):
         Discretisation(Model(box((0.01, 0.01, 0.01))))
     monkeypatch.setenv("HYDROSTAT_SIMD", " ")  # empty: the default, on
     assert Discretisation(Model(box((0.01, 0.01, 0.01)))).element_kernel.simd is not None
+
+
+def test_lanes_follow_the_native_vector_width(monkeypatch):
+    """One vector register's worth of doubles by default; $HYDROSTAT_SIMD_LANES overrides it, only with a
+    lane count the rewrite builds; a built kernel runs only with its own lane count."""
+    from hydrostat.fe import jit
+    from hydrostat.validate import ParameterError
+
+    monkeypatch.delenv("HYDROSTAT_SIMD_LANES", raising=False)
+    assert simd.native_lanes() == jit.native_target().vector_bytes // 8
+    monkeypatch.setattr(jit, "native_target", lambda: jit.NativeTarget("x" * 20, 64))
+    assert simd.native_lanes() == 8
+    monkeypatch.setenv("HYDROSTAT_SIMD_LANES", " 2 ")
+    assert simd.native_lanes() == 2
+    for bad in ("3", "0", "32", "four", "-4"):
+        monkeypatch.setenv("HYDROSTAT_SIMD_LANES", bad)
+        with pytest.raises(ParameterError, match=r"\$HYDROSTAT_SIMD_LANES"):
+            simd.native_lanes()
+    f = _function(lambda x: x * 2)
+    built = simd.VectorKernel.build(f, ("-O1", "-fPIC", "-shared"), lanes=4)
+    assert simd.SimdKernel(built, 5).lanes == 4
+    with pytest.raises(ValueError, match="built for 4 lanes"):
+        simd.SimdKernel(built, 5, lanes=8)
