@@ -127,14 +127,32 @@ def canonical(obj):
 
 
 def machine(load_start: tuple | None = None, **extra) -> dict:
-    """What a benchmark's JSON records of the machine it ran on: CPU, cores, Python, and with
-    ``load_start`` (``os.getloadavg()`` when the run began) the 1/5/15-minute load at its start and end."""
+    """What a benchmark's JSON records of the machine it ran on: CPU (architecture, model, the vector width
+    the kernels are built for), cores, Python, and with ``load_start`` (``os.getloadavg()`` when the run
+    began) the 1/5/15-minute load at its start and end. Figures from two machines differ by their CPUs
+    (another model, AVX-512 or not) more than by anything a change does, so a reader must see which."""
     import os
     import platform
 
-    out = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+    from ..fe.jit import native_target
+
+    out = {"cpu": platform.processor() or platform.machine(), "cpu_model": _cpu_model(),
+           "vector_bits": 8 * native_target().vector_bytes, "cores": os.cpu_count(),
            "python": platform.python_version(), **extra}
     if load_start is not None:
         out["load_average_1_5_15min"] = {"start": list(load_start), "end": list(os.getloadavg())}
     return out
 
+
+
+def _cpu_model() -> str | None:
+    """The CPU's model name (Linux: /proc/cpuinfo), or None where the system does not say."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() in ("model name", "Model", "cpu model") and value.strip():
+                    return value.strip()
+    except OSError:
+        pass
+    return None
