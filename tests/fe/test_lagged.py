@@ -309,3 +309,130 @@ def test_a_forked_child_steps_with_its_own_worker():
     for a in plan[3:]:
         sim.step(a)
     np.testing.assert_allclose(x_child, sim.state.x, rtol=0, atol=1e-13 * np.abs(sim.state.x).max())
+
+
+def _stepped_lagged(steps: int = 3):
+    sim = Simulator(MODEL, StepSettings(step_matrix="lagged"), discretisation=DISC)
+    plan = _plan(sim.m, steps + 1)
+    for a in plan[:steps]:
+        sim.step(a)
+    return sim, plan[steps]
+
+
+def test_the_worker_solves_the_activation_columns_that_the_step_would():
+    """With ``response=True`` the worker solves the first activation columns right after the factorisation
+    (half of them at first, :meth:`LaggedFactorisation._balance`): they are that factor's solve of those
+    right-hand sides (the same computation, to rounding). Solved beside other columns instead (the step's
+    own multi-column solve), an unrefined column differs within the regularised solve's error (~1e-7
+    relative: PARDISO's substitutions block the columns otherwise and the penalty part amplifies their
+    rounding; measured 2e-8 here); both are that far from the refined one."""
+    sim, a = _stepped_lagged()
+    twin, _ = _stepped_lagged()
+    ls = sim.linearise(sim.state.a, response=True)
+    k = sim._lagged.columns_ahead
+    assert ls.lagged and ls._activation_columns is not None and k == sim.m // 2 > 0
+    x0, H = ls.activation_response(refine=False)
+    assert ls._activation_columns is None  # taken
+    mine = twin.linearise(twin.state.a)  # the same state, matrix and factor, all solved on this thread
+    assert mine._activation_columns is None
+    y0, G = mine.activation_response(refine=False)
+    worker = ls.solver.solve(ls.rhs_activation[:, :k], refine=False)  # what that factor gives for them alone
+    np.testing.assert_allclose(H[:, :k], worker, rtol=0, atol=1e-14 * np.abs(worker).max())
+    np.testing.assert_allclose(x0, y0, rtol=0, atol=1e-6 * np.abs(y0).max())
+    np.testing.assert_allclose(H, G, rtol=0, atol=1e-6 * np.abs(G).max())
+    np.testing.assert_array_equal(ls.activation_forces, mine.activation_forces)  # (computed once, passed in)
+    refined = ls.activation_response(refine=True)[1]  # the refined response is the step's own solve
+    assert ls._responses[True][1] is not H
+    for unrefined in (H, G):
+        np.testing.assert_allclose(unrefined, refined, rtol=0, atol=1e-6 * np.abs(refined).max())
+
+
+def test_activation_columns_of_a_failed_factorisation_are_not_used():
+    """When the worker's factorisation fails, its column solve fails too (no factor); the step takes its
+    own matrix and solves its response itself: the current-matrix step's response."""
+    import threading
+
+    from hydrostat.fe.step import StepMatrix
+
+    sim, a = _stepped_lagged()
+    factorize = StepMatrix.factorize
+
+    def failing(self, disc, solver):
+        if threading.current_thread().name.startswith("hydrostat-factor"):
+            raise np.linalg.LinAlgError("injected")
+        return factorize(self, disc, solver)
+
+    StepMatrix.factorize = failing
+    try:
+        sim.step(a)  # its own matrix goes to the worker, which fails
+        ls = sim.linearise(sim.state.a, response=True)
+    finally:
+        StepMatrix.factorize = factorize
+    assert not ls.lagged and ls._activation_columns is None
+    x0, H = ls.activation_response(refine=False)
+    current = Simulator(MODEL, discretisation=DISC)
+    current.state = sim.state.copy()
+    mine = current.linearise(sim.state.a)
+    np.testing.assert_allclose(H, mine.activation_response(refine=False)[1], rtol=0, atol=1e-13 * np.abs(H).max())
+
+
+@pytest.mark.filterwarnings("ignore::hydrostat.output.run.TrackingWarning")  # 15 steps of a 1 s task lag
+def test_a_controlled_lagged_run_is_the_same_with_the_columns_on_the_worker(monkeypatch):
+    """The controller asks for the columns ahead; its run equals the run with every solve on the step's
+    thread within the unrefined response's error (~1e-7 relative, the test above), which moves the chosen
+    activations by as little; the steps themselves are refined (measured here: 4e-9 of the displacement)."""
+    from hydrostat.control.controller import ControllerSettings, TrackingController
+    from hydrostat.output.run import track
+    from problems.tasks import get_task
+
+    model = beam(longitudinal_force=2.0, transverse_force=2.0, vertical_force=2.0, divisions=(6, 2, 2))
+    task = get_task("upward-bending", model)
+    lagged = StepSettings(step_matrix="lagged")
+    settings = ControllerSettings(w_a=1e-5)
+    asked = []
+    wants = TrackingController._wants_response
+    monkeypatch.setattr(TrackingController, "_wants_response", lambda self, i: asked.append(i) or wants(self, i))
+    ahead = track(Simulator(model, lagged), task, settings=settings, progress=False, frames=False, steps=15)
+    assert asked == list(range(15))
+    monkeypatch.setattr(TrackingController, "_wants_response", lambda self, i: False)
+    here = track(Simulator(model, lagged), task, settings=settings, progress=False, frames=False, steps=15)
+    scale = max(np.abs(x - model.mesh.nodes).max() for x in here.positions)
+    worst = max(np.abs(x - y).max() for x, y in zip(ahead.positions, here.positions))
+    assert worst < 1e-7 * scale
+    np.testing.assert_allclose(np.array(ahead.activations), np.array(here.activations), rtol=0, atol=1e-7)
+
+
+def test_the_worker_takes_more_columns_while_it_has_time_and_fewer_when_the_step_waits():
+    """The balance moves by one column a step: up after a step that never waited for the worker, down after
+    one that did, within 0 … m; a step that does not ask for its response leaves it alone."""
+    from hydrostat.fe.lagged import LaggedFactorisation
+
+    sim, _ = _stepped_lagged()
+    lagged = LaggedFactorisation(sim)
+    m = sim.m
+    assert lagged._balance(m) == m // 2
+
+    class Step:
+        def __init__(self, waited):
+            self.waited_for_worker = waited
+
+    for waited, expected in [(False, m // 2 + 1), (True, m // 2), (None, m // 2), (True, m // 2 - 1)]:
+        lagged._asked = Step(waited)
+        assert lagged._balance(m) == expected
+    assert lagged._balance(m) == m // 2 - 1  # (no step asked in between: unchanged)
+    for _ in range(2 * m):
+        lagged._asked = Step(False)
+        lagged._balance(m)
+    assert lagged.columns_ahead == m
+    for _ in range(2 * m):
+        lagged._asked = Step(True)
+        lagged._balance(m)
+    assert lagged.columns_ahead == 0
+    # a controlled run records whether its steps waited, and the count stays within bounds
+    sim, _ = _stepped_lagged()
+    for k in range(6):
+        ls = sim.linearise(sim.state.a, response=True)
+        x0, H = ls.activation_response(refine=False)
+        assert ls.waited_for_worker in (True, False)
+        sim.guarded(lambda ls=ls, H=H, x0=x0: (ls, x0 + H @ np.full(sim.m, 0.1), np.full(sim.m, 0.1)))
+        assert 0 <= sim._lagged.columns_ahead <= sim.m
