@@ -43,16 +43,15 @@ at r = 3, and at r = 4 an element inverted at step 36.
 The activation response's columns. A controller's step solves its activation columns, h A(q_k) e_j, with
 the previous matrix (the response x(a) = x₀ + H a of the lagged step). They need only the state's fibres,
 known before the step assembles anything, and that factor: the step computes the fibres first and queues
-a share of the columns (:meth:`LaggedFactorisation.columns_ahead`) on the worker behind the factorisation,
-so they are solved while the step assembles its own matrix; the step solves x₀, the rest and the predicted
-shift itself. On the 740-hex tongue the worker has time to spare (a factorisation and its preparation,
-~10 ms, against ~13 ms of the step's own work); on the refined tongue it has none, and takes no columns.
-The share is fixed, not balanced by timings: which columns are solved together moves the unrefined columns
-by rounding amplified by the regularisation (2e-8 relative, within the unrefined response's own ~1e-7), and
-a run's numbers must not depend on the machine's load (a resumed run ends where the uninterrupted one does).
-Measured on the 740-hex tongue (AVX2 machine, 60-step runs interleaved in one process, medians of 4): see
-the README's performance section; tracked positions move by ≤ 4e-10 m. A forward run (no response asked
-for) queues none.
+the first ``columns_ahead`` columns on the worker behind the factorisation, so they are solved while the
+step assembles its own matrix; the step solves x₀, the rest and the predicted shift itself. The count
+balances the two threads (:meth:`LaggedFactorisation._balance`): one more after a step that never waited
+for the worker, one fewer after a step that did. Measured on the 740-hex tongue (AVX2 machine, 60-step
+runs interleaved in one process, medians of 4): 11 activations 13.3 → 12.8 ms per controlled step (H
+4.1 → 3.1 ms), 22 activations 16.3 → 15.7 ms (H 5.9 → 4.4 ms); it settles at 6–11 of 11 and 12–15 of
+22 columns, and lower when the machine is busy. Unrefined columns solved in another block of right-hand
+sides differ by rounding amplified by the regularisation (2e-8 relative), within the unrefined response's
+own error (~1e-7); tracked positions moved by ≤ 4e-10 m. A forward run (no response asked for) queues none.
 
 Two solvers alternate: the one the current step solves with, and the one the worker fills. A
 factorisation is only used for the state that the step which made it committed (by identity); any
@@ -71,14 +70,6 @@ import numpy as np
 from .linsolve import make_solver
 from .step import LinearisedStep, StepMatrix, activation_rhs, factorisation_finished
 
-
-#: the share of a controller's activation columns that the worker solves after its factorisation
-#: (:meth:`LaggedFactorisation.columns_ahead`)
-COLUMN_SHARE = 0.6
-#: the largest step matrix (unknowns) whose worker takes activation columns: beyond, its one-thread
-#: factorisation alone outlasts the rest of the step (the refined tongue, 18993 unknowns: ~220 against
-#: ~165 ms), and more work on the worker would delay every step
-COLUMNS_AHEAD_MAX_UNKNOWNS = 8000
 
 #: every lagged run of this process, so that a fork waits for their workers first (:func:`_settle_before_fork`)
 _RUNS: "weakref.WeakSet[LaggedFactorisation]" = weakref.WeakSet()
@@ -108,7 +99,10 @@ class LaggedFactorisation:
         self._next: tuple[LinearisedStep, object, StepMatrix, Future | None] | None = None
         self.lagged_steps = 0
         """Steps that solved with the previous step's factorisation (the others used their own)."""
-        self._asked: LinearisedStep | None = None  # the last step whose columns the worker was given
+        self.columns_ahead: int | None = None
+        """How many activation columns the worker solves after its factorisation, for a step that asks for
+        its response (:meth:`linearise`); set by :meth:`_balance`."""
+        self._asked: LinearisedStep | None = None  # the last step that asked, whose waits _balance reads
 
     def _worker(self) -> ThreadPoolExecutor:
         # a forked child (a process pool of a study) inherits the executor but not its thread: a new one
@@ -160,7 +154,7 @@ class LaggedFactorisation:
                 t0 = time.perf_counter()
                 fib = kw["fibres"] = disc.fibres(sim.state.x)
                 A = kw["activation_forces"] = disc.activation_force_matrix(fib)
-                ahead = self.columns_ahead(disc)
+                ahead = self._balance(disc.m)
                 if ahead:
                     B = activation_rhs(disc, h, A)[:, :ahead]
                     # queued behind the factorisation on the one worker thread: solved with that factor, in order
@@ -173,7 +167,7 @@ class LaggedFactorisation:
                 if busy is not None:
                     factorisation_finished(busy)
             raise
-        if columns is not None:
+        if response and disc.m:
             self._asked = ls
         if not ls.lagged:  # the worker's factorisation failed: the step factorised its own into ``solver``
             self._next = (ls, solver, ls.own_matrix, None)
@@ -183,12 +177,19 @@ class LaggedFactorisation:
         self.lagged_steps += 1
         return ls
 
-    def columns_ahead(self, disc) -> int:
-        """How many of a controller's activation columns the worker solves after its factorisation: the
-        share :data:`COLUMN_SHARE` of them, for a step matrix of at most :data:`COLUMNS_AHEAD_MAX_UNKNOWNS`
-        unknowns, else none. Fixed by the model, not by timings, so that a run's numbers do not depend on
-        the machine's load (which columns are solved together moves them by rounding)."""
-        return int(round(COLUMN_SHARE * disc.m)) if disc.kkt_size <= COLUMNS_AHEAD_MAX_UNKNOWNS else 0
+    def _balance(self, m: int) -> int:
+        """The activation columns the worker takes for this step: one more than for the last step that asked
+        when that step found the worker done whenever it needed it (the worker had time to spare), one fewer
+        when it waited (the worker was the longer thread); half of them at first. So the count settles where
+        the two threads take equally long, whatever the model, the activation count and the machine: all on
+        the step's thread where the factorisation alone outlasts the step (a large model)."""
+        last, self._asked = self._asked, None
+        if self.columns_ahead is None:
+            self.columns_ahead = m // 2
+        elif last is not None and last.waited_for_worker is not None:
+            self.columns_ahead += -1 if last.waited_for_worker else 1
+        self.columns_ahead = min(max(self.columns_ahead, 0), m)
+        return self.columns_ahead
 
     def next_matrix_step(self, sim) -> LinearisedStep | None:
         """The step whose own matrix the simulator's next step will solve with: the last step, when it

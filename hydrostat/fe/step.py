@@ -241,6 +241,9 @@ class LinearisedStep:
         if hard:
             rhs[disc.n :] = (disc.V0 - tissue.V) / h
         waited = 0.0
+        self.waited_for_worker: bool | None = None if pending is None else not pending.done()
+        """Whether this step had to wait for a lagged run's worker (its factorisation, or the activation
+        columns it solved: :meth:`activation_response`); None without a worker's factorisation."""
         if pending is not None:
             t_wait = time.perf_counter()
             if not factorisation_finished(pending):  # the previous matrix could not be factorised: this step's own is
@@ -302,6 +305,8 @@ class LinearisedStep:
         future, self._activation_columns = self._activation_columns, None
         if future is None:
             return None
+        if not future.done():
+            self.waited_for_worker = True
         try:
             return future.result()
         except Exception:

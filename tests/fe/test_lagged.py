@@ -321,7 +321,7 @@ def _stepped_lagged(steps: int = 3):
 
 def test_the_worker_solves_the_activation_columns_that_the_step_would():
     """With ``response=True`` the worker solves the first activation columns right after the factorisation
-    (:meth:`LaggedFactorisation.columns_ahead`): they are that factor's solve of those
+    (half of them at first, :meth:`LaggedFactorisation._balance`): they are that factor's solve of those
     right-hand sides (the same computation, to rounding). Solved beside other columns instead (the step's
     own multi-column solve), an unrefined column differs within the regularised solve's error (~1e-7
     relative: PARDISO's substitutions block the columns otherwise and the penalty part amplifies their
@@ -329,8 +329,8 @@ def test_the_worker_solves_the_activation_columns_that_the_step_would():
     sim, a = _stepped_lagged()
     twin, _ = _stepped_lagged()
     ls = sim.linearise(sim.state.a, response=True)
-    k = sim._lagged.columns_ahead(sim.disc)
-    assert ls.lagged and ls._activation_columns is not None and 0 < k < sim.m
+    k = sim._lagged.columns_ahead
+    assert ls.lagged and ls._activation_columns is not None and k == sim.m // 2 > 0
     x0, H = ls.activation_response(refine=False)
     assert ls._activation_columns is None  # taken
     mine = twin.linearise(twin.state.a)  # the same state, matrix and factor, all solved on this thread
@@ -402,27 +402,37 @@ def test_a_controlled_lagged_run_is_the_same_with_the_columns_on_the_worker(monk
     np.testing.assert_allclose(np.array(ahead.activations), np.array(here.activations), rtol=0, atol=1e-7)
 
 
-def test_the_workers_share_of_the_columns_is_fixed_by_the_model(monkeypatch):
-    """A share of the columns for a small step matrix, none for a large one; the same for every step, so two
-    runs of a task are the same bit for bit however the machine's load moved the threads."""
-    from hydrostat.fe import lagged
+def test_the_worker_takes_more_columns_while_it_has_time_and_fewer_when_the_step_waits():
+    """The balance moves by one column a step: up after a step that never waited for the worker, down after
+    one that did, within 0 … m; a step that does not ask for its response leaves it alone."""
+    from hydrostat.fe.lagged import LaggedFactorisation
 
     sim, _ = _stepped_lagged()
-    run = sim._lagged
-    assert run.columns_ahead(sim.disc) == round(lagged.COLUMN_SHARE * sim.m) > 0
-    monkeypatch.setattr(lagged, "COLUMNS_AHEAD_MAX_UNKNOWNS", sim.disc.kkt_size - 1)
-    assert run.columns_ahead(sim.disc) == 0
-    ls = sim.linearise(sim.state.a, response=True)
-    assert ls.lagged and ls._activation_columns is None  # (none queued: the step solves them all)
-    monkeypatch.undo()
+    lagged = LaggedFactorisation(sim)
+    m = sim.m
+    assert lagged._balance(m) == m // 2
 
-    def controlled(steps=10):
-        sim, _ = _stepped_lagged(1)
-        for k in range(steps):
-            ls = sim.linearise(sim.state.a, response=True)
-            x0, H = ls.activation_response(refine=False)
-            a = np.clip(0.2 + 0.05 * np.sin(k + np.arange(sim.m)), 0, 1)
-            sim.guarded(lambda ls=ls, x=x0 + H @ a, a=a: (ls, x, a))
-        return sim.state.x
+    class Step:
+        def __init__(self, waited):
+            self.waited_for_worker = waited
 
-    np.testing.assert_array_equal(controlled(), controlled())
+    for waited, expected in [(False, m // 2 + 1), (True, m // 2), (None, m // 2), (True, m // 2 - 1)]:
+        lagged._asked = Step(waited)
+        assert lagged._balance(m) == expected
+    assert lagged._balance(m) == m // 2 - 1  # (no step asked in between: unchanged)
+    for _ in range(2 * m):
+        lagged._asked = Step(False)
+        lagged._balance(m)
+    assert lagged.columns_ahead == m
+    for _ in range(2 * m):
+        lagged._asked = Step(True)
+        lagged._balance(m)
+    assert lagged.columns_ahead == 0
+    # a controlled run records whether its steps waited, and the count stays within bounds
+    sim, _ = _stepped_lagged()
+    for k in range(6):
+        ls = sim.linearise(sim.state.a, response=True)
+        x0, H = ls.activation_response(refine=False)
+        assert ls.waited_for_worker in (True, False)
+        sim.guarded(lambda ls=ls, H=H, x0=x0: (ls, x0 + H @ np.full(sim.m, 0.1), np.full(sim.m, 0.1)))
+        assert 0 <= sim._lagged.columns_ahead <= sim.m
