@@ -8,9 +8,8 @@ numbers, so the command line and the benchmark show one measurement.
 Phases, in milliseconds:
 
 - ``assembly``: element and segment kernels, the step matrix and right-hand side;
-- ``factor``: the factorisation of the step matrix (a lagged run: the wait for the worker's);
-- ``h``: the m + 1 back-solves of the activation response and H_m = J_m H_u (a lagged run: those of
-  them the step solves itself, and any wait for the columns the worker solved, :mod:`hydrostat.fe.lagged`);
+- ``factor``: the factorisation of the step matrix;
+- ``h``: the m + 1 back-solves of the activation response and H_m = J_m H_u;
 - ``qp``: the activation problem;
 - ``finish``: refinement and volume iterations of the chosen step, its checks;
 - ``total``: the whole step.

@@ -61,7 +61,6 @@ matrix, factorised at once, and that factorisation serves the next step.
 from __future__ import annotations
 
 import os
-import time
 import weakref
 from concurrent.futures import Future, ThreadPoolExecutor
 
@@ -148,10 +147,9 @@ class LaggedFactorisation:
             self._next = (ls, solver, ls.own_matrix, None)
             return ls
         solver, matrix, future = ready
-        columns, before = None, 0.0
+        columns = None
         try:
             if response and disc.m:
-                t0 = time.perf_counter()
                 fib = kw["fibres"] = disc.fibres(sim.state.x)
                 A = kw["activation_forces"] = disc.activation_force_matrix(fib)
                 ahead = self._balance(disc.m)
@@ -159,9 +157,7 @@ class LaggedFactorisation:
                     B = activation_rhs(disc, h, A)[:, :ahead]
                     # queued behind the factorisation on the one worker thread: solved with that factor, in order
                     columns = kw["activation_columns"] = self._worker().submit(solver.solve, B, False)
-                before = time.perf_counter() - t0
             ls = LinearisedStep(*args, solver, **kw, matrix=matrix, factorised=True, pending=future)
-            ls.timings.assembly += before  # (the fibres are the assembly's, computed here first)
         except BaseException:
             for busy in (future, columns):  # (a failure before the step waited: no solver may stay busy)
                 if busy is not None:
@@ -221,9 +217,6 @@ class LaggedFactorisation:
         sim._committed = (ls, sim.state)
 
     def wait(self) -> None:
-        """Wait for the worker's factorisation and activation columns, if any are being made (the solvers
-        are then all idle)."""
-        if self._asked is not None:
-            self._asked._wait_for_activation_columns()
+        """Wait for the worker's factorisation, if one is running (the solvers are then all idle)."""
         if self._next is not None and self._next[3] is not None:
             factorisation_finished(self._next[3])

@@ -197,11 +197,10 @@ class LinearisedStep:
         for once this step's own matrix and right-hand side are assembled, so that the assembly overlaps
         it; if it failed, the step takes its own matrix. ``fibres`` and ``activation_forces``:
         :meth:`Discretisation.fibres` at the state and :meth:`Discretisation.activation_force_matrix` of them,
-        when the caller has them; ``activation_columns``: a Future solving the first columns of
-        :func:`activation_rhs` with ``solver``, unrefined, after ``pending`` (the lagged worker's,
-        :mod:`hydrostat.fe.lagged`): those columns of the activation response, which
-        :meth:`activation_response` then takes instead of solving them (no solve of this step's runs
-        before it has finished: they share the solver)."""
+        when the caller has them; ``activation_columns``: a Future solving :func:`activation_rhs` with
+        ``solver`` unrefined after ``pending`` (the lagged worker's, :mod:`hydrostat.fe.lagged`): the
+        activation response's columns, which :meth:`activation_response` then takes instead of solving
+        them (no solve of this step's runs before it has finished: they share the solver)."""
         t0 = time.perf_counter()
         self.disc, self.state, self.h, self.f_ext = disc, state, h, f_ext
         self._activation_columns = activation_columns
