@@ -187,7 +187,7 @@ class TrackingController:
         timer = PhaseTimer()
 
         def solve():
-            ls = sim.linearise(stiffness_activation=a_prev, response=self._wants_response(step_index))
+            ls = sim.linearise(stiffness_activation=a_prev)
             timer.add("assembly", ls.timings.assembly)
             timer.add("factor", ls.timings.factor)
             timer.mark()
@@ -202,11 +202,6 @@ class TrackingController:
         timings = timer.result()
         return ControlStep(state, state.a.copy(), self.reference(state.t), self.targets.measure(state.x),
                            out["qp"], out["predicted"], timings)
-
-    def _wants_response(self, step_index: int | None) -> bool:
-        """Whether this step's choice asks for the unrefined activation response (so a lagged run's worker
-        may solve its columns ahead: :meth:`~hydrostat.fe.step.Simulator.linearise`)."""
-        return not self.problem.needs_step_data
 
     def response(self, ls=None):
         """The linear response of the step from the current state: (x₀, H, H_m, J_m u₀, v̄).

@@ -292,27 +292,15 @@ class HorizonController(TrackingController):
         V[0] = self.target_velocity(t, x)
         return V, P[1:]
 
-    def _stored_stage(self, step_index: int | None) -> int | None:
-        """The stage of the stored plan this step applies, or None when it re-plans. Re-plans fall on the
-        steps k ≡ 0 (mod stride), so a resumed run re-plans where the original did (it starts with a fresh
-        plan when resumed between two re-plans)."""
-        done = None if step_index is None else step_index - self._plan_start
-        if self._plan is not None and done is not None and 0 < done < len(self._plan) \
-                and step_index % self.horizon.stride != 0:
-            return done
-        return None
-
-    def _wants_response(self, step_index):
-        # a re-plan asks for it, unrefined unless its stages take per-step data
-        return self._stored_stage(step_index) is None and \
-            not self.problem_for(self.stages_at(step_index))[0].stages.step
-
     def _choose(self, ls, a_prev, step_index):
         sim = self.sim
         s0, n, m = sim.state, sim.disc.n, sim.m
         t1 = time.perf_counter()
-        done = self._stored_stage(step_index)
-        if done is not None:
+        # re-plans fall on the steps k ≡ 0 (mod stride), so a resumed run re-plans where the original did
+        # (it starts with a fresh plan when resumed between two re-plans)
+        done = None if step_index is None else step_index - self._plan_start
+        if self._plan is not None and done is not None and 0 < done < len(self._plan) \
+                and step_index % self.horizon.stride != 0:
             a = self._plan[done]
             x = ls.step_solution(a)  # guarded() refines the step taken
             qp = QPResult(a.copy(), "plan", f"stage {done} of the plan made at step {self._plan_start}", 0.0)

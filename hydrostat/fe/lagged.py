@@ -40,19 +40,6 @@ with r = 1 (one thread each, same run), but the chord iterations contract more s
 (1/37 per iteration against 1/60) and the lag grows faster than the age: 5–9e-5 m at r = 2, 1.8e-3 m
 at r = 3, and at r = 4 an element inverted at step 36.
 
-The activation response's columns. A controller's step solves its activation columns, h A(q_k) e_j, with
-the previous matrix (the response x(a) = x₀ + H a of the lagged step). They need only the state's fibres,
-known before the step assembles anything, and that factor: the step computes the fibres first and queues
-the first ``columns_ahead`` columns on the worker behind the factorisation, so they are solved while the
-step assembles its own matrix; the step solves x₀, the rest and the predicted shift itself. The count
-balances the two threads (:meth:`LaggedFactorisation._balance`): one more after a step that never waited
-for the worker, one fewer after a step that did. Measured on the 740-hex tongue (AVX2 machine, 60-step
-runs interleaved in one process, medians of 4): 11 activations 13.3 → 12.8 ms per controlled step (H
-4.1 → 3.1 ms), 22 activations 16.3 → 15.7 ms (H 5.9 → 4.4 ms); it settles at 6–11 of 11 and 12–15 of
-22 columns, and lower when the machine is busy. Unrefined columns solved in another block of right-hand
-sides differ by rounding amplified by the regularisation (2e-8 relative), within the unrefined response's
-own error (~1e-7); tracked positions moved by ≤ 4e-10 m. A forward run (no response asked for) queues none.
-
 Two solvers alternate: the one the current step solves with, and the one the worker fills. A
 factorisation is only used for the state that the step which made it committed (by identity); any
 other state (the first step, a state set by hand, a step that was not taken) is stepped with its own
@@ -67,7 +54,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 import numpy as np
 
 from .linsolve import make_solver
-from .step import LinearisedStep, StepMatrix, activation_rhs, factorisation_finished
+from .step import LinearisedStep, StepMatrix, factorisation_finished
 
 
 #: every lagged run of this process, so that a fork waits for their workers first (:func:`_settle_before_fork`)
@@ -98,10 +85,6 @@ class LaggedFactorisation:
         self._next: tuple[LinearisedStep, object, StepMatrix, Future | None] | None = None
         self.lagged_steps = 0
         """Steps that solved with the previous step's factorisation (the others used their own)."""
-        self.columns_ahead: int | None = None
-        """How many activation columns the worker solves after its factorisation, for a step that asks for
-        its response (:meth:`linearise`); set by :meth:`_balance`."""
-        self._asked: LinearisedStep | None = None  # the last step that asked, whose waits _balance reads
 
     def _worker(self) -> ThreadPoolExecutor:
         # a forked child (a process pool of a study) inherits the executor but not its thread: a new one
@@ -126,20 +109,14 @@ class LaggedFactorisation:
             return None
         return solver, matrix, future
 
-    def linearise(self, sim, stiffness_activation, f_ext, response: bool = False) -> LinearisedStep:
+    def linearise(self, sim, stiffness_activation, f_ext) -> LinearisedStep:
         """The step from the simulator's state with the previous step's factorised matrix (when there is
         one for this state), its own matrix submitted to the worker for the next step.
-
-        ``response``: the caller will ask for the unrefined activation response; the worker then solves its
-        activation columns (:func:`~hydrostat.fe.step.activation_rhs`, from the state's fibres, computed
-        first) with the previous matrix as soon as that is factorised, while this thread assembles the
-        step's own matrix (module doc).
 
         The step's ``timings.factor`` is the time spent waiting for the worker (none in a run whose
         steps take longer than a factorisation)."""
         ready = self._ready(sim)
-        disc, h = sim.disc, sim.settings.h
-        args = (disc, sim.state, stiffness_activation, h)
+        args = (sim.disc, sim.state, stiffness_activation, sim.settings.h)
         kw = dict(f_ext=f_ext, fibre_stiffness=sim.settings.fibre_stiffness)
         if ready is None:
             solver = self._solvers[0]
@@ -147,24 +124,12 @@ class LaggedFactorisation:
             self._next = (ls, solver, ls.own_matrix, None)
             return ls
         solver, matrix, future = ready
-        columns = None
         try:
-            if response and disc.m:
-                fib = kw["fibres"] = disc.fibres(sim.state.x)
-                A = kw["activation_forces"] = disc.activation_force_matrix(fib)
-                ahead = self._balance(disc.m)
-                if ahead:
-                    B = activation_rhs(disc, h, A)[:, :ahead]
-                    # queued behind the factorisation on the one worker thread: solved with that factor, in order
-                    columns = kw["activation_columns"] = self._worker().submit(solver.solve, B, False)
             ls = LinearisedStep(*args, solver, **kw, matrix=matrix, factorised=True, pending=future)
         except BaseException:
-            for busy in (future, columns):  # (a failure before the step waited: no solver may stay busy)
-                if busy is not None:
-                    factorisation_finished(busy)
+            if future is not None:  # (a failure before the step waited: no solver may stay busy)
+                factorisation_finished(future)
             raise
-        if response and disc.m:
-            self._asked = ls
         if not ls.lagged:  # the worker's factorisation failed: the step factorised its own into ``solver``
             self._next = (ls, solver, ls.own_matrix, None)
             return ls
@@ -172,20 +137,6 @@ class LaggedFactorisation:
         self._next = (ls, other, ls.own_matrix, self._worker().submit(ls.own_matrix.factorize, sim.disc, other))
         self.lagged_steps += 1
         return ls
-
-    def _balance(self, m: int) -> int:
-        """The activation columns the worker takes for this step: one more than for the last step that asked
-        when that step found the worker done whenever it needed it (the worker had time to spare), one fewer
-        when it waited (the worker was the longer thread); half of them at first. So the count settles where
-        the two threads take equally long, whatever the model, the activation count and the machine: all on
-        the step's thread where the factorisation alone outlasts the step (a large model)."""
-        last, self._asked = self._asked, None
-        if self.columns_ahead is None:
-            self.columns_ahead = m // 2
-        elif last is not None and last.waited_for_worker is not None:
-            self.columns_ahead += -1 if last.waited_for_worker else 1
-        self.columns_ahead = min(max(self.columns_ahead, 0), m)
-        return self.columns_ahead
 
     def next_matrix_step(self, sim) -> LinearisedStep | None:
         """The step whose own matrix the simulator's next step will solve with: the last step, when it

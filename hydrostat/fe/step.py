@@ -170,15 +170,6 @@ class StepMatrix:
             solver.factorize(disc.kkt_matrix(*self.parts))
 
 
-def activation_rhs(disc: Discretisation, h: float, activation_forces: np.ndarray) -> np.ndarray:
-    """(n + c, m): the step's right-hand side per unit activation, (h A(q) e_j on the free dofs, 0), read-only
-    (shared by every caller of a step)."""
-    out = np.zeros((disc.kkt_size, disc.m))
-    out[: disc.n] = h * activation_forces[disc.free_dofs_full]
-    out.flags.writeable = False
-    return out
-
-
 class LinearisedStep:
     """The factorised step system at one state, reusable for many right-hand sides.
 
@@ -189,26 +180,19 @@ class LinearisedStep:
 
     def __init__(self, disc: Discretisation, state: State, stiffness_activation: np.ndarray, h: float,
                  solver, f_ext: np.ndarray | None = None, fibre_stiffness: str = "exact",
-                 matrix: StepMatrix | None = None, factorised: bool = False, pending=None,
-                 fibres=None, activation_forces: np.ndarray | None = None, activation_columns=None):
+                 matrix: StepMatrix | None = None, factorised: bool = False, pending=None):
         """``matrix``: the step matrix to use instead of this state's own (a lagged step,
         ``StepSettings.step_matrix = 'lagged'``); ``factorised``: ``solver`` holds it factorised already;
         ``pending``: a Future still factorising ``matrix`` into ``solver`` (a lagged run's worker), waited
         for once this step's own matrix and right-hand side are assembled, so that the assembly overlaps
-        it; if it failed, the step takes its own matrix. ``fibres`` and ``activation_forces``:
-        :meth:`Discretisation.fibres` at the state and :meth:`Discretisation.activation_force_matrix` of them,
-        when the caller has them; ``activation_columns``: a Future solving :func:`activation_rhs` with
-        ``solver`` unrefined after ``pending`` (the lagged worker's, :mod:`hydrostat.fe.lagged`): the
-        activation response's columns, which :meth:`activation_response` then takes instead of solving
-        them (no solve of this step's runs before it has finished: they share the solver)."""
+        it; if it failed, the step takes its own matrix."""
         t0 = time.perf_counter()
         self.disc, self.state, self.h, self.f_ext = disc, state, h, f_ext
-        self._activation_columns = activation_columns
         model = disc.model
         alpha, beta = model.damping.alpha, model.damping.beta
         x = state.x
         self.tissue = tissue = disc.tissue(x)
-        self.fib = fib = disc.fibres(x) if fibres is None else fibres
+        self.fib = fib = disc.fibres(x)
         self.stiffness_activation = aK = np.asarray(stiffness_activation, dtype=float)
         cM, cK = 1.0 + h * alpha, h * beta + h * h
         el_blocks, el_scale = tissue.K_upper, cK  # scaled inside the scatter
@@ -240,17 +224,13 @@ class LinearisedStep:
         if hard:
             rhs[disc.n :] = (disc.V0 - tissue.V) / h
         waited = 0.0
-        self.waited_for_worker: bool | None = None if pending is None else not pending.done()
-        """Whether this step had to wait for a lagged run's worker (its factorisation, or the activation
-        columns it solved: :meth:`activation_response`); None without a worker's factorisation."""
         if pending is not None:
             t_wait = time.perf_counter()
             if not factorisation_finished(pending):  # the previous matrix could not be factorised: this step's own is
                 self.step_matrix, matrix, factorised = self.own_matrix, None, False
-                self._drop_activation_columns()  # (solved with no factor: their solve failed, or must not be used)
             waited = time.perf_counter() - t_wait
         self.rhs0 = rhs if matrix is None else rhs + self._lag_correction()
-        self._A, self._rhs_activation = activation_forces, None
+        self._A = self._rhs_activation = None
         self._responses: dict[bool, tuple[np.ndarray, np.ndarray]] = {}
         self.predicted_shift: np.ndarray | None = None
         """(c,) the volume shift the constraint iterations are predicted to add to the constraint rows
@@ -289,28 +269,6 @@ class LinearisedStep:
         dG = sp.csr_matrix((lag[1].data - G.data, G.indices, G.indptr), shape=G.shape)
         return np.concatenate([top + dG.T @ z, dG @ u])
 
-    def _drop_activation_columns(self) -> None:
-        if self._activation_columns is not None:
-            factorisation_finished(self._activation_columns)  # (waits: the solver is free afterwards)
-            self._activation_columns = None
-
-    def _wait_for_activation_columns(self) -> None:
-        if self._activation_columns is not None:
-            self._activation_columns.exception()  # (the worker may still be solving with this solver)
-
-    def _take_activation_columns(self) -> np.ndarray | None:
-        """The worker's solved activation columns (waited for), or None when there are none or their solve
-        failed (the response then solves them itself)."""
-        future, self._activation_columns = self._activation_columns, None
-        if future is None:
-            return None
-        if not future.done():
-            self.waited_for_worker = True
-        try:
-            return future.result()
-        except Exception:
-            return None
-
     @property
     def lagged(self) -> bool:
         """True when the step solves with another state's matrix (``step_matrix = 'lagged'``)."""
@@ -323,7 +281,6 @@ class LinearisedStep:
         same name) instead of the step's own, which then keeps its factorisation: a study can hold the
         factorisations of several steps at once (``studies/factor_reuse.py``)."""
         solver = self.solver if solver is None else solver
-        self._wait_for_activation_columns()
         if self.step_matrix.split is not None and not hasattr(solver, "factorize_split"):
             raise HydrostatError(f"solver {solver.name!r} cannot take the step's SPD parts; pass a solver "
                                  f"of the kind the step was made with ({self.solver.name!r})")
@@ -366,13 +323,16 @@ class LinearisedStep:
     @property
     def rhs_activation(self) -> np.ndarray:
         if self._rhs_activation is None:
-            self._rhs_activation = activation_rhs(self.disc, self.h, self.activation_forces)
+            disc = self.disc
+            out = np.zeros((disc.kkt_size, disc.m))
+            out[: disc.n] = self.h * self.activation_forces[disc.free_dofs_full]
+            out.flags.writeable = False  # shared by every caller of this step
+            self._rhs_activation = out
         return self._rhs_activation
 
     def solve(self, rhs: np.ndarray, refine: bool = True) -> np.ndarray:
         """The step's solution (u⁺, −λ) for one or several right-hand sides (columns)."""
         t = time.perf_counter()
-        self._wait_for_activation_columns()
         sol = self.solver.solve(rhs, refine)
         self.timings.solve += time.perf_counter() - t
         return sol
@@ -393,19 +353,13 @@ class LinearisedStep:
         """
         cached = self._responses.get(refine)
         if cached is None:
-            solved = None
-            if not refine:  # (a lagged run's worker solved the activation columns, unrefined, with this factor)
-                solved = self._take_activation_columns()
-            ahead = 0 if solved is None else solved.shape[1]  # (the worker solved the first ``ahead`` columns)
-            columns = [self.rhs0, self.rhs_activation[:, ahead:]]
+            columns = [self.rhs0, self.rhs_activation]
             shift = self._shift_column() if self._shift_solution is None else None
             if shift is not None:  # the finish's predicted start, in the same back-solves
                 columns.append(shift)
             X = self.solve(np.column_stack(columns), refine)
             if shift is not None:
                 self._shift_solution, X = X[:, -1].copy(), X[:, :-1]
-            if ahead:
-                X = np.column_stack([X[:, :1], solved, X[:, 1:]])
             X.flags.writeable = False  # shared by every caller of this step (controller, horizon, terms)
             cached = self._responses[refine] = (X[:, 0], X[:, 1:])
         return cached
@@ -494,13 +448,9 @@ class Simulator:
     def m(self) -> int:
         return self.disc.m
 
-    def linearise(self, stiffness_activation=None, f_ext=None, response: bool = False) -> LinearisedStep:
+    def linearise(self, stiffness_activation=None, f_ext=None) -> LinearisedStep:
         """The step system at the current state, factorised (``step_matrix = 'lagged'``: the previous
-        step's matrix, factorised while that step finished, where there is one for this state).
-
-        ``response``: the caller will ask for the unrefined activation response (a controller); a lagged
-        run's worker then solves its activation columns right after the factorisation, while this thread
-        assembles (:mod:`hydrostat.fe.lagged`). The numbers are the same either way."""
+        step's matrix, factorised while that step finished, where there is one for this state)."""
         aK = self.state.a if stiffness_activation is None else stiffness_activation
         if len(aK) != self.m:
             aK = np.zeros(self.m)
@@ -509,7 +459,7 @@ class Simulator:
                 from .lagged import LaggedFactorisation
 
                 self._lagged = LaggedFactorisation(self)
-            ls = self._lagged.linearise(self, aK, f_ext, response=response)
+            ls = self._lagged.linearise(self, aK, f_ext)
         else:
             ls = LinearisedStep(self.disc, self.state, aK, self.settings.h, self.solver, f_ext,
                                 self.settings.fibre_stiffness)
