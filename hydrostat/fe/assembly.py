@@ -143,13 +143,13 @@ def _vectorised(factory, key: tuple, n: int):
     ``_VECTORISED``). Built once per physics, lane count (:func:`~hydrostat.fe.simd.native_lanes`) and process."""
     from .simd import SimdKernel, SimdUnsupported, VectorKernel, native_lanes
 
-    key = (key, native_lanes())
-    built = _VECTORISED.get(key)
+    lanes = native_lanes()
+    built = _VECTORISED.get((key, lanes))
     if built is None:
         try:
-            built = _VECTORISED[key] = VectorKernel.build(factory(), HOT_CFLAGS, key[1])
+            built = _VECTORISED[key, lanes] = VectorKernel.build(factory(), HOT_CFLAGS, lanes)
         except SimdUnsupported as e:
-            built = _VECTORISED[key] = str(e)
+            built = _VECTORISED[key, lanes] = str(e)
     if isinstance(built, str):
         return None
     return SimdKernel(built, n, threads=_map_threads(n, built.instructions))

@@ -66,7 +66,8 @@ class NativeTarget:
 
 def vector_bytes_of(macros: str) -> int:
     """The widest vector register for doubles that a compiler's predefined ``macros`` (``cc -dM -E``) enable."""
-    defined = {line.split()[1] for line in macros.splitlines() if line.startswith("#define ") and len(line.split()) > 1}
+    words = (line.split() for line in macros.splitlines())
+    defined = {w[1] for w in words if len(w) > 1 and w[0] == "#define"}
     if "__AVX512F__" in defined:
         return 64
     if "__AVX__" in defined:

@@ -144,7 +144,6 @@ def machine(load_start: tuple | None = None, **extra) -> dict:
     return out
 
 
-
 def _cpu_model() -> str | None:
     """The CPU's model name (Linux: /proc/cpuinfo), or None where the system does not say."""
     try:
