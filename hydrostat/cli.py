@@ -231,7 +231,7 @@ def cmd_track(args) -> int:
     values = {**controller_defaults(model), **{k: x for k, x in chosen.items() if x is not None}}
     if feedback != "default":
         values["feedback_time"] = feedback
-    settings = ControllerSettings(solver=args.solver, **values)
+    settings = ControllerSettings(solver=args.solver, target_response=args.target_response, **values)
     controller = _horizon_controller(args, sim, task, settings, steps)
     status = 0
     try:
@@ -494,6 +494,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--integrator", choices=("linearised", "implicit"), default="linearised",
                    help="the plant's step: the paper's linearised step, or the implicit residual solved to "
                         "tolerance (the map `hydrostat optimise` optimises, so the two score alike)")
+    s.add_argument("--target-response", choices=("auto", "direct", "adjoint"), default="auto",
+                   help="the target rows' response H_m from the m activation columns (direct) or from k adjoint "
+                        "solves, one per target row (adjoint: faster for one or a few target points); auto "
+                        "chooses by k and m")
     s.add_argument("--step-matrix", choices=("current", "lagged"), default="current",
                    help="the step matrix of the step's own state, or of the previous step's, factorised on a "
                         "second thread while that step finishes (faster; its difference is measured in "

@@ -88,3 +88,31 @@ def get_model_with_exciters(spec: str, exciters: str | None = None, **options):
     if key in ("tongue", "artisynth", "file") and exciters is not None:
         return get_model(spec, exciters=exciters, **options)
     return get_model(spec, **options)
+
+
+def model_and_named_task(name: str, task_name: str, artisynth_dir: str | None = None):
+    """(model, task): the model ``name`` (as :func:`model_spec` takes it) with the exciter set that the named
+    task asks for, and that task (its ArtiSynth probe trajectories on the ArtiSynth tongue)."""
+    from .tasks import TASK_EXCITERS, get_task
+
+    model = get_model_with_exciters(model_spec(name, artisynth_dir), TASK_EXCITERS[task_name])
+    return model, get_task(task_name, model, data_dir=artisynth_dir if name == "artisynth" else None)
+
+
+def add_model_arguments(parser, tasks) -> None:
+    """A study's --artisynth, --model and --tasks (read back by :func:`chosen_model`)."""
+    import os
+
+    parser.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
+    parser.add_argument("--model", default=None, choices=("artisynth", "tongue", "beam"),
+                        help="artisynth (default when its data are given), tongue or beam")
+    parser.add_argument("--tasks", nargs="+", default=list(tasks), choices=tasks)
+
+
+def chosen_model(parser, args) -> str:
+    """The model a study's arguments ask for (:func:`add_model_arguments`); a parser error when it is the
+    ArtiSynth tongue and its data are not given."""
+    model = args.model or ("artisynth" if args.artisynth else "tongue")
+    if model == "artisynth" and not args.artisynth:
+        parser.error("--model artisynth needs the model's data: pass --artisynth PATH or set HYDROSTAT_ARTISYNTH_DIR")
+    return model

@@ -40,18 +40,16 @@ from hydrostat.fe.assembly import Discretisation
 from hydrostat.fe.step import Simulator, State, StepSettings
 from hydrostat.output.io import write_json
 from hydrostat.output.provenance import machine
+from problems import add_model_arguments, chosen_model
 
 TASKS = ("protrusion", "upward-bending", "left-lateral-bending")
 OUT = Path(__file__).resolve().parents[1] / "results" / "lagged_step"
 
 
 def _model_and_task(model_name: str, task_name: str, artisynth: str | None):
-    from problems import get_model_with_exciters, model_spec
-    from problems.tasks import TASK_EXCITERS, get_task
+    from problems import model_and_named_task
 
-    model = get_model_with_exciters(model_spec(model_name, artisynth), TASK_EXCITERS[task_name])
-    task = get_task(task_name, model, data_dir=artisynth if model_name == "artisynth" else None)
-    return model, task
+    return model_and_named_task(model_name, task_name, artisynth)
 
 
 def _controlled(model, disc, task, mode: str, steps: int, progress, h: float = StepSettings().h) -> dict:
@@ -195,10 +193,7 @@ def figure(results: list[dict], path: Path) -> None:
 
 def main(argv=None) -> list[dict]:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
-    p.add_argument("--model", default=None, choices=("artisynth", "tongue", "beam"),
-                   help="artisynth (default when its data are given), tongue or beam")
-    p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
+    add_model_arguments(p, TASKS)
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--reps", type=int, default=2)
     p.add_argument("--out", type=Path, default=OUT)
@@ -214,9 +209,7 @@ def main(argv=None) -> list[dict]:
 
     v.integer("--steps", args.steps, "steps per task", minimum=2)
     v.integer("--reps", args.reps, "interleaved controlled runs per mode", minimum=1)
-    model = args.model or ("artisynth" if args.artisynth else "tongue")
-    if model == "artisynth" and not args.artisynth:
-        p.error("--model artisynth needs the model's data: pass --artisynth PATH or set HYDROSTAT_ARTISYNTH_DIR")
+    model = chosen_model(p, args)
     load_start = os.getloadavg()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -14,6 +14,11 @@ the activation problem of the terms (default: the paper's
 (w_m/2)‖v̄ − H_m a‖² + (w_a/2)‖a‖², 0 ≤ a ≤ 1) gives a, and the step is
 taken with the solution u₀ + H_u a — no second factorisation.
 
+With few target rows (k well below m: one target point, as when a user drags a single target) H_m
+comes from k adjoint solves instead, H_m = (K⁻¹ J_mᵀ)ᵀ B_u for the symmetric step matrix K and the
+activation columns B_u = h A(q), and the step taken from one more solve for the chosen a
+(``ControllerSettings.target_response``).
+
 Target velocity over the step [t_k, t_k + h] (:meth:`TrackingController.step_velocity`):
 
 * by default the mean velocity v̂* = (p*(t_k + h) − p*(t_k)) / h, the central
@@ -45,9 +50,21 @@ import numpy as np
 from .prediction import step_response
 from .qp import ActivationProblem, ActivationSolver, QPResult
 from .timing import PhaseTimer
+from ..errors import HydrostatError
 from ..fe.step import Simulator, State
 from .targets import Targets
 from .terms import L2, MotionTarget, Term
+
+
+TARGET_RESPONSES = ("auto", "direct", "adjoint")
+
+#: with ``target_response = 'auto'`` the adjoint response is taken when k ≤ m − ADJOINT_MARGIN. It solves
+#: k + 1 columns (and the predicted shift's) and then the step taken, one column more in a call of its own;
+#: the direct one m + 1 columns in one call. Measured in the loop on the 740-hex tongue (lagged matrix, one
+#: thread beside the worker's factorisation; medians per call): 1 column 0.4–0.6 ms, 5 columns 1.8–2.1,
+#: 8 columns 2.2–2.5, 11 columns 2.9–3.0, 13 columns 3.0–3.2. With 11 activations one target point (k = 3)
+#: gains ~0.5 ms a step, two points (k = 6) break even, three (k = 9) lose.
+ADJOINT_MARGIN = 6
 
 
 @dataclass(frozen=True)
@@ -69,6 +86,14 @@ class ControllerSettings:
     """Activation solver: qpoases, daqp, osqp, proxqp, highs or ipopt."""
     fallbacks: tuple[str, ...] = ("ipopt",)
     """Solvers tried in order when ``solver`` fails (each failure is logged)."""
+    target_response: str = "auto"
+    """How H_m = J_m H_u is computed each step: ``direct`` solves the m activation columns (H_u for every
+    unknown, then J_m H_u), ``adjoint`` the k target rows (H_m = Wᵀ B_u with W = K⁻¹ J_mᵀ, the step matrix
+    being symmetric; :meth:`~hydrostat.fe.step.LinearisedStep.target_response`) and then the step taken
+    with one more back-solve; ``auto`` takes ``adjoint`` when k ≤ m − 6 (:data:`ADJOINT_MARGIN`; e.g. one
+    target point with 11 activations, up to five with 22) and no term needs the full response (a stiffness
+    target's step data), else ``direct``. Both agree to the unrefined solve's accuracy (~2e-7 relative on
+    the 740-hex tongue); the step taken is refined either way. A horizon always takes ``direct``."""
 
     def __post_init__(self):
         from .. import validate as v
@@ -90,6 +115,10 @@ class ControllerSettings:
             raise v.ParameterError("fallbacks", self.fallbacks, "a tuple of solver names",
                                    "solvers tried when the first fails")
         object.__setattr__(self, "fallbacks", tuple(self.fallbacks))
+        if self.target_response not in TARGET_RESPONSES:
+            raise v.ParameterError("target_response", self.target_response, " or ".join(TARGET_RESPONSES),
+                                   "how the target rows' response H_m is computed")
+
 
 
 @dataclass
@@ -106,7 +135,8 @@ class ControlStep:
     predicted: np.ndarray
     """J_m u⁺ predicted by the linear response (k,)."""
     timings: dict = field(default_factory=dict)
-    """Milliseconds: assembly, factor, h (m + 1 back-solves and H_m), qp, finish, total."""
+    """Milliseconds: assembly, factor, h (the response: m + 1 back-solves and H_m, or with the adjoint
+    response k + 1 and the step taken's), qp, finish, total."""
 
 
 class TrackingController:
@@ -122,7 +152,9 @@ class TrackingController:
                  terms: list[Term] | None = None, settings: ControllerSettings = ControllerSettings(),
                  reference_velocity: Callable[[float], np.ndarray] | None = None,
                  point_weights: Mapping[int, float] | None = None):
-        self.sim, self.targets, self.reference, self.settings = sim, targets, reference, settings
+        self.sim, self.targets, self.settings = sim, targets, settings
+        self.reference = StepMemo(reference)
+        """p*(t) (k,), each t evaluated once per step (:class:`StepMemo`)."""
         self.reference_velocity = reference_velocity
         """ṗ*(t) (k,) in the rows of ``targets``, or None: velocity targets by differences (module doc)."""
         disc = sim.disc
@@ -132,6 +164,9 @@ class TrackingController:
         self.terms = list(terms) if terms is not None else [MotionTarget(settings.w_m, node_weights=point_weights),
                                                             L2(settings.w_a)]
         self.problem, self.solver = self._build_local(self.terms)
+        self.adjoint = self._adjoint_response(settings.target_response)
+        """True when H_m comes from k adjoint solves (``ControllerSettings.target_response``)."""
+        self._J_free = self.J.T.toarray() if self.adjoint else None
 
     def _build_local(self, terms):
         problem = ActivationProblem(terms, self.sim.model.exciter_names, self.exciter_max_force(), self.targets,
@@ -143,9 +178,21 @@ class TrackingController:
         """Solver failures and fallbacks so far."""
         return list(self.solver.log)
 
+    def _adjoint_response(self, mode: str) -> bool:
+        """Whether H_m is computed by adjoint solves, for ``mode`` (``ControllerSettings.target_response``)."""
+        k, m = self.J.shape[0], self.sim.m
+        full = self.problem.needs_step_data
+        if mode == "adjoint" and full:
+            raise HydrostatError("target_response='adjoint' gives H_m only, and a term of this controller needs the "
+                                 "full response H_u (per-step data, e.g. a stiffness target): use "
+                                 "target_response='direct' or 'auto'")
+        if mode == "auto":
+            return not full and k <= m - ADJOINT_MARGIN
+        return mode == "adjoint"
+
     def describe(self) -> dict:
         """What a run record stores about the method (besides settings and terms)."""
-        return {"method": "local"}
+        return {"method": "local", "target_response": "adjoint" if self.adjoint else "direct"}
 
     @classmethod
     def for_task(cls, sim: Simulator, task, **kw) -> "TrackingController":
@@ -185,6 +232,7 @@ class TrackingController:
         a_prev = s0.a if len(s0.a) == sim.m else np.zeros(sim.m)
         out = {}
         timer = PhaseTimer()
+        self.reference.clear()  # (a reference that changes between steps, e.g. a target being dragged)
 
         def solve():
             ls = sim.linearise(stiffness_activation=a_prev)
@@ -207,18 +255,25 @@ class TrackingController:
         """The linear response of the step from the current state: (x₀, H, H_m, J_m u₀, v̄).
 
         x(a) = x₀ + H a is the step's solution (u⁺, −λ) for activations a, H_m = J_m H_u the target
-        rows' response and v̄ = v* − J_m u₀ (module doc). ``ls`` is the factorised step (default: the
-        controller's own linearisation, fibre stiffness at the state's activations), so a study can ask
-        for the problem the controller solves at this state without taking the step.
+        rows' response and v̄ = v* − J_m u₀ (module doc). H is None when H_m comes from adjoint solves
+        (:attr:`adjoint`); :meth:`~hydrostat.fe.step.LinearisedStep.activation_response` of ``ls`` gives
+        it. ``ls`` is the factorised step (default: the controller's own linearisation, fibre stiffness
+        at the state's activations), so a study can ask for the problem the controller solves at this
+        state without taking the step.
         """
         sim = self.sim
         if ls is None:
             s0 = sim.state
             ls = sim.linearise(stiffness_activation=s0.a if len(s0.a) == sim.m else np.zeros(sim.m))
         n = sim.disc.n
-        x0, H = step_response(ls, sensitive=self.problem.needs_step_data)
+        if self.adjoint:
+            x0, H_m = ls.target_response(self._J_free)
+            H = None
+        else:
+            x0, H = step_response(ls, sensitive=self.problem.needs_step_data)
+            H_m = self.J @ H[:n]
         v0 = self.J @ x0[:n]
-        return x0, H, self.J @ H[:n], v0, self.target_velocity(sim.state.t, sim.state.x) - v0
+        return x0, H, H_m, v0, self.target_velocity(sim.state.t, sim.state.x) - v0
 
     def _choose(self, ls, a_prev: np.ndarray, step_index: int | None):
         """The step's activations from the factorised step ``ls``: (QPResult, step solution (u⁺, −λ),
@@ -231,7 +286,35 @@ class TrackingController:
         t_response = time.perf_counter() - t1
         qp = self.solver.solve(H_m, v_bar, a_prev, step_index, v0=v0, p0=self.targets.measure(s0.x),
                                p_star=self.reference(s0.t + sim.settings.h), t=s0.t, **extra)
-        return qp, x0 + H @ qp.a, v0 + H_m @ qp.a, t_response
+        if H is None:  # (the step taken: its one back-solve belongs to the response's cost)
+            t2 = time.perf_counter()
+            x = ls.step_solution(qp.a)
+            t_response += time.perf_counter() - t2
+        else:
+            x = x0 + H @ qp.a
+        return qp, x, v0 + H_m @ qp.a, t_response
+
+
+class StepMemo:
+    """A reference p*(t) that evaluates each t once until :meth:`clear`: one step asks for p*(t_k) and
+    p*(t_{k+1}) several times (target velocity, feedback, the QP's position terms, the record), ~30 µs a
+    spline evaluation on the tongue tasks. The controller clears it at every step, so a reference that
+    changes between steps (a target dragged by a user) is read afresh. Values are read-only arrays."""
+
+    def __init__(self, fn: Callable[[float], np.ndarray]):
+        self.fn = fn
+        self._values: dict[float, np.ndarray] = {}
+
+    def __call__(self, t: float) -> np.ndarray:
+        value = self._values.get(float(t))
+        if value is None:
+            value = np.array(self.fn(t), dtype=float)
+            value.flags.writeable = False
+            self._values[float(t)] = value
+        return value
+
+    def clear(self) -> None:
+        self._values.clear()
 
 
 def task_point_weights(task) -> dict[int, float] | None:

@@ -52,6 +52,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .. import validate
+from ..errors import HydrostatError
 from ..fe.step import Simulator
 from .controller import ControllerSettings, ControlStep, TrackingController
 from .prediction import HorizonResponse, horizon_response
@@ -258,6 +259,14 @@ class HorizonController(TrackingController):
     def _build_local(self, terms):
         """The horizon builds its own problems; the local QP is not needed."""
         return None, None
+
+    def _adjoint_response(self, mode: str) -> bool:
+        """The horizon's stages propagate the whole state, so it always takes the direct response."""
+        if mode == "adjoint":
+            raise HydrostatError("target_response='adjoint' gives the first stage's target rows only; the horizon "
+                                 "propagates the whole state through its stages: use target_response='direct' or "
+                                 "'auto' (which is direct for a horizon)")
+        return False
 
     def problem_for(self, N: int) -> tuple[CondensedQP, HorizonSolver]:
         if N not in self._problems:

@@ -9,7 +9,8 @@ Phases, in milliseconds:
 
 - ``assembly``: element and segment kernels, the step matrix and right-hand side;
 - ``factor``: the factorisation of the step matrix;
-- ``h``: the m + 1 back-solves of the activation response and H_m = J_m H_u;
+- ``h``: the response: the m + 1 back-solves of the activation response and H_m = J_m H_u, or with the
+  adjoint response (``ControllerSettings.target_response``) k + 1 back-solves, H_m and the step's solve;
 - ``qp``: the activation problem;
 - ``finish``: refinement and volume iterations of the chosen step, its checks;
 - ``total``: the whole step.
@@ -21,7 +22,7 @@ import time
 import numpy as np
 
 PHASES = ("assembly", "factor", "h", "qp", "finish")
-LABELS = {"assembly": "assembly", "factor": "factorisation", "h": "H (m + 1 back-solves, H_m)", "qp": "QP",
+LABELS = {"assembly": "assembly", "factor": "factorisation", "h": "H (back-solves of the response, H_m)", "qp": "QP",
           "finish": "finish (refinement, volume iterations, checks)", "total": "total"}
 
 

@@ -511,6 +511,9 @@ class SaddlePoint(LinearSolver):
         triangle of Gᵀ diag(w) G in H_upper's pattern (the caller knows G's structure; an element's volume
         gradient pairs fall on its own stiffness block). Refinement then runs against :class:`SplitKKT`."""
         self.factorize_prepared(self.prepare_split(H_upper, G, gram))
+        # ‖A‖∞ for the refinement's backward errors now rather than at the first of them: a lagged run's
+        # worker thread factorises here, beside the step (0.3 ms of the step's own thread on the 740-hex tongue)
+        self._norm_A = self.A.inf_norm()
 
     def prepare_split(self, H_upper: sp.csr_matrix, G: sp.csr_matrix | None, gram) -> "PreparedSplit":
         """The checks and the assembly of P = H + Gᵀ D⁻¹ G of :meth:`factorize_split` (numpy work, done by

@@ -364,6 +364,42 @@ class LinearisedStep:
             cached = self._responses[refine] = (X[:, 0], X[:, 1:])
         return cached
 
+    def target_response(self, J_free: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        r"""(x₀, H_m = J H_u) by k adjoint solves instead of m: for few target rows (k + 1 < m).
+
+        ``J_free`` (n, k): the target map's transpose on the free dofs, dense (a
+        controller's ``J.T``). The step matrix K is symmetric and the activation
+        columns (h A e_j, 0) have no constraint part, so with W the velocity rows of
+        K⁻¹ [J_freeᵀ-columns; 0]
+
+            H_m = J (K⁻¹)_uu B_u = ((K⁻¹)_uu Jᵀ)ᵀ B_u = Wᵀ B_u,    B_u = h A(q) on the free dofs,
+
+        one back-solve per target row. The solver's regularised inverse is exactly
+        symmetric in its velocity block (:class:`~hydrostat.fe.linsolve.SaddlePoint`:
+        P⁻¹), so W agrees with the direct H_m to the same unrefined accuracy
+        (tests/fe/test_step.py). x₀ and the predicted shift's solution come in the
+        same back-solves; the step taken then needs one more (:meth:`step_solution`).
+        Unrefined, as :meth:`activation_response` with ``refine=False``.
+        """
+        J_free = np.asarray(J_free, dtype=float)
+        disc = self.disc
+        if J_free.ndim != 2 or J_free.shape[0] != disc.n:
+            raise HydrostatError(f"the target map has shape {J_free.shape}; the step has {disc.n} free dofs "
+                                 "(pass J.T on the free dofs, (n, k))")
+        k = J_free.shape[1]
+        shift = self._shift_column() if self._shift_solution is None else None
+        B = np.zeros((disc.kkt_size, 1 + k + (shift is not None)), order="F")
+        B[:, 0] = self.rhs0
+        B[: disc.n, 1 : 1 + k] = J_free
+        if shift is not None:
+            B[:, -1] = shift
+        X = self.solve(B, refine=False)
+        if shift is not None:
+            self._shift_solution = X[:, -1].copy()
+        W = X[: disc.n, 1 : 1 + k]
+        H_m = W.T @ self.rhs_activation[: disc.n]
+        return X[:, 0].copy(), H_m
+
     def step_solution(self, a: np.ndarray) -> np.ndarray:
         """The step's unrefined solution (u⁺, −λ) for activations ``a``, one solve (with the predicted
         shift's in the same back-solves): what :meth:`Simulator.guarded` finishes."""

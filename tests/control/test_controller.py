@@ -476,3 +476,81 @@ def test_built_in_tasks_keep_differenced_velocity_targets():
     h = sim.settings.h
     for t in (0.0, 0.13, 0.5, 0.99):
         assert np.array_equal(ctl.target_velocity(t, sim.state.x), (ctl.reference(t + h) - ctl.reference(t)) / h)
+
+
+def _column_counts(sim, monkeypatch):
+    """Columns of every solve of ``sim``'s linear solver, recorded as they happen."""
+    counts = []
+    solve = type(sim.solver).solve
+
+    def recording(self, B, refine=True):
+        counts.append(1 if np.ndim(B) == 1 else np.shape(B)[1])
+        return solve(self, B, refine)
+
+    monkeypatch.setattr(type(sim.solver), "solve", recording)
+    return counts
+
+
+def test_adjoint_response_tracks_as_the_direct_one_with_k_back_solves(monkeypatch):
+    """One target row (the tip centre's z) and 7 activations: the adjoint response solves x₀ and the row
+    (2 columns, with the predicted shift 3) and then the step taken (1), where the direct one solves m + 1;
+    the runs differ by what the unrefined responses' ~1e-7 relative error moves: the activations (measured
+    2e-7 of the largest) and through them the positions (4e-9 of the largest coordinate)."""
+    model = _beam_for_tracking()
+    task = get_task("upward-bending", model)
+    node = _tip_centre(model)
+    targets = Targets.of_nodes([node], axes="z")
+    reference = lambda t: np.asarray(task.position(t)).mean(axis=-2)[2:3]  # noqa: E731
+    runs = {}
+    for mode in ("direct", "adjoint"):
+        sim = Simulator(model)
+        ctl = TrackingController(sim, targets, reference, settings=ControllerSettings(w_a=1e-5, target_response=mode))
+        assert ctl.adjoint == (mode == "adjoint")
+        for k in range(3):
+            ctl.step(k)
+        counts = _column_counts(sim, monkeypatch)
+        steps = [ctl.step(k) for k in range(3, 15)]
+        monkeypatch.undo()
+        runs[mode] = (np.array([s.a for s in steps]), np.array([s.state.x for s in steps]), counts)
+    a_direct, x_direct, c_direct = runs["direct"]
+    a_adjoint, x_adjoint, c_adjoint = runs["adjoint"]
+    m = len(model.exciter_names)
+    assert max(c_direct) == m + 2 and max(c_adjoint) == 1 + 1 + 1  # x₀, the row, the predicted shift
+    assert np.abs(a_adjoint - a_direct).max() < 1e-6 * max(np.abs(a_direct).max(), 1e-3)
+    assert a_direct.max() > 0.01  # (the beam moves: the comparison is not between two rests)
+    assert np.abs(x_adjoint - x_direct).max() < 1e-7 * np.abs(x_direct).max()
+
+
+def test_auto_target_response_takes_the_adjoint_for_few_rows_only():
+    from hydrostat.control.controller import ADJOINT_MARGIN
+
+    model = _beam_for_tracking()
+    m = len(model.exciter_names)
+    node = _tip_centre(model)
+    few = Targets.of_nodes([node], axes="xyz"[: m - ADJOINT_MARGIN])
+    many = Targets.of_nodes([node])
+    ref = lambda t: np.zeros(3)  # noqa: E731
+    assert TrackingController(Simulator(model), few, lambda t: ref(t)[: m - ADJOINT_MARGIN]).adjoint
+    assert not TrackingController(Simulator(model), many, ref).adjoint
+    assert not TrackingController(Simulator(model), few, lambda t: ref(t)[: m - ADJOINT_MARGIN],
+                                  settings=ControllerSettings(target_response="direct")).adjoint
+
+
+def test_adjoint_response_is_refused_where_the_full_response_is_needed():
+    from hydrostat.control.horizon import HorizonController
+    from hydrostat.control.stiffness import StiffnessTarget
+    from hydrostat.validate import ParameterError
+
+    model = _beam_for_tracking()
+    node = _tip_centre(model)
+    targets = Targets.of_nodes([node], axes="z")
+    ref = lambda t: np.zeros(1)  # noqa: E731
+    adjoint = ControllerSettings(target_response="adjoint")
+    stiff = [MotionTarget(), L2(1e-5), StiffnessTarget([node], (0, 0, 1), 1.0)]
+    with pytest.raises(HydrostatError, match="target_response='direct'"):
+        TrackingController(Simulator(model), targets, ref, terms=stiff, settings=adjoint)
+    assert not TrackingController(Simulator(model), targets, ref, terms=stiff).adjoint  # auto: direct
+    with pytest.raises(HydrostatError, match="horizon"):
+        HorizonController(Simulator(model), targets, ref, settings=adjoint)
+    with pytest.raises(ParameterError, match="target_response"):
+        ControllerSettings(target_response="adjiont")

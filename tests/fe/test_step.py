@@ -237,3 +237,34 @@ def test_a_caller_that_solves_the_step_itself_keeps_the_constraint_prediction():
         r = library.step(a)
         np.testing.assert_allclose(s.x, r.x, rtol=0, atol=10 * own.settings.volume_tolerance * np.abs(r.x).max())
     assert own.last_step.predicted_shift is not None and own.last_step.shift_solution is not None
+
+
+@pytest.mark.parametrize("solver", ["auto", "superlu-kkt"])
+def test_target_response_by_adjoint_solves_is_the_direct_one(solver):
+    """H_m = (K⁻¹ Jᵀ)ᵀ B_u equals J H_u for any target rows J, since K is symmetric and the activation
+    columns have no constraint part: to rounding with the exact LU of the KKT matrix (superlu-kkt); with
+    the regularised solve (unrefined, relative error ~1e-7 on the beam) within the direct unrefined
+    response's own error of the refined one, up to a factor of 10."""
+    sim, ls = _stepped_beam(solver)
+    n = sim.disc.n
+    J = np.random.default_rng(3).standard_normal((4, n))  # any rows: the identity does not need a selection
+    x0_exact, H_exact = ls.activation_response(refine=True)
+    x0_direct, H_direct = ls.activation_response(refine=False)
+    x0, H_m = ls.target_response(J.T)
+    exact = J @ H_exact[:n]
+    scale, x_scale = np.abs(exact).max(), np.abs(x0_exact).max()
+    if solver == "superlu-kkt":
+        tol, x_tol = 1e-12 * scale, 1e-12 * x_scale  # (measured 7e-15 and 0)
+    else:
+        tol = 10 * np.abs(J @ H_direct[:n] - exact).max()
+        x_tol = 10 * np.abs(x0_direct - x0_exact).max()
+        assert 0 < tol < 1e-5 * scale  # (the unrefined solve is neither exact nor far off)
+    assert H_m.shape == (4, sim.m)
+    assert np.abs(H_m - exact).max() <= tol
+    assert np.abs(x0 - x0_exact).max() <= x_tol
+
+
+def test_target_response_refuses_a_map_of_the_wrong_size():
+    sim, ls = _stepped_beam()
+    with pytest.raises(HydrostatError, match=f"{sim.disc.n} free dofs"):
+        ls.target_response(np.zeros((sim.disc.n + 3, 2)))
