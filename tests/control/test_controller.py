@@ -554,3 +554,28 @@ def test_adjoint_response_is_refused_where_the_full_response_is_needed():
         HorizonController(Simulator(model), targets, ref, settings=adjoint)
     with pytest.raises(ParameterError, match="target_response"):
         ControllerSettings(target_response="adjiont")
+
+
+def test_the_reference_is_read_once_per_time_and_step_and_afresh_each_step():
+    """A step asks for p*(t_k) and p*(t_{k+1}) several times: each is evaluated once; a reference that
+    changes between steps (a target dragged by a user) is read anew at the next step."""
+    model = _beam_for_tracking()
+    node = _tip_centre(model)
+    calls = []
+    offset = [0.0]
+
+    def reference(t):
+        calls.append(t)
+        return model.mesh.nodes[node] + np.array([0.0, 0.0, offset[0]])
+
+    sim = Simulator(model)
+    ctl = TrackingController(sim, Targets.of_nodes([node]), reference, settings=BEAM)
+    first = ctl.step(0)
+    assert len(calls) == len(set(calls)) == 2  # t_0 and t_1
+    offset[0] = 1e-3
+    second = ctl.step(1)
+    assert second.target[2] - first.target[2] == pytest.approx(1e-3, rel=1e-12)
+    h = sim.settings.h
+    assert sorted(calls) == pytest.approx([0.0, h, h, 2 * h])  # t_1 once in each step
+    with pytest.raises(ValueError):
+        second.target[0] = 0.0  # (the values are shared within the step: read-only)
