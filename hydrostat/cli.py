@@ -204,6 +204,9 @@ def cmd_track(args) -> int:
     if args.out:
         _out_dir(args.out)
     horizon = _horizon_settings(args)  # checked before the model is built
+    if horizon is not None and args.target_response == "adjoint":
+        raise HydrostatError("--target-response adjoint gives the first stage's target rows only; the horizon "
+                             "propagates the whole state: use --target-response direct or auto with --horizon")
     task_file = args.task_file or (args.task if (args.task or "").endswith(".toml") else None)
     if task_file is not None:  # markers from a task file (hydrostat.data.taskfile)
         from problems.files import model_and_task

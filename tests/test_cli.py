@@ -114,3 +114,21 @@ def test_track_sto_writes_the_activations_in_opensim_storage_format(tmp_path, ca
     csv = np.genfromtxt(out / "activations.csv", delimiter=",", names=True)
     assert lines[end + 1].split("\t") == list(csv.dtype.names)
     assert np.array_equal(sto, np.column_stack([csv[n] for n in csv.dtype.names]))
+
+
+@pytest.mark.filterwarnings("ignore::hydrostat.output.run.TrackingWarning")
+def test_track_records_the_target_response_and_refuses_an_adjoint_horizon(tmp_path, capsys):
+    """--target-response reaches the controller and the record says which response the run took; with
+    --horizon the adjoint response is refused before the model is built."""
+    out = tmp_path / "run"
+    assert main(["track", "upward-bending", "--model", "beam", "--steps", "3", "--quiet", "--out", str(out),
+                 "--no-figures", "--no-frames", "--target-response", "adjoint"]) == 0
+    settings = json.loads((out / "summary.json").read_text())["settings"]
+    assert settings["controller"]["target_response"] == "adjoint"
+    assert settings["method"]["target_response"] == "adjoint"
+    assert main(["track", "upward-bending", "--model", "beam", "--steps", "3", "--quiet", "--out",
+                 str(tmp_path / "h"), "--horizon", "3", "--target-response", "adjoint"]) == 2
+    assert "--target-response direct" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main(["track", "upward-bending", "--model", "beam", "--target-response", "transpose"])
+    assert e.value.code == 2 and "invalid choice: 'transpose'" in capsys.readouterr().err

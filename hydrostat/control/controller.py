@@ -120,7 +120,6 @@ class ControllerSettings:
                                    "how the target rows' response H_m is computed")
 
 
-
 @dataclass
 class ControlStep:
     """What one controlled step did."""
@@ -262,7 +261,8 @@ class TrackingController:
         state without taking the step.
         """
         sim = self.sim
-        if ls is None:
+        if ls is None:  # (asked outside a step: the reference is read afresh, as a step would)
+            self.reference.clear()
             s0 = sim.state
             ls = sim.linearise(stiffness_activation=s0.a if len(s0.a) == sim.m else np.zeros(sim.m))
         n = sim.disc.n

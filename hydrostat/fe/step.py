@@ -22,12 +22,14 @@ constraint row carries full position-drift correction.)
 """
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from .assembly import Discretisation
+from .blas import one_blas_thread
 from ..errors import HydrostatError, SimulationError
 from .linsolve import make_solver
 
@@ -232,6 +234,7 @@ class LinearisedStep:
         self.rhs0 = rhs if matrix is None else rhs + self._lag_correction()
         self._A = self._rhs_activation = None
         self._responses: dict[bool, tuple[np.ndarray, np.ndarray]] = {}
+        self._target_response: tuple | None = None
         self.predicted_shift: np.ndarray | None = None
         """(c,) the volume shift the constraint iterations are predicted to add to the constraint rows
         (``StepSettings.constraint_predictor``; set by the simulator), or None."""
@@ -365,7 +368,7 @@ class LinearisedStep:
         return cached
 
     def target_response(self, J_free: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        r"""(x₀, H_m = J H_u) by k adjoint solves instead of m: for few target rows (k + 1 < m).
+        r"""(x₀, H_m = J H_u) by k adjoint solves instead of m: for few target rows (k well below m).
 
         ``J_free`` (n, k): the target map's transpose on the free dofs, dense (a
         controller's ``J.T``). The step matrix K is symmetric and the activation
@@ -374,13 +377,17 @@ class LinearisedStep:
 
             H_m = J (K⁻¹)_uu B_u = ((K⁻¹)_uu Jᵀ)ᵀ B_u = Wᵀ B_u,    B_u = h A(q) on the free dofs,
 
-        one back-solve per target row. The solver's regularised inverse is exactly
-        symmetric in its velocity block (:class:`~hydrostat.fe.linsolve.SaddlePoint`:
-        P⁻¹), so W agrees with the direct H_m to the same unrefined accuracy
+        one back-solve per target row. The solver's regularised inverse is symmetric in
+        its velocity block (:class:`~hydrostat.fe.linsolve.SaddlePoint`: P⁻¹; computed, to
+        rounding), so W agrees with the direct H_m to the same unrefined accuracy
         (tests/fe/test_step.py). x₀ and the predicted shift's solution come in the
         same back-solves; the step taken then needs one more (:meth:`step_solution`).
-        Unrefined, as :meth:`activation_response` with ``refine=False``.
+        Unrefined, as :meth:`activation_response` with ``refine=False``; computed once
+        per step and ``J_free`` (the same array).
         """
+        cached = self._target_response
+        if cached is not None and cached[0] is J_free:
+            return cached[1:]
         J_free = np.asarray(J_free, dtype=float)
         disc = self.disc
         if J_free.ndim != 2 or J_free.shape[0] != disc.n:
@@ -397,8 +404,12 @@ class LinearisedStep:
         if shift is not None:
             self._shift_solution = X[:, -1].copy()
         W = X[: disc.n, 1 : 1 + k]
-        H_m = W.T @ self.rhs_activation[: disc.n]
-        return X[:, 0].copy(), H_m
+        with one_blas_thread():  # (k ≤ m − 6: small; two BLAS threads only wait for a busy core)
+            H_m = W.T @ self.rhs_activation[: disc.n]
+        x0 = X[:, 0].copy()
+        x0.flags.writeable = H_m.flags.writeable = False  # shared by every caller of this step
+        self._target_response = (J_free, x0, H_m)
+        return x0, H_m
 
     def step_solution(self, a: np.ndarray) -> np.ndarray:
         """The step's unrefined solution (u⁺, −λ) for activations ``a``, one solve (with the predicted
@@ -669,7 +680,9 @@ class Simulator:
         """
         good = self.state.copy()
         try:
-            with np.errstate(divide="raise", over="raise", invalid="raise"):
+            # (a lagged run's worker takes the second core: numpy's BLAS keeps to one, hydrostat.fe.blas)
+            blas = one_blas_thread() if self.settings.step_matrix == "lagged" else contextlib.nullcontext()
+            with np.errstate(divide="raise", over="raise", invalid="raise"), blas:
                 ls, sol, a = solve()
                 rhs = ls.rhs0 + ls.rhs_activation @ a if self.m else ls.rhs0.copy()
                 shift = None

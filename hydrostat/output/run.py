@@ -598,11 +598,29 @@ def _diff(a, b, prefix: str = "") -> list[tuple[str, object, object]]:
     return [] if a == b else [(prefix, a, b)]
 
 
+#: settings added after runs were first recorded: (section, key, applies to a stored section, the value a
+#: run recorded before behaved as), filled in before the comparison so that such a run still resumes
+ADDED_SETTINGS = (
+    ("controller", "target_response", lambda section: True, "auto"),
+    ("method", "target_response", lambda section: section.get("method") == "local", "direct"),
+)
+
+
+def _with_added_settings(stored: dict) -> dict:
+    """``stored`` with :data:`ADDED_SETTINGS` that it lacks, at the value its run behaved as."""
+    out = dict(stored)
+    for section, key, applies, value in ADDED_SETTINGS:
+        part = out.get(section)
+        if isinstance(part, dict) and key not in part and applies(part):
+            out[section] = {**part, key: value}
+    return out
+
+
 def _compare_settings(record: RunRecord, now: dict, override: bool) -> None:
     """Refuse to resume with settings that differ from the run's (all keys, generically)."""
     from .provenance import refuse_differences
 
-    stored = {k: v for k, v in record.settings.items() if k != "overrides"}
+    stored = _with_added_settings({k: v for k, v in record.settings.items() if k != "overrides"})
     refuse_differences(stored.get("provenance"), now.get("provenance", {}), "resume")
     diffs = _diff(stored, now)
     if not diffs:

@@ -491,7 +491,8 @@ def _column_counts(sim, monkeypatch):
     return counts
 
 
-def test_adjoint_response_tracks_as_the_direct_one_with_k_back_solves(monkeypatch):
+@pytest.mark.parametrize("step_matrix", ["current", "lagged"])
+def test_adjoint_response_tracks_as_the_direct_one_with_k_back_solves(monkeypatch, step_matrix):
     """One target row (the tip centre's z) and 7 activations: the adjoint response solves x₀ and the row
     (2 columns, with the predicted shift 3) and then the step taken (1), where the direct one solves m + 1;
     the runs differ by what the unrefined responses' ~1e-7 relative error moves: the activations (measured
@@ -503,7 +504,7 @@ def test_adjoint_response_tracks_as_the_direct_one_with_k_back_solves(monkeypatc
     reference = lambda t: np.asarray(task.position(t)).mean(axis=-2)[2:3]  # noqa: E731
     runs = {}
     for mode in ("direct", "adjoint"):
-        sim = Simulator(model)
+        sim = Simulator(model, StepSettings(step_matrix=step_matrix))
         ctl = TrackingController(sim, targets, reference, settings=ControllerSettings(w_a=1e-5, target_response=mode))
         assert ctl.adjoint == (mode == "adjoint")
         for k in range(3):
@@ -519,6 +520,29 @@ def test_adjoint_response_tracks_as_the_direct_one_with_k_back_solves(monkeypatc
     assert np.abs(a_adjoint - a_direct).max() < 1e-6 * max(np.abs(a_direct).max(), 1e-3)
     assert a_direct.max() > 0.01  # (the beam moves: the comparison is not between two rests)
     assert np.abs(x_adjoint - x_direct).max() < 1e-7 * np.abs(x_direct).max()
+
+
+def test_the_adjoint_step_taken_is_the_direct_response_at_the_chosen_activations():
+    """Before the finish refines it, the adjoint path's step (one solve at the chosen a) is x₀ + H a of the
+    direct response, to the unrefined solves' accuracy; its prediction J_m u⁺ too."""
+    model = _beam_for_tracking()
+    task = get_task("upward-bending", model)
+    node = _tip_centre(model)
+    reference = lambda t: np.asarray(task.position(t)).mean(axis=-2)[2:3]  # noqa: E731
+    sim = Simulator(model)
+    ctl = TrackingController(sim, Targets.of_nodes([node], axes="z"), reference,
+                             settings=ControllerSettings(w_a=1e-5, target_response="adjoint"))
+    for k in range(4):
+        ctl.step(k)
+    a_prev = sim.state.a
+    ls = sim.linearise(stiffness_activation=a_prev)
+    qp, x, predicted, _ = ctl._choose(ls, a_prev, 4)
+    x0, H = ls.activation_response(refine=False)
+    direct = x0 + H @ qp.a
+    assert qp.a.max() > 0.01
+    assert np.abs(x - direct).max() <= 1e-6 * np.abs(direct).max()
+    J_u = ctl.J @ direct[: sim.disc.n]
+    assert np.abs(predicted - J_u).max() <= 1e-6 * np.abs(J_u).max()
 
 
 def test_auto_target_response_takes_the_adjoint_for_few_rows_only():

@@ -268,3 +268,22 @@ def test_target_response_refuses_a_map_of_the_wrong_size():
     sim, ls = _stepped_beam()
     with pytest.raises(HydrostatError, match=f"{sim.disc.n} free dofs"):
         ls.target_response(np.zeros((sim.disc.n + 3, 2)))
+
+
+def test_target_response_solves_the_predicted_shift_in_the_same_back_solves():
+    """With a constraint prediction (from the third step on) the adjoint response's back-solves give the
+    shift's solution too, as the column solved on its own does (to the unrefined solves' accuracy: their
+    rounding depends on the columns solved together, amplified by the regularisation)."""
+    sim = Simulator(beam(divisions=(4, 2, 2)))
+    for _ in range(3):
+        sim.step(np.full(sim.m, 0.3))
+    ls = sim.linearise()
+    assert ls.predicted_shift is not None and ls.shift_solution is None
+    Jt = np.random.default_rng(5).standard_normal((3, sim.disc.n)).T
+    first = ls.target_response(Jt)
+    column = np.zeros(sim.disc.kkt_size)
+    column[sim.disc.n:] = ls.predicted_shift
+    alone = ls.solver.solve(column, refine=False)
+    assert ls.shift_solution is not None
+    assert np.abs(ls.shift_solution - alone).max() <= 1e-6 * np.abs(alone).max()
+    assert ls.target_response(Jt)[1] is first[1]  # (once per step and map)

@@ -1,0 +1,59 @@
+"""numpy's BLAS on one thread where a step's own threads already take the cores.
+
+OpenBLAS (numpy's and scipy's BLAS from the wheels) splits any product above ~2.6e5 multiply–adds, and
+matrix–vector products above ~9e3, over every core, and its threads spin for a while after each call.
+On two cores the second BLAS thread then takes the core that a lagged run's factorisation worker is
+using, and the product waits for it. Measured beside a busy core: the adjoint response's 15 × 2493 by
+2493 × 22 product took 88 ms with two BLAS threads, where a 3 × 2493 by 2493 × 11 one, which OpenBLAS
+keeps on one thread, took 0.05 ms. So a lagged run's step (:meth:`~hydrostat.fe.step.Simulator.guarded`)
+and the adjoint response's product (small by construction) run numpy's BLAS on one thread; a step with
+the current matrix, whose second core is free, and the receding horizon's larger condensing products
+keep OpenBLAS's own count.
+
+:func:`one_blas_thread` sets the count of every OpenBLAS library loaded (found by threadpoolctl, whatever
+its build calls it) to one and restores it after. The count is process-wide (OpenBLAS's pthreads build):
+other threads' numpy products run on one thread meanwhile too. A numpy linked to MKL is left alone
+(PARDISO sets MKL's count per call, thread-locally). Without threadpoolctl the context does nothing.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+
+_LIBRARIES: dict[int, list] = {}
+
+
+def _openblas() -> list:
+    """threadpoolctl's controllers of the OpenBLAS libraries loaded in this process (found once per process)."""
+    pid = os.getpid()
+    if pid not in _LIBRARIES:
+        try:
+            from threadpoolctl import ThreadpoolController
+        except ImportError:  # (an environment installed before it was a dependency)
+            found = []
+        else:
+            found = list(ThreadpoolController().select(internal_api="openblas").lib_controllers)
+        _LIBRARIES.clear()
+        _LIBRARIES[pid] = found
+    return _LIBRARIES[pid]
+
+
+@contextlib.contextmanager
+def _limited(libraries: list, counts: list[int]):
+    for lib in libraries:
+        lib.set_num_threads(1)
+    try:
+        yield
+    finally:
+        for lib, n in zip(libraries, counts):
+            lib.set_num_threads(n)
+
+
+def one_blas_thread():
+    """A context in which OpenBLAS runs on one thread (``contextlib.nullcontext()`` where it already does,
+    or is absent)."""
+    libraries = _openblas()
+    counts = [lib.get_num_threads() for lib in libraries]
+    if all(n == 1 for n in counts):
+        return contextlib.nullcontext()
+    return _limited(libraries, counts)
