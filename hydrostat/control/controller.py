@@ -60,11 +60,12 @@ TARGET_RESPONSES = ("auto", "direct", "adjoint")
 
 #: with ``target_response = 'auto'`` the adjoint response is taken when k ≤ m − ADJOINT_MARGIN. It solves
 #: k + 1 columns (and the predicted shift's) and then the step taken, one column more in a call of its own;
-#: the direct one m + 1 columns in one call. Measured in the loop on the 740-hex tongue (lagged matrix, one
-#: thread beside the worker's factorisation; medians per call): 1 column 0.4–0.6 ms, 5 columns 1.8–2.1,
-#: 8 columns 2.2–2.5, 11 columns 2.9–3.0, 13 columns 3.0–3.2. With 11 activations one target point (k = 3)
-#: gains ~0.5 ms a step, two points (k = 6) break even, three (k = 9) lose.
-ADJOINT_MARGIN = 6
+#: the direct one m + 1 columns in one call. On the 740-hex tongue with the lagged matrix (one thread beside
+#: the worker's factorisation), per call in the loop: 1 column 0.4–0.6 ms, 5 columns 1.8–2.1, 8 columns
+#: 2.2–2.5, 11 columns 2.9–3.0, 13 columns 3.0–3.2. Per controlled step (results/target_response/, medians
+#: of 4 interleaved runs): with 22 activations the adjoint response gains 3.0, 3.2 and 2.1 ms at k = 3, 6
+#: and 9 and loses 0.6 ms at k = 15; with 11 it gains 0.3 ms at k = 3 and loses from k = 9 on.
+ADJOINT_MARGIN = 8
 
 
 @dataclass(frozen=True)
@@ -90,8 +91,8 @@ class ControllerSettings:
     """How H_m = J_m H_u is computed each step: ``direct`` solves the m activation columns (H_u for every
     unknown, then J_m H_u), ``adjoint`` the k target rows (H_m = Wᵀ B_u with W = K⁻¹ J_mᵀ, the step matrix
     being symmetric; :meth:`~hydrostat.fe.step.LinearisedStep.target_response`) and then the step taken
-    with one more back-solve; ``auto`` takes ``adjoint`` when k ≤ m − 6 (:data:`ADJOINT_MARGIN`; e.g. one
-    target point with 11 activations, up to five with 22) and no term needs the full response (a stiffness
+    with one more back-solve; ``auto`` takes ``adjoint`` when k ≤ m − 8 (:data:`ADJOINT_MARGIN`; one target
+    point with 11 activations, up to four with 22) and no term needs the full response (a stiffness
     target's step data), else ``direct``. Both agree to the unrefined solve's accuracy (~2e-7 relative on
     the 740-hex tongue); the step taken is refined either way. A horizon always takes ``direct``."""
 

@@ -404,7 +404,7 @@ class LinearisedStep:
         if shift is not None:
             self._shift_solution = X[:, -1].copy()
         W = X[: disc.n, 1 : 1 + k]
-        with one_blas_thread():  # (k ≤ m − 6: small; two BLAS threads only wait for a busy core)
+        with one_blas_thread():  # (few rows: a small product, which two BLAS threads only slow down)
             H_m = W.T @ self.rhs_activation[: disc.n]
         x0 = X[:, 0].copy()
         x0.flags.writeable = H_m.flags.writeable = False  # shared by every caller of this step

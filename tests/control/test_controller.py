@@ -546,18 +546,21 @@ def test_the_adjoint_step_taken_is_the_direct_response_at_the_chosen_activations
 
 
 def test_auto_target_response_takes_the_adjoint_for_few_rows_only():
+    """The built-in tongue's 11 activations: k = m − ADJOINT_MARGIN = 3 rows (one point) take the adjoint
+    response, 4 rows the direct one; 'direct' is kept as asked."""
     from hydrostat.control.controller import ADJOINT_MARGIN
+    from problems import get_model_with_exciters
 
-    model = _beam_for_tracking()
-    m = len(model.exciter_names)
-    node = _tip_centre(model)
-    few = Targets.of_nodes([node], axes="xyz"[: m - ADJOINT_MARGIN])
-    many = Targets.of_nodes([node])
-    ref = lambda t: np.zeros(3)  # noqa: E731
-    assert TrackingController(Simulator(model), few, lambda t: ref(t)[: m - ADJOINT_MARGIN]).adjoint
-    assert not TrackingController(Simulator(model), many, ref).adjoint
-    assert not TrackingController(Simulator(model), few, lambda t: ref(t)[: m - ADJOINT_MARGIN],
-                                  settings=ControllerSettings(target_response="direct")).adjoint
+    sim = Simulator(get_model_with_exciters("tongue", "bilateral"))
+    k = sim.m - ADJOINT_MARGIN
+    assert k == 3
+
+    def controller(targets, **kw):
+        return TrackingController(sim, targets, lambda t: np.zeros(len(targets.labels)), **kw)
+
+    assert controller(Targets.of_nodes([0])).adjoint
+    assert not controller(Targets.of_nodes([0, 1], axes="xy")).adjoint
+    assert not controller(Targets.of_nodes([0]), settings=ControllerSettings(target_response="direct")).adjoint
 
 
 def test_adjoint_response_is_refused_where_the_full_response_is_needed():

@@ -32,7 +32,7 @@ def test_the_methods_are_compared_on_runs_that_move_and_agree(beam_run):
     _, r = beam_run
     for c in r["cases"]:
         d = c["adjoint_vs_direct"]
-        assert c["auto"] == "direct"  # the beam's 7 activations: 3 rows is not few enough (k ≤ m − 6)
+        assert c["auto"] == "direct"  # the beam's 7 activations: 3 rows is not few enough (k ≤ m − 8)
         assert d["activation_peak"] > 1e-4  # (measured 2e-3 after 5 steps)
         assert 0 <= d["activation_max"] < 1e-6 * d["activation_peak"]
 
