@@ -99,18 +99,22 @@ def model_and_named_task(name: str, task_name: str, artisynth_dir: str | None = 
     return model, get_task(task_name, model, data_dir=artisynth_dir if name == "artisynth" else None)
 
 
-def add_model_arguments(parser, tasks) -> None:
-    """A study's --artisynth, --model and --tasks (read back by :func:`chosen_model`)."""
+def study_parser(doc: str, tasks):
+    """A study's argument parser (described by its docstring's first line) with --artisynth, --model and
+    --tasks, read back by :func:`chosen_model`."""
+    import argparse
     import os
 
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
     parser.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
     parser.add_argument("--model", default=None, choices=("artisynth", "tongue", "beam"),
                         help="artisynth (default when its data are given), tongue or beam")
     parser.add_argument("--tasks", nargs="+", default=list(tasks), choices=tasks)
+    return parser
 
 
 def chosen_model(parser, args) -> str:
-    """The model a study's arguments ask for (:func:`add_model_arguments`); a parser error when it is the
+    """The model a study's arguments ask for (:func:`study_parser`); a parser error when it is the
     ArtiSynth tongue and its data are not given."""
     model = args.model or ("artisynth" if args.artisynth else "tongue")
     if model == "artisynth" and not args.artisynth:

@@ -27,7 +27,6 @@ python studies/lagged_step.py --redraw    # the figure again from the JSON
 """
 from __future__ import annotations
 
-import argparse
 import os
 import warnings
 from pathlib import Path
@@ -40,7 +39,7 @@ from hydrostat.fe.assembly import Discretisation
 from hydrostat.fe.step import Simulator, State, StepSettings
 from hydrostat.output.io import write_json
 from hydrostat.output.provenance import machine
-from problems import add_model_arguments, chosen_model
+from problems import chosen_model, study_parser
 
 TASKS = ("protrusion", "upward-bending", "left-lateral-bending")
 OUT = Path(__file__).resolve().parents[1] / "results" / "lagged_step"
@@ -192,8 +191,7 @@ def figure(results: list[dict], path: Path) -> None:
 
 
 def main(argv=None) -> list[dict]:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_model_arguments(p, TASKS)
+    p = study_parser(__doc__, TASKS)
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--reps", type=int, default=2)
     p.add_argument("--out", type=Path, default=OUT)

@@ -22,7 +22,6 @@ python studies/target_response.py [--artisynth PATH] [--model artisynth|tongue|b
 """
 from __future__ import annotations
 
-import argparse
 import os
 import warnings
 from pathlib import Path
@@ -36,7 +35,7 @@ from hydrostat.fe.assembly import Discretisation
 from hydrostat.fe.step import Simulator, StepSettings
 from hydrostat.output.io import write_json
 from hydrostat.output.provenance import machine
-from problems import add_model_arguments, chosen_model, model_and_named_task
+from problems import chosen_model, model_and_named_task, study_parser
 
 TASKS = ("protrusion", "left-lateral-bending")
 METHODS = ("direct", "adjoint")
@@ -131,8 +130,7 @@ def figure(results: list[dict], path: Path) -> None:
 
 
 def main(argv=None) -> list[dict]:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_model_arguments(p, TASKS)
+    p = study_parser(__doc__, TASKS)
     p.add_argument("--points", nargs="+", type=int, default=[1, 2, 3, 5, 14],
                    help="numbers of target points (the task's first tip nodes), each ≥ 1")
     p.add_argument("--steps", type=int, default=40, help="controlled steps per run (≥ 3)")
