@@ -47,6 +47,11 @@ def _limited(libraries: list, counts: list[int]):
     finally:
         for lib, n in zip(libraries, counts):
             lib.set_num_threads(n)
+            # threadpoolctl ≥ 3.6 lets only the thread that last set the count set it again until released:
+            # released here, a lagged run in another Python thread (a threaded dask worker) can set it too
+            release = getattr(lib, "clear_controlling_thread", None)
+            if release is not None:
+                release()
 
 
 def one_blas_thread():

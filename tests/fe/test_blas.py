@@ -57,3 +57,17 @@ def test_the_count_is_restored_when_a_step_fails(two_blas_threads):
 def test_one_thread_already_is_left_alone():
     with threadpool_limits(limits=1, user_api="blas"):
         assert isinstance(one_blas_thread(), contextlib.nullcontext)
+
+
+def test_a_lagged_step_in_another_thread_limits_blas_too(two_blas_threads):
+    """A step run from a second Python thread (a threaded dask worker) after one from this thread still gets
+    one BLAS thread: the limit is released after each step, not kept by the first thread that set it."""
+    import threading
+
+    _counts_inside_a_step("lagged")
+    seen = []
+    worker = threading.Thread(target=lambda: seen.append(_counts_inside_a_step("lagged")))
+    worker.start()
+    worker.join()
+    assert seen and all(n == 1 for n in seen[0])
+    assert all(n == 2 for n in _openblas_threads())
