@@ -271,6 +271,11 @@ def cmd_track(args) -> int:
 
         print(format_profile(record.timings))
         print(f"step matrix solver: {sim.solver.describe()}")
+        response = (record.settings.get("method") or {}).get("target_response")
+        if response is not None:
+            k, m = len(record.target_labels), len(record.exciter_names)
+            columns = f"{k} + 1 columns, then the step's" if response == "adjoint" else f"{m} + 1 columns"
+            print(f"target response: {response} (k = {k} target rows, m = {m} activations: {columns})")
     return status
 
 

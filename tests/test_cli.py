@@ -82,6 +82,11 @@ def test_track_profile_prints_the_phase_medians(tmp_path, capsys):
 
     if "pardiso" in linsolve.available():
         assert "PARDISO" in solver_line and "ordering: " in solver_line and "Mflop" in solver_line
+    # and which target response the run took (the beam's tip face, 25 nodes: the direct one)
+    response_line = next(ln for ln in text.splitlines() if ln.startswith("target response: "))
+    k = len(RunRecord.load(out).target_labels)
+    assert k == 75 and response_line == \
+        f"target response: direct (k = {k} target rows, m = 7 activations: 7 + 1 columns)"
 
 
 def test_track_unknown_task_lists_the_valid_ones(capsys):
@@ -122,7 +127,9 @@ def test_track_records_the_target_response_and_refuses_an_adjoint_horizon(tmp_pa
     --horizon the adjoint response is refused before the model is built."""
     out = tmp_path / "run"
     assert main(["track", "upward-bending", "--model", "beam", "--steps", "3", "--quiet", "--out", str(out),
-                 "--no-figures", "--no-frames", "--target-response", "adjoint"]) == 0
+                 "--no-figures", "--no-frames", "--target-response", "adjoint", "--profile"]) == 0
+    assert "target response: adjoint (k = 75 target rows, m = 7 activations: 75 + 1 columns, then the step's)" \
+        in capsys.readouterr().out
     settings = json.loads((out / "summary.json").read_text())["settings"]
     assert settings["controller"]["target_response"] == "adjoint"
     assert settings["method"]["target_response"] == "adjoint"
