@@ -1,11 +1,13 @@
 """numpy's BLAS on one thread where a step's own threads already take the cores.
 
-OpenBLAS (numpy's and scipy's BLAS from the wheels) splits any product above ~2.6e5 multiply–adds, and
-matrix–vector products above ~9e3, over every core, and its threads spin for a while after each call.
-On two cores the second BLAS thread then takes the core that a lagged run's factorisation worker is
-using, and the product waits for it. Measured beside a busy core: the adjoint response's 15 × 2493 by
-2493 × 22 product took 88 ms with two BLAS threads, where a 3 × 2493 by 2493 × 11 one, which OpenBLAS
-keeps on one thread, took 0.05 ms. So a lagged run's step (:meth:`~hydrostat.fe.step.Simulator.guarded`)
+OpenBLAS (numpy's and scipy's BLAS from the wheels) splits a matrix product above ~2.6e5 multiply–adds
+over every core, and its threads spin for a while after each call. On two cores the second BLAS thread
+then takes the core that a lagged run's factorisation worker is using, and the product waits for it.
+Measured beside a busy core: the adjoint response's 15 × 2493 by 2493 × 22 product took 88 ms with two
+BLAS threads, where a 3 × 2493 by 2493 × 11 one, which OpenBLAS keeps on one thread, took 0.05 ms; in the
+loop (22 activations, 5 target points, lagged, interleaved) the step took 50.7 against 27.8 ms, its QP and
+finish slowed by the spinning thread too. (The step's matrix–vector products, e.g. 3233 × 11, run on one
+thread anyway.) So a lagged run's step (:meth:`~hydrostat.fe.step.Simulator.guarded`)
 and the adjoint response's product (small by construction) run numpy's BLAS on one thread; a step with
 the current matrix, whose second core is free, and the receding horizon's larger condensing products
 keep OpenBLAS's own count.
