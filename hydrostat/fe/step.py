@@ -356,13 +356,7 @@ class LinearisedStep:
         """
         cached = self._responses.get(refine)
         if cached is None:
-            columns = [self.rhs0, self.rhs_activation]
-            shift = self._shift_column() if self._shift_solution is None else None
-            if shift is not None:  # the finish's predicted start, in the same back-solves
-                columns.append(shift)
-            X = self.solve(np.column_stack(columns), refine)
-            if shift is not None:
-                self._shift_solution, X = X[:, -1].copy(), X[:, :-1]
+            X = self._solve_with_shift([self.rhs0, self.rhs_activation], refine)
             X.flags.writeable = False  # shared by every caller of this step (controller, horizon, terms)
             cached = self._responses[refine] = (X[:, 0], X[:, 1:])
         return cached
@@ -393,17 +387,10 @@ class LinearisedStep:
         if J_free.ndim != 2 or J_free.shape[0] != disc.n:
             raise HydrostatError(f"the target map has shape {J_free.shape}; the step has {disc.n} free dofs "
                                  "(pass J.T on the free dofs, (n, k))")
-        k = J_free.shape[1]
-        shift = self._shift_column() if self._shift_solution is None else None
-        B = np.zeros((disc.kkt_size, 1 + k + (shift is not None)), order="F")
-        B[:, 0] = self.rhs0
-        B[: disc.n, 1 : 1 + k] = J_free
-        if shift is not None:
-            B[:, -1] = shift
-        X = self.solve(B, refine=False)
-        if shift is not None:
-            self._shift_solution = X[:, -1].copy()
-        W = X[: disc.n, 1 : 1 + k]
+        rows = np.zeros((disc.kkt_size, J_free.shape[1]))
+        rows[: disc.n] = J_free
+        X = self._solve_with_shift([self.rhs0, rows], refine=False)
+        W = X[: disc.n, 1:]
         with one_blas_thread():  # (few rows: a small product, which two BLAS threads only slow down)
             H_m = W.T @ self.rhs_activation[: disc.n]
         x0 = X[:, 0].copy()
@@ -414,12 +401,18 @@ class LinearisedStep:
     def step_solution(self, a: np.ndarray) -> np.ndarray:
         """The step's unrefined solution (u⁺, −λ) for activations ``a``, one solve (with the predicted
         shift's in the same back-solves): what :meth:`Simulator.guarded` finishes."""
+        return self._solve_with_shift([self.rhs(a)], refine=False)[:, 0]
+
+    def _solve_with_shift(self, columns: list[np.ndarray], refine: bool) -> np.ndarray:
+        """The step's solution for ``columns`` (vectors or blocks, side by side), with the predicted shift's
+        column in the same back-solves when no solve of this step gave it yet (kept as
+        :attr:`shift_solution`: the finish's predicted start)."""
         shift = self._shift_column() if self._shift_solution is None else None
         if shift is None:
-            return self.solve(self.rhs(a), refine=False)
-        X = self.solve(np.column_stack([self.rhs(a), shift]), refine=False)
-        self._shift_solution = X[:, 1].copy()
-        return X[:, 0]
+            return self.solve(np.column_stack(columns), refine)
+        X = self.solve(np.column_stack([*columns, shift]), refine)
+        self._shift_solution = X[:, -1].copy()
+        return X[:, :-1]
 
     def _shift_column(self) -> np.ndarray | None:
         if self.predicted_shift is None:
