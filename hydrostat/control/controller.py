@@ -15,8 +15,9 @@ the activation problem of the terms (default: the paper's
 taken with the solution u₀ + H_u a — no second factorisation.
 
 With few target rows (k well below m: one target point, as when a user drags a single target) H_m
-comes from k adjoint solves instead, H_m = (K⁻¹ J_mᵀ)ᵀ B_u for the symmetric step matrix K and the
-activation columns B_u = h A(q), and the step taken from one more solve for the chosen a
+comes from k adjoint solves instead, H_m = Wᵀ B_u with W the velocity rows of K⁻¹ [J_mᵀ; 0] for the
+symmetric step matrix K and the activation columns B_u = h A(q), and the step taken from one more solve
+for the chosen a
 (``ControllerSettings.target_response``).
 
 Target velocity over the step [t_k, t_k + h] (:meth:`TrackingController.step_velocity`):
@@ -63,8 +64,9 @@ TARGET_RESPONSES = ("auto", "direct", "adjoint")
 #: the direct one m + 1 columns in one call. On the 740-hex tongue with the lagged matrix (one thread beside
 #: the worker's factorisation), per call in the loop: 1 column 0.4–0.6 ms, 5 columns 1.8–2.1, 8 columns
 #: 2.2–2.5, 11 columns 2.9–3.0, 13 columns 3.0–3.2. Per controlled step (results/target_response/, medians
-#: of 4 interleaved runs): with 22 activations the adjoint response gains 3.0, 3.2 and 2.1 ms at k = 3, 6
-#: and 9 and loses 0.6 ms at k = 15; with 11 it gains 0.3 ms at k = 3 and loses from k = 9 on.
+#: of 4 interleaved runs, two runs of the study): with 22 activations the adjoint response gains 2.5–3.0
+#: and 3.2 ms at k = 3 and 6, −0.4 to 2.1 ms at k = 9, and loses 0.6–2.0 ms at k = 15; with 11 it gains
+#: 0.3–1.9 ms at k = 3 and gives no reliable gain from k = 6 on.
 ADJOINT_MARGIN = 8
 
 
@@ -89,8 +91,8 @@ class ControllerSettings:
     """Solvers tried in order when ``solver`` fails (each failure is logged)."""
     target_response: str = "auto"
     """How H_m = J_m H_u is computed each step: ``direct`` solves the m activation columns (H_u for every
-    unknown, then J_m H_u), ``adjoint`` the k target rows (H_m = Wᵀ B_u with W = K⁻¹ J_mᵀ, the step matrix
-    being symmetric; :meth:`~hydrostat.fe.step.LinearisedStep.target_response`) and then the step taken
+    unknown, then J_m H_u), ``adjoint`` the k target rows (H_m = Wᵀ B_u with W the velocity rows of
+    K⁻¹ [J_mᵀ; 0], the step matrix being symmetric; :meth:`~hydrostat.fe.step.LinearisedStep.target_response`) and then the step taken
     with one more back-solve; ``auto`` takes ``adjoint`` when k ≤ m − 8 (:data:`ADJOINT_MARGIN`; one target
     point with 11 activations, up to four with 22) and no term needs the full response (a stiffness
     target's step data), else ``direct``. Both agree to the unrefined solve's accuracy (~2e-7 relative on
