@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import warnings
 from typing import NamedTuple
 
 import numpy as np
@@ -199,6 +200,7 @@ class PardisoCholesky(SPDSolver):
         import pypardiso
 
         self.ps = pypardiso.PyPardisoSolver(mtype=mtype)
+        _check_pypardiso(pypardiso, self.ps)
         # pypardiso finds MKL by a recursive search of the Python prefix on every new solver (0.5–1 s);
         # its own variable names the library found, so every later solver of this process skips the search
         os.environ.setdefault("PYPARDISO_MKL_RT", self.ps.libmkl._name)
@@ -643,6 +645,38 @@ def _penalty_plan(A: sp.csc_matrix, n: int) -> dict:
                 g_pos=g_pos, g_row=g_row, g_col=g_col, diag=diag_pos)
 
 
+#: what :class:`PardisoCholesky` uses of pypardiso beyond its public solve: the MKL library it loaded, its
+#: ctypes binding of ``pardiso`` with the handle's element type, and the handle, iparm and perm arrays that
+#: binding is called with (:meth:`PardisoCholesky._phase`, :meth:`PardisoCholesky._set_parameters`).
+#: pypardiso 0.4.6–0.4.7 have them; pyproject.toml keeps pypardiso below 0.5 for that reason.
+PYPARDISO_INTERNALS = ("libmkl", "_mkl_pardiso", "_pt_type", "pt", "iparm", "perm", "mtype", "msglvl",
+                       "free_memory")
+
+
+class PardisoInterfaceError(HydrostatError):
+    """The installed pypardiso lacks the internals :class:`PardisoCholesky` calls."""
+
+
+class SolverFallbackWarning(UserWarning):
+    """``linear_solver='auto'`` could not use PARDISO although pypardiso is installed, and uses SuperLU."""
+
+
+def _check_pypardiso(module, solver) -> None:
+    """Raise :class:`PardisoInterfaceError` when ``solver`` (a new ``PyPardisoSolver``) or ``module`` lacks
+    what :class:`PardisoCholesky` calls: a pypardiso release that renamed its internals would otherwise
+    fail deep inside the first factorisation with an AttributeError."""
+    missing = [name for name in PYPARDISO_INTERNALS if not hasattr(solver, name)]
+    wrapper = getattr(module, "pardiso_wrapper", None)
+    if wrapper is None or not hasattr(wrapper, "PyPardisoError"):
+        missing.append("pardiso_wrapper.PyPardisoError")
+    if missing:
+        version = getattr(module, "__version__", "of unknown version")
+        raise PardisoInterfaceError(
+            f"pypardiso {version} lacks what hydrostat's PARDISO solver calls ({', '.join(missing)}); "
+            "install a version it was written for (pip install 'pypardiso>=0.4.6,<0.5') or choose "
+            "linear_solver='superlu' (--linear-solver superlu)")
+
+
 def _has_pardiso() -> bool:
     try:
         import pypardiso  # noqa: F401
@@ -666,11 +700,13 @@ def make_solver(name: str = "auto", n: int | None = None, threads: int | None = 
     (:class:`PardisoCholesky`; None: by the matrix's size); the other solvers
     run on one thread.
     """
-    if name == "auto":
+    automatic = name == "auto"
+    if automatic:
         name = "pardiso" if _has_pardiso() else "superlu"
     if name in ("pardiso", "superlu"):
         if n is None:
             raise HydrostatError(f"solver {name!r} needs the size n of the KKT matrix's H block")
+        inner = None
         if name == "pardiso":
             try:
                 inner = PardisoCholesky(threads)
@@ -678,9 +714,12 @@ def make_solver(name: str = "auto", n: int | None = None, threads: int | None = 
                 raise HydrostatError(
                     "solver 'pardiso' needs the package pypardiso (pip install pypardiso); "
                     "use linear_solver='superlu' instead") from e
-        else:
-            inner = SuperLUCholesky()
-        return SaddlePoint(n, inner)
+            except PardisoInterfaceError as e:
+                if not automatic:
+                    raise
+                # 'auto' still runs, on the slower solver, and says why
+                warnings.warn(f"linear_solver='auto' uses SuperLU: {e}", SolverFallbackWarning, stacklevel=2)
+        return SaddlePoint(n, inner or SuperLUCholesky())
     if name == "superlu-kkt":
         return SuperLU()
     if name in ("mumps", "ldl", "csparse", "qr"):

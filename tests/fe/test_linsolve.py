@@ -159,6 +159,47 @@ def test_missing_pardiso_says_what_to_use_instead(monkeypatch):
 
 
 @pytest.mark.skipif("pardiso" not in SOLVERS, reason="pypardiso is not installed")
+@pytest.mark.parametrize("missing", ["_mkl_pardiso", "iparm", "PyPardisoError"])
+def test_a_pypardiso_without_the_internals_hydrostat_calls_is_refused_by_name(monkeypatch, missing):
+    """hydrostat calls pypardiso's ctypes binding of MKL itself (linsolve.PYPARDISO_INTERNALS): a release that
+    renamed those would fail inside the first factorisation. 'pardiso' refuses it naming what is missing and
+    what to install or choose instead; 'auto' runs on SuperLU and says why."""
+    import warnings
+
+    import pypardiso
+    from pypardiso import pardiso_wrapper
+
+    from hydrostat.fe.linsolve import PardisoInterfaceError, SolverFallbackWarning
+
+    if missing == "PyPardisoError":
+        monkeypatch.delattr(pardiso_wrapper, "PyPardisoError")
+    else:
+        real = pypardiso.PyPardisoSolver.__init__
+
+        def renamed(self, *a, **kw):
+            real(self, *a, **kw)
+            delattr(self, missing)
+
+        monkeypatch.setattr(pypardiso.PyPardisoSolver, "__init__", renamed)
+    with pytest.raises(PardisoInterfaceError, match=rf"{missing}.*pypardiso>=0.4.6,<0.5.*superlu"):
+        make_solver("pardiso", n=3)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        solver = make_solver("auto", n=3)
+    assert solver.name == "superlu"
+    assert [w.category for w in caught] == [SolverFallbackWarning]
+    assert missing in str(caught[0].message)
+
+
+def test_the_installed_pypardiso_has_every_internal_hydrostat_calls():
+    """The pin in pyproject.toml keeps pypardiso where these exist; this fails on a release that moved them."""
+    pypardiso = pytest.importorskip("pypardiso", reason="pypardiso is not installed")
+    from hydrostat.fe.linsolve import _check_pypardiso
+
+    _check_pypardiso(pypardiso, pypardiso.PyPardisoSolver())
+
+
+@pytest.mark.skipif("pardiso" not in SOLVERS, reason="pypardiso is not installed")
 def test_pardiso_does_no_inner_refinement_on_the_spd_system(rng):
     """SaddlePoint refines against the true KKT matrix, so PARDISO's own refinement steps (MKL's default
     of two) would only triple each solve's triangular passes: iparm(7), the steps it performed, stays 0,
