@@ -16,6 +16,9 @@ over the run (first step excluded: one-off symbolic analysis) of
   controller/forward ratio: 386/104 = 3.7 with 11 and 643/104 = 6.2 with 22
   activations; the ideal is the cost of m + 1 back-solves, far below 1);
 - ``realtime_factor``: total_ms / 10 ms (below 1 is faster than real time);
+- ``total_ms_p95``, ``total_ms_max`` and ``late_step_share``: a run's 95th percentile and slowest
+  controlled step, and the share of its steps slower than the 10 ms time step (first step excluded; a row
+  holds the medians over its runs): what a paced, interactive loop meets beyond the median;
 - ``factorisation_ms``: one numeric factorisation of the last step's matrix by the step's own path, into
   a default solver (PARDISO's threads by size, for either step matrix: a lagged run's own solvers keep to
   one thread), repeated after the run in the same process (median), and
@@ -123,10 +126,21 @@ def run_case(name: str, m: int, artisynth: str | None, steps: int | None = None,
         "factorisation_pardiso_ordering_ms": factor_own,
         "factor_mflop_pardiso_ordering": own.inner.factor_mflop if own is not None else None,
         "realtime_factor": t["total"] / (rec.h * 1e3), "time_step_ms": rec.h * 1e3,
+        **_tail(rec),
         "rms_tip_error_m": rec.rms_tip_error,
         "solvers_used": sorted(set(rec.solvers)),
         "_actual": np.array(rec.actual),
     }
+
+
+def _tail(rec) -> dict:
+    """What a real-time user meets beyond the median: the 95th percentile and the slowest of one run's
+    controlled steps, and the share of its steps slower than the time step (a paced loop's late steps)."""
+    totals = np.array([t["total"] for t in rec.timings[1:]], dtype=float)
+    if not totals.size:
+        return {"total_ms_p95": None, "total_ms_max": None, "late_step_share": None}
+    return {"total_ms_p95": float(np.percentile(totals, 95)), "total_ms_max": float(totals.max()),
+            "late_step_share": float(np.mean(totals > rec.h * 1e3))}
 
 
 def _pardiso_own_ordering(n: int):
@@ -141,7 +155,7 @@ def _pardiso_own_ordering(n: int):
 
 #: per-run figures a row takes the median of (the ratios are formed again from the medians)
 TIMED = ("forward_ms", "h_ms", "qp_ms", "total_ms", "assembly_ms", "factor_ms", "finish_ms", "factorisation_ms",
-         "factorisation_pardiso_ordering_ms")
+         "factorisation_pardiso_ordering_ms", "total_ms_p95", "total_ms_max", "late_step_share")
 
 
 def _growth(small: dict, large: dict) -> dict:
@@ -207,7 +221,8 @@ def main():
                 print(f"{r['model_name']:36s} m={m:2d} {step_matrix:7s} {r['dof']:5d} DOF: forward {r['forward_ms']:6.1f}  "
                       f"H {r['h_ms']:5.1f}  QP {r['qp_ms']:5.2f}  total {r['total_ms']:6.1f} ms/step  "
                       f"controller/forward {r['controller_over_forward']:.2f}  real time ×{r['realtime_factor']:.1f}  "
-                      f"total/factorisation {r['total_over_factorisation']:.2f}", flush=True)
+                      f"total/factorisation {r['total_over_factorisation']:.2f}  p95 {r['total_ms_p95']:.1f} ms  "
+                      f"late {100 * r['late_step_share']:.0f} %", flush=True)
     print(f"paper ({PAPER['cpu']}, {PAPER['dof']} DOF): forward {PAPER['forward_ms']:.0f} ms, controller "
           f"{PAPER['controller_ms']['11']:.0f} ms (11) / {PAPER['controller_ms']['22']:.0f} ms (22): "
           f"controller/forward 3.7 / 6.2, real time ×{(104 + 386) / 10:.0f} / ×{(104 + 643) / 10:.0f}")

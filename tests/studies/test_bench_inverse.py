@@ -8,7 +8,8 @@ from conftest import load_study
 
 def _run(total, forward, h=3.0, qp=1.0, factorisation=8.0, own=11.0):
     fields = dict(forward_ms=forward, h_ms=h, qp_ms=qp, total_ms=total, assembly_ms=5.0, factor_ms=8.5,
-                  finish_ms=4.0, factorisation_ms=factorisation, factorisation_pardiso_ordering_ms=own)
+                  finish_ms=4.0, factorisation_ms=factorisation, factorisation_pardiso_ordering_ms=own,
+                  total_ms_p95=1.5 * total, total_ms_max=3.0 * total, late_step_share=min(1.0, total / 40.0))
     return {**fields, "time_step_ms": 10.0, "model": "artisynth", "rms_tip_error_m": 1e-3,
             "controller_over_forward": (h + qp) / forward, "total_over_forward": total / forward,
             "total_over_factorisation": total / factorisation, "realtime_factor": total / 10.0}
@@ -28,6 +29,7 @@ def test_median_row_takes_medians_and_forms_the_ratios_again():
     assert row["realtime_factor"] == pytest.approx(2.0, rel=1e-15)
     assert row["rms_tip_error_m"] == 1e-3 and runs[0]["total_ms"] == 20.0  # the first run's, left as it was
     assert row["total_over_forward"] == pytest.approx(20.0 / 18.0, rel=1e-15)
+    assert row["total_ms_p95"] == 30.0 and row["total_ms_max"] == 60.0 and row["late_step_share"] == 0.5
     # without PARDISO there is no factorisation in its own ordering: no figure, not a failure
     row = study._median_row([_run(20.0, 18.0, own=None), _run(30.0, 14.0, own=None)])
     assert row["factorisation_pardiso_ordering_ms"] is None and row["total_over_factorisation_pardiso_ordering"] is None
@@ -48,3 +50,19 @@ def test_growth_pairs_the_runs_of_each_repeat():
     assert g["total_exponent"] == pytest.approx(np.log(16.0 * 8 ** 1.2 / 20.0) / np.log(8), rel=1e-12)
     assert g["forward_exponent"] == pytest.approx(np.log(180.0 / 18.0) / np.log(8), rel=1e-12)
     assert g["hexes"] == [740, 5920] and g["activations"] == 11
+
+
+def test_tail_of_a_run_leaves_out_the_first_step_and_counts_steps_over_the_time_step():
+    """The 95th percentile, the slowest step and the share of steps slower than h, from the run's own per-step
+    totals after the first (its one-off analysis), against numpy on the same list."""
+    from types import SimpleNamespace
+
+    study = load_study("bench_inverse")
+    totals = [500.0, 8.0, 9.5, 12.0, 7.0, 30.0, 9.9, 10.0, 10.1]
+    rec = SimpleNamespace(h=0.01, timings=[{"total": t, "qp": 1.0} for t in totals])
+    tail = study._tail(rec)
+    assert tail["total_ms_max"] == 30.0  # not the first step's 500 ms
+    assert tail["total_ms_p95"] == pytest.approx(np.percentile(totals[1:], 95), rel=1e-15)
+    assert tail["late_step_share"] == pytest.approx(3 / 8, rel=1e-15)  # 12, 30 and 10.1; 10.0 is on time
+    assert study._tail(SimpleNamespace(h=0.01, timings=[{"total": 5.0}])) == {
+        "total_ms_p95": None, "total_ms_max": None, "late_step_share": None}
