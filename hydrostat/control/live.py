@@ -1,0 +1,152 @@
+r"""Interactive tracking: targets moved from outside the run, steps paced by the wall clock.
+
+A clinician drags a target point and the muscles answer: the controller's reference is a
+:class:`MovableTargets`, whose positions another thread (a mouse handler, a motion tracker, a script)
+sets at any time with :meth:`MovableTargets.move_point` or :meth:`MovableTargets.move`. Each controlled
+step reads the latest positions once (the controller's :class:`~hydrostat.control.controller.StepMemo` is
+cleared every step), so a move reaches the muscles at the next step.
+
+A moved target has no known velocity: both ends of the step read the same positions, the step's mean
+target velocity (p*(t + h) − p*(t))/h is zero, and the controller's position feedback (p* − p)/τ
+(``ControllerSettings.feedback_time``) alone pulls the points towards it. A point held still is reached
+as e^{−t/τ} would have it when the muscles can follow; a target dragged at speed v is trailed by about
+v τ.
+
+:class:`PacedRun` steps the controller against the wall clock: step k is due at k h after the run starts.
+It never skips a step (each carries the dynamics), so a step that takes longer than h makes the later
+ones start late; :class:`PacedStep` records by how much, and the run's log keeps every finished step when a
+step fails.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from ..errors import HydrostatError
+from ..validate import ParameterError, integer, positive, reals
+from .controller import TrackingController
+from .targets import Targets
+
+
+class MovableTargets:
+    """p*(t) (k,) in the rows of ``targets``, set from outside the run; starts at the rows' values in the
+    nodal positions ``x`` (N, 3). Safe to move from any thread while a run reads it."""
+
+    def __init__(self, targets: Targets, x: np.ndarray):
+        self.targets = targets
+        self._values = np.array(targets.measure(np.asarray(x, dtype=float)), dtype=float)
+        self._lock = threading.Lock()
+        self.moves = 0
+        """How many times the positions were set."""
+
+    def __call__(self, t: float) -> np.ndarray:
+        """The latest positions (``t`` is ignored: a moved target has no schedule)."""
+        with self._lock:
+            return self._values.copy()
+
+    def move(self, values) -> None:
+        """Set every row: ``values`` (k,) in the rows of :attr:`targets` (finite)."""
+        values = reals("target positions", values, "p* in the target rows, m", shape=self._values.shape)
+        with self._lock:
+            self._values = values.copy()
+            self.moves += 1
+
+    def move_point(self, point: int | str, position) -> None:
+        """Put target point ``point`` (its index in :attr:`Targets.target_nodes` or its name in
+        :attr:`Targets.point_names`) at ``position`` (3,), m: each of its rows takes direction · position."""
+        rows = self.rows_of(point)
+        position = reals(f"position of target point {point!r}", position, "x, y, z in m", shape=(3,))
+        with self._lock:
+            values = self._values.copy()
+            values[rows] = self.targets.directions[rows] @ position
+            self._values = values
+            self.moves += 1
+
+    def rows_of(self, point: int | str) -> np.ndarray:
+        """The rows of target point ``point`` (index or name, as :meth:`move_point` takes it)."""
+        names = self.targets.point_names
+        if isinstance(point, str):
+            if point not in names:
+                raise HydrostatError(f"no target point named {point!r}; the points are: {', '.join(names)}")
+            index = names.index(point)
+        else:
+            index = integer("target point", point, "index into Targets.target_nodes", minimum=0,
+                            maximum=len(names) - 1)
+        return np.flatnonzero(self.targets.nodes == self.targets.target_nodes[index])
+
+
+@dataclass(frozen=True)
+class PacedStep:
+    """One step of a :class:`PacedRun`."""
+
+    index: int
+    """The step's index in the run's :attr:`PacedRun.log`."""
+    t: float
+    """Simulated time at the step's end, s."""
+    due_s: float
+    """When the step was due, s after the start of the :meth:`PacedRun.run` call that took it (k h)."""
+    late_ms: float
+    """How much later than due it started (0 when on time)."""
+    compute_ms: float
+    """Wall time of the controlled step."""
+    target: np.ndarray
+    """p* the step tracked (k,)."""
+    actual: np.ndarray
+    """The target rows at the step's end (k,)."""
+    a: np.ndarray
+    """The step's activations (m,)."""
+
+
+class PacedRun:
+    """Steps ``controller`` in time with the wall clock: step k starts no earlier than k·h after the first.
+
+    ``clock`` and ``sleep`` (seconds) default to :func:`time.perf_counter` and :func:`time.sleep`; a test
+    gives its own. :attr:`log` holds every finished step, also after a failed one.
+    """
+
+    def __init__(self, controller: TrackingController, clock: Callable[[], float] = time.perf_counter,
+                 sleep: Callable[[float], None] = time.sleep):
+        self.controller, self.clock, self.sleep = controller, clock, sleep
+        self.log: list[PacedStep] = []
+
+    def run(self, steps: int, on_step: Callable[[PacedStep], bool | None] | None = None) -> list[PacedStep]:
+        """Take up to ``steps`` steps; ``on_step(step)`` after each may move targets, and stops the run by
+        returning False. Returns :attr:`log` (this run's steps appended)."""
+        steps = integer("steps", steps, "steps of the paced run", minimum=1)
+        h = self.controller.sim.settings.h
+        start = self.clock()
+        for k in range(steps):
+            due = start + k * h
+            now = self.clock()
+            if now < due:
+                self.sleep(due - now)
+                now = self.clock()
+            index = len(self.log)  # (a second run continues the step count)
+            result = self.controller.step(index)
+            done = self.clock()
+            entry = PacedStep(index, result.state.t, k * h, max(0.0, now - due) * 1e3, (done - now) * 1e3,
+                              result.target, result.actual, result.a)
+            self.log.append(entry)
+            if on_step is not None and on_step(entry) is False:
+                break
+        return self.log
+
+
+def pacing_summary(log: list[PacedStep], h: float) -> dict:
+    """What a paced run met: median, 95th percentile and slowest compute time of its steps after the first
+    (ms; the first does the one-off analysis), the share of those slower than ``h``, the largest start
+    lateness, and the wall time over the simulated time."""
+    h = positive("h", h, "time step, s")
+    if len(log) < 2:
+        raise ParameterError("log", f"{len(log)} step(s)", "at least 2 steps (the first is left out)")
+    compute = np.array([s.compute_ms for s in log[1:]])
+    wall = log[-1].due_s + (log[-1].late_ms + log[-1].compute_ms) * 1e-3
+    return {"steps": len(log), "compute_ms_median": float(np.median(compute)),
+            "compute_ms_p95": float(np.percentile(compute, 95)), "compute_ms_max": float(compute.max()),
+            "late_step_share": float(np.mean(compute > h * 1e3)),
+            "max_late_ms": float(max(s.late_ms for s in log)),
+            "wall_over_simulated": wall / (len(log) * h)}

@@ -1,0 +1,227 @@
+r"""A target dragged in real time: does the tongue tip follow a user's hand? (issue 10, "real time").
+
+One tip node (the paper's tip node nearest the centroid of the 14) is the only target, tracked in x, y and
+z (k = 3, so the controller takes the adjoint response), with the 22 unilateral exciters, which can move
+the tip in any direction, and the lagged step matrix; the regulariser's weight w_a is the default's × 3/42,
+so that effort weighs against the one point's 3 rows as the default does against the paper's 42. Its target is a :class:`~hydrostat.control.live.MovableTargets`
+that the drag moves along a circle in the sagittal (x–z) plane: radius ``--radius`` mm, centred
+``--radius`` mm above the tip's rest position, once round in ``--period`` s starting at the rest position,
+then held there for a quarter period.
+
+Two runs of the same drag:
+
+- **paced** (:class:`~hydrostat.control.live.PacedRun`): a second thread moves the target at 60 Hz by the
+  wall clock, as a mouse handler would, while the controller steps in time with the wall clock. On a
+  machine whose step takes longer than h the simulation falls behind the hand, and the hand's circle takes
+  fewer simulated seconds: this is what a user meets here. Its numbers depend on the machine and its load.
+- **scheduled**: the target moves by the simulated time (on every step, same path), as on a machine fast
+  enough for real time: how well the controller follows the drag itself, reproducible.
+
+Reported: the paced run's step times (median, 95th percentile, slowest, share slower than h, the largest
+lateness, wall over simulated time), and for both runs the tip's RMS and largest distance from its target
+and how far the tip trails the target along the circle (the delay, s, at which the tip's path best matches
+the target's, by least squares over shifts of whole steps).
+
+Writes results/live_drag/live_drag.json and live_drag.png. Usage:
+python studies/live_drag.py [--artisynth PATH] [--model artisynth|tongue] [--radius 5] [--period 2]
+"""
+from __future__ import annotations
+
+import os
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hydrostat.control.controller import ControllerSettings, TrackingController
+from hydrostat.control.live import MovableTargets, PacedRun, pacing_summary
+from hydrostat.control.targets import Targets
+from hydrostat.fe.step import Simulator, StepSettings
+from hydrostat.output.io import write_json
+from hydrostat.output.provenance import machine
+from problems import chosen_model, model_and_named_task, study_parser
+
+OUT = Path(__file__).resolve().parents[1] / "results" / "live_drag"
+#: the exciter set that can move the tip in every direction (and its task's tip nodes)
+TASK = "left-lateral-bending"
+INPUT_HZ = 60.0
+
+
+def tip_node(task, x: np.ndarray) -> int:
+    """The task's target node nearest the centroid of all of them (the tip's middle)."""
+    nodes = np.asarray(task.nodes)
+    centre = x[nodes].mean(axis=0)
+    return int(nodes[np.argmin(np.linalg.norm(x[nodes] - centre, axis=1))])
+
+
+def drag_path(rest: np.ndarray, radius: float, period: float):
+    """p(t) (3,): once round a circle in the x–z plane through ``rest`` (its lowest point), centred
+    ``radius`` above it, in ``period`` s, then held at ``rest``."""
+    centre = rest + np.array([0.0, 0.0, radius])
+
+    def position(t: float) -> np.ndarray:
+        phase = 2 * np.pi * min(max(t, 0.0), period) / period
+        return centre + radius * np.array([np.sin(phase), 0.0, -np.cos(phase)])
+
+    return position
+
+
+def delay(target: np.ndarray, actual: np.ndarray, h: float, most: int) -> float:
+    """The shift d·h (0 ≤ d ≤ ``most`` steps) minimising Σ |actual[k + d] − target[k]|²: how far the tip's
+    path trails the target's."""
+    costs = [np.sum((actual[d:] - target[:len(target) - d]) ** 2) / (len(target) - d) for d in range(most + 1)]
+    return float(np.argmin(costs) * h)
+
+
+#: the regulariser's weight against the one point's 3 rows as the default's against the paper's 42 rows (the
+#: motion term sums over rows): with the default w_a the one point would weigh 14× less against effort
+SETTINGS = ControllerSettings(w_a=ControllerSettings().w_a * 3 / 42)
+
+
+def _controller(model, node: int):
+    sim = Simulator(model, StepSettings(step_matrix="lagged"))
+    targets = Targets.of_nodes([node])
+    reference = MovableTargets(targets, sim.state.x)
+    return TrackingController(sim, targets, reference, settings=SETTINGS), reference
+
+
+def run_scheduled(model, node, path, steps, bar) -> dict:
+    controller, reference = _controller(model, node)
+    h = controller.sim.settings.h
+
+    def follow(step):
+        reference.move_point(0, path((step.index + 1) * h))  # what the next step tracks
+        bar.update()
+
+    log = PacedRun(controller, clock=lambda: 0.0, sleep=lambda s: None).run(steps, on_step=follow)
+    controller.sim.wait_for_factorisation()
+    return _tracking(log, h) | {"steps": len(log), "response": controller.describe()["target_response"]}
+
+
+def run_paced(model, node, path, seconds, bar) -> dict:
+    controller, reference = _controller(model, node)
+    h = controller.sim.settings.h
+    run = PacedRun(controller)
+    run.run(1)  # the one-off analysis before the hand starts (left out of the summary as the first step)
+    stop = threading.Event()
+    start = time.perf_counter()
+
+    def hand():  # a mouse handler: moves by the wall clock, whatever the simulation does
+        while not stop.is_set():
+            reference.move_point(0, path(time.perf_counter() - start))
+            stop.wait(1.0 / INPUT_HZ)
+
+    mover = threading.Thread(target=hand, daemon=True)
+    mover.start()
+
+    def until_done(step):
+        bar.update()
+        return time.perf_counter() - start < seconds
+
+    try:
+        log = run.run(int(10 * seconds / h), on_step=until_done)
+    finally:
+        stop.set()
+        mover.join()
+        controller.sim.wait_for_factorisation()
+    return _tracking(log, h) | pacing_summary(log, h) | {"moves": reference.moves,
+                                                          "wall_s": time.perf_counter() - start}
+
+
+def _tracking(log, h) -> dict:
+    target = np.array([s.target for s in log])
+    actual = np.array([s.actual for s in log])
+    d = np.linalg.norm(actual - target, axis=1)
+    return {"rms_error_m": float(np.sqrt(np.mean(d ** 2))), "max_error_m": float(d.max()),
+            "delay_s": delay(target, actual, h, most=min(50, len(log) // 2)),
+            "_target": target, "_actual": actual, "_compute_ms": np.array([s.compute_ms for s in log]),
+            "_t": np.array([s.t for s in log])}
+
+
+def figure(result: dict, path: Path, rest: np.ndarray, h: float) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4.2))
+    for ax, name in zip(axes[:2], ("scheduled", "paced")):
+        r = result[name]
+        T, A = (r["_target"] - rest) * 1e3, (r["_actual"] - rest) * 1e3
+        ax.plot(T[:, 0], T[:, 2], color="tab:red", lw=1.2, label="target (the hand)")
+        ax.plot(A[:, 0], A[:, 2], color="tab:blue", lw=1.2, label="tip")
+        ax.plot([0], [0], "ko", ms=4, label="rest")
+        ax.set_aspect("equal")
+        ax.set_xlabel("x − rest (mm)")
+        ax.set_ylabel("z − rest (mm)")
+        ax.set_title(f"{name}: RMS {r['rms_error_m'] * 1e3:.2f} mm, trails by {r['delay_s'] * 1e3:.0f} ms", fontsize=9)
+        ax.legend(fontsize=7, loc="lower right")
+    ax = axes[2]
+    r = result["paced"]
+    ax.plot(np.arange(len(r["_compute_ms"])), r["_compute_ms"], lw=0.8, color="tab:blue", label="controlled step")
+    ax.axhline(h * 1e3, color="k", lw=1, ls="--", label=f"time step h = {h * 1e3:.0f} ms (real time)")
+    ax.axhline(r["compute_ms_p95"], color="tab:orange", lw=1, ls=":", label=f"95th percentile {r['compute_ms_p95']:.1f} ms")
+    ax.set_ylim(0, max(2.5 * h * 1e3, 1.1 * np.percentile(r["_compute_ms"][1:], 99)))
+    ax.set_xlabel("step")
+    ax.set_ylabel("wall time (ms)")
+    ax.set_title(f"paced: {100 * r['late_step_share']:.0f} % of steps slower than h, "
+                 f"wall / simulated {r['wall_over_simulated']:.2f}", fontsize=9)
+    ax.legend(fontsize=7, loc="upper right")
+    fig.suptitle(f"a tip target dragged round a circle on {result['model']} (one point, "
+                 f"{result['activations']} activations, {result['response']} response, lagged step matrix)", fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def main(argv=None) -> dict:
+    """Run the study; returns what it wrote, with each run's per-step arrays (``_target``, ``_actual``,
+    ``_compute_ms``, ``_t``) and the drag's ``path``."""
+    from tqdm import tqdm
+
+    from hydrostat.validate import positive
+
+    parser = study_parser(__doc__, (TASK,))
+    parser.add_argument("--radius", type=float, default=5.0, help="the circle's radius, mm")
+    parser.add_argument("--period", type=float, default=2.0, help="seconds once round the circle")
+    parser.add_argument("--out", type=Path, default=OUT)
+    args = parser.parse_args(argv)
+    radius = positive("--radius", args.radius, "mm", maximum=30.0) * 1e-3
+    period = positive("--period", args.period, "s", maximum=60.0)
+    name = chosen_model(parser, args)
+    if name == "beam":
+        parser.error("--model beam has no tongue tip: choose artisynth or tongue")
+    load_start = os.getloadavg()
+    model, task = model_and_named_task(name, TASK, args.artisynth)
+    x = model.mesh.nodes
+    node = tip_node(task, x)
+    path = drag_path(x[node], radius, period)
+    seconds = 1.25 * period
+    h = StepSettings().h
+    steps = int(np.ceil(seconds / h - 1e-9))
+    result = {"model": model.name, "activations": len(model.exciter_names), "tip_node": node,
+              "radius_m": radius, "period_s": period, "input_hz": INPUT_HZ, "h_s": h, "w_a": SETTINGS.w_a}
+    with tqdm(total=steps, desc="scheduled drag", unit="step") as bar:
+        result["scheduled"] = run_scheduled(model, node, path, steps, bar)
+    with tqdm(desc="paced drag (wall clock)", unit="step") as bar:
+        result["paced"] = run_paced(model, node, path, seconds, bar)
+    result["response"] = result["scheduled"].pop("response")
+    figure(result, args.out / "live_drag.png", x[node], h)
+    public = {k: ({kk: vv for kk, vv in v.items() if not kk.startswith("_")} if isinstance(v, dict) else v)
+              for k, v in result.items()}
+    write_json(args.out / "live_drag.json", public | {"machine": machine(load_start)})
+    for run in ("scheduled", "paced"):
+        r = public[run]
+        print(f"{run}: RMS {r['rms_error_m'] * 1e3:.2f} mm, max {r['max_error_m'] * 1e3:.2f} mm, "
+              f"trails by {r['delay_s'] * 1e3:.0f} ms")
+    p = public["paced"]
+    print(f"paced: step median {p['compute_ms_median']:.1f} ms, p95 {p['compute_ms_p95']:.1f}, max "
+          f"{p['compute_ms_max']:.1f}; {100 * p['late_step_share']:.0f} % slower than h; wall/simulated "
+          f"{p['wall_over_simulated']:.2f}")
+    return result | {"path": path}
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,169 @@
+"""Interactive tracking (hydrostat.control.live): targets moved from outside the run, steps paced by the clock."""
+import threading
+
+import numpy as np
+import pytest
+
+from hydrostat.control.controller import ControllerSettings, TrackingController
+from hydrostat.control.live import MovableTargets, PacedRun, PacedStep, pacing_summary
+from hydrostat.control.targets import Targets
+from hydrostat.errors import HydrostatError, SimulationError
+from hydrostat.fe.step import Simulator
+from problems.beam import beam
+
+#: the beam's muscles and its one target point want a small regulariser (as tests/control/test_controller.py)
+BEAM = ControllerSettings(w_a=1e-5)
+
+
+def _tip_centre(model):
+    X = model.mesh.nodes
+    tip = model.node_sets["tip"]
+    return int(tip[np.argmin(np.linalg.norm(X[tip, 1:], axis=1))])
+
+
+@pytest.fixture(scope="module")
+def beam_model():
+    return beam(longitudinal_force=2.0, transverse_force=2.0, vertical_force=2.0)
+
+
+def _controller(model, targets=None):
+    sim = Simulator(model)
+    targets = targets or Targets.of_nodes([_tip_centre(model)])
+    reference = MovableTargets(targets, sim.state.x)
+    return TrackingController(sim, targets, reference, settings=BEAM), reference
+
+
+def test_moved_rows_take_the_direction_times_the_position_from_any_thread(beam_model):
+    """A point's rows become direction · position (exactly), by index or name; the other points keep theirs;
+    moves from a second thread are seen whole."""
+    x = beam_model.mesh.nodes
+    tip = beam_model.node_sets["tip"][:2]
+    d = np.array([[1.0, 2.0, 2.0]]) / 3.0
+    targets = Targets.along(np.concatenate([tip, tip[:1]]), np.vstack([d, [[0, 0, 1]], [[1, 0, 0]]]))
+    targets = Targets(targets.nodes, targets.directions, ("a.d", "b.d", "a.e"))
+    reference = MovableTargets(targets, x)
+    np.testing.assert_array_equal(reference(0.0), targets.measure(x))
+    p = np.array([0.11, -0.02, 0.04])
+    reference.move_point("a", p)
+    values = reference(123.0)  # any time: a moved target has no schedule
+    assert values[0] == pytest.approx(targets.directions[0] @ p, rel=1e-14) and values[2] == p[0]
+    assert values[1] == targets.measure(x)[1]
+    reference.move_point(1, p)
+    assert reference(0.0)[1] == p[2] and reference.moves == 2
+    wanted = np.array([1.0, 2.0, 3.0])
+    worker = threading.Thread(target=reference.move, args=(wanted,))
+    worker.start()
+    worker.join()
+    np.testing.assert_array_equal(reference(0.0), wanted)
+    reference(0.0)[0] = 99.0  # a copy: the caller cannot change the target
+    assert reference(0.0)[0] == 1.0
+
+
+def test_bad_moves_are_refused_by_name(beam_model):
+    targets = Targets.of_nodes([_tip_centre(beam_model)])
+    reference = MovableTargets(targets, beam_model.mesh.nodes)
+    with pytest.raises(HydrostatError, match=r"no target point named 'tip'.*the points are"):
+        reference.move_point("tip", [0, 0, 0])
+    with pytest.raises(HydrostatError, match="target point"):
+        reference.move_point(1, [0, 0, 0])
+    with pytest.raises(HydrostatError, match=r"position of target point 0\[1\]"):
+        reference.move_point(0, [0.0, np.nan, 0.0])
+    with pytest.raises(HydrostatError, match=r"shape \(3,\)"):
+        reference.move([0.0, 0.0])
+    assert reference.moves == 0
+
+
+def test_a_move_reaches_the_next_step_and_the_point_follows_it(beam_model):
+    """A target moved after step 2 is what step 3 tracks (the controller reads it afresh each step), and the
+    tip, held still until then, moves to within a fifth of the 2 mm by step 40 (τ = 50 ms = 5 steps),
+    monotonically closer on the way."""
+    controller, reference = _controller(beam_model)
+    rest = reference(0.0)
+    moved = rest + np.array([0.0, 0.0, 2e-3])
+
+    def drag(step: PacedStep):
+        if step.index == 2:
+            reference.move(moved)
+
+    log = PacedRun(controller, clock=lambda: 0.0, sleep=lambda s: None).run(40, on_step=drag)
+    for step in log[:3]:
+        np.testing.assert_array_equal(step.target, rest)
+        assert np.abs(step.actual - rest).max() < 1e-6
+    for step in log[3:]:
+        np.testing.assert_array_equal(step.target, moved)
+    distance = np.array([np.linalg.norm(s.actual - moved) for s in log[3:]])
+    assert distance[-1] < 0.2 * 2e-3
+    assert (np.diff(distance) < 0).mean() > 0.9
+
+
+class _Clock:
+    """A clock that the controller's steps advance by given durations."""
+
+    def __init__(self):
+        self.now, self.sleeps = 100.0, []
+
+    def __call__(self):
+        return self.now
+
+    def sleep(self, seconds):
+        self.sleeps.append(seconds)
+        self.now += seconds
+
+
+def test_steps_wait_for_their_time_and_late_ones_are_counted(beam_model, monkeypatch):
+    """Step k starts at k h: a step faster than h is followed by a sleep to the next one's time; a slower one
+    makes the next start late by the excess (no sleep), and the lateness carries until a fast step absorbs it."""
+    controller, _ = _controller(beam_model)
+    h = controller.sim.settings.h
+    clock = _Clock()
+    durations = iter([0.004, 0.013, 0.012, 0.002, 0.001])
+    real = controller.step
+
+    def timed(index):
+        out = real(index)
+        clock.now += next(durations)
+        return out
+
+    monkeypatch.setattr(controller, "step", timed)
+    log = PacedRun(controller, clock=clock, sleep=clock.sleep).run(5)
+    np.testing.assert_allclose([s.compute_ms for s in log], [4.0, 13.0, 12.0, 2.0, 1.0], atol=1e-9)
+    # starts: 0, 10 (slept 6), 23 (late 3), 35 (late 5), then 40 on time after sleeping 3
+    np.testing.assert_allclose([s.late_ms for s in log], [0.0, 0.0, 3.0, 5.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(clock.sleeps, [0.006, 0.003], atol=1e-12)
+    assert [s.index for s in log] == [0, 1, 2, 3, 4] and log[-1].due_s == pytest.approx(4 * h)
+    assert log[-1].t == pytest.approx(5 * h)
+    summary = pacing_summary(log, h)
+    assert summary["compute_ms_max"] == pytest.approx(13.0)  # the first step (4 ms) left out
+    assert summary["compute_ms_median"] == pytest.approx(np.median([13.0, 12.0, 2.0, 1.0]))
+    assert summary["late_step_share"] == 0.5 and summary["max_late_ms"] == pytest.approx(5.0)
+    assert summary["wall_over_simulated"] == pytest.approx((0.040 + 0.001) / (5 * h))
+
+
+def test_a_failed_step_leaves_every_finished_one_in_the_log(beam_model, monkeypatch):
+    controller, _ = _controller(beam_model)
+    real = controller.step
+    failures = [3]
+
+    def failing(index):
+        if failures and index == failures[0]:
+            failures.pop()
+            raise SimulationError("an element inverted", index, controller.sim.state)
+        return real(index)
+
+    monkeypatch.setattr(controller, "step", failing)
+    run = PacedRun(controller, clock=lambda: 0.0, sleep=lambda s: None)
+    with pytest.raises(SimulationError):
+        run.run(10)
+    assert [s.index for s in run.log] == [0, 1, 2]
+    assert run.run(1) is run.log  # a second run continues the count
+    assert [s.index for s in run.log] == [0, 1, 2, 3]
+
+
+def test_a_run_stops_when_told_and_refuses_a_nonsense_length(beam_model):
+    controller, _ = _controller(beam_model)
+    run = PacedRun(controller, clock=lambda: 0.0, sleep=lambda s: None)
+    assert len(run.run(10, on_step=lambda s: s.index < 1)) == 2
+    with pytest.raises(HydrostatError, match="steps"):
+        run.run(0)
+    with pytest.raises(HydrostatError, match="at least 2 steps"):
+        pacing_summary(run.log[:1], 0.01)

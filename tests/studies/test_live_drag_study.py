@@ -1,0 +1,71 @@
+"""studies/live_drag.py: the drag's path and the delay estimate against closed forms, and a short run on the
+built-in tongue that writes what its README reads."""
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from conftest import load_study
+
+
+def test_the_drag_goes_once_round_the_circle_from_rest_and_holds():
+    study = load_study("live_drag")
+    rest, r, period = np.array([0.06, 0.001, 0.09]), 5e-3, 2.0
+    path = study.drag_path(rest, r, period)
+    np.testing.assert_allclose(path(0.0), rest, rtol=0, atol=1e-17)
+    np.testing.assert_allclose(path(period / 2), rest + [0, 0, 2 * r], rtol=0, atol=1e-16)
+    np.testing.assert_allclose(path(period / 4), rest + [r, 0, r], rtol=0, atol=1e-16)  # forward first
+    centre = rest + [0, 0, r]
+    radii = [np.linalg.norm(path(t) - centre) for t in np.linspace(0, period, 37)]
+    np.testing.assert_allclose(radii, r, rtol=1e-12)
+    np.testing.assert_allclose(path(period + 0.3), rest, rtol=0, atol=1e-16)
+
+
+def test_the_delay_is_the_shift_that_matches_the_paths():
+    study = load_study("live_drag")
+    t = np.arange(120) * 0.01
+    target = np.stack([np.sin(3 * t), np.zeros_like(t), np.cos(2 * t)], axis=1)
+    actual = np.vstack([np.repeat(target[:1], 4, axis=0), target[:-4]])  # the same path, 4 steps later
+    assert study.delay(target, actual, 0.01, most=10) == pytest.approx(0.04, rel=1e-12)
+    assert study.delay(target, target, 0.01, most=10) == 0.0
+
+
+def test_the_tip_node_is_the_task_node_nearest_their_centroid():
+    study = load_study("live_drag")
+    x = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [0.9, 0.2, 0], [5, 5, 5]])
+    # centroid (0.975, 0.05, 0): node 1 at 0.056, node 3 at 0.168; node 4 is not a task node
+    assert study.tip_node(SimpleNamespace(nodes=[0, 1, 2, 3]), x) == 1
+
+
+@pytest.fixture(scope="module")
+def tongue_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("live_drag")
+    result = load_study("live_drag").main(["--model", "tongue", "--period", "0.1", "--radius", "2",
+                                           "--out", str(out)])
+    return out, result
+
+
+def test_a_short_drag_writes_its_json_and_figure(tongue_run):
+    out, result = tongue_run
+    data = json.loads((out / "live_drag.json").read_text())
+    assert data["response"] == "adjoint"  # one point, 22 activations: k = 3 ≤ m − 8
+    assert data["activations"] == 22 and "machine" in data
+    paced = data["paced"]
+    for key in ("compute_ms_median", "compute_ms_p95", "late_step_share", "wall_over_simulated", "moves"):
+        assert key in paced
+    assert paced["moves"] > 0 and paced["steps"] >= 2
+    assert data["scheduled"]["steps"] == 13  # 1.25 × 0.1 s at h = 10 ms
+    assert (out / "live_drag.png").stat().st_size > 10_000
+
+
+def test_the_scheduled_run_tracks_the_path_at_each_steps_time_and_moves_the_tip(tongue_run):
+    """Step k tracks p(k h) exactly (the move after step k − 1 reaches it), and the tip leaves rest towards
+    the target (the run is a real controlled run, not a rest)."""
+    _, result = tongue_run
+    run, h = result["scheduled"], result["h_s"]
+    expected = np.array([result["path"](k * h) for k in range(len(run["_target"]))])
+    np.testing.assert_array_equal(run["_target"], expected)
+    rest = expected[0]
+    moved = np.linalg.norm(run["_actual"][-1] - rest)
+    assert moved > 0.1 * result["radius_m"]
