@@ -459,6 +459,67 @@ def cmd_optimise(args) -> int:
     return 0
 
 
+def cmd_live(args) -> int:
+    """Drag a target point with the mouse and watch the muscles answer (or, with --frames, a scripted drag
+    without a window)."""
+    import matplotlib
+
+    from problems import get_model_with_exciters
+    from problems.tasks import TASK_EXCITERS, get_task, one_point_controller_defaults, tip_node
+
+    from .control.controller import ControllerSettings, TrackingController
+    from .control.live import MovableTargets
+    from .control.targets import Targets
+    from .fe.step import Simulator, StepSettings
+    from .output.live_view import LiveView
+
+    frames = _opt_int("--frames", args.frames, "frames of a scripted drag without a window", minimum=1)
+    w_a = _opt_real("--wa", args.wa, "weight of the L2 activation regulariser", minimum=0.0, maximum=1e12)
+    save = Path(args.save) if args.save else None
+    if save is not None and frames is None:
+        raise HydrostatError("--save writes the last frame of a scripted drag: give --frames N with it")
+    if frames is None and matplotlib.get_backend().lower() in ("agg", "pdf", "ps", "svg", "cairo", "template"):
+        raise HydrostatError(f"live needs a window, and matplotlib's backend {matplotlib.get_backend()!r} "
+                             "draws none (no display?): run it where a display is, or use --frames N --save FILE.png "
+                             "for a scripted drag without one")
+    model = get_model_with_exciters(args.model, TASK_EXCITERS["left-lateral-bending"])
+    task = get_task("left-lateral-bending", model)
+    _require_plausible(model, task)
+    node = tip_node(task, model.mesh.nodes) if args.node is None else \
+        _opt_int("--node", args.node, "the dragged node's index", minimum=0)
+    if node >= len(model.mesh.nodes):
+        raise HydrostatError(f"--node {node} is not a node of {model.name} (nodes 0…{len(model.mesh.nodes) - 1})")
+    sim = Simulator(model, StepSettings(step_matrix=args.step_matrix))
+    targets = Targets.of_nodes([node])
+    reference = MovableTargets(targets, sim.state.x)
+    values = one_point_controller_defaults(model)
+    if w_a is not None:
+        values["w_a"] = w_a
+    controller = TrackingController(sim, targets, reference, settings=ControllerSettings(**values))
+    if frames is None:
+        import matplotlib.pyplot as plt
+
+        view = LiveView(controller, reference, figure=plt.figure(figsize=(8, 6.5)))
+        view.start()
+        print(f"hydrostat live: drag the red cross (node {node}) on {model.name}; close the window to stop")
+        plt.show()
+    else:  # a hand drawing a circle of 5 mm radius in the x–z plane, up and forward first, once in 2 simulated s
+        view = LiveView(controller, reference)
+        rest = sim.state.x[node].copy()
+        for _ in range(frames):
+            phase = 2 * np.pi * min(sim.state.t / 2.0, 1.0)
+            reference.move_point(0, rest + 5e-3 * np.array([-np.sin(phase), 0.0, 1.0 - np.cos(phase)]))
+            view.tick()
+        if save is not None:
+            view.fig.savefig(save, dpi=100)
+            print(f"wrote {save}")
+    sim.wait_for_factorisation()
+    if view.step_ms:
+        print(f"{view.steps_taken} steps to t = {sim.state.t:.2f} s; a step took {np.median(view.step_ms):.1f} ms "
+              f"(median; h = {sim.settings.h * 1e3:g} ms)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hydrostat", description="Muscle activations for FE muscular hydrostats")
     sub = p.add_subparsers(dest="command", required=True)
@@ -572,6 +633,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-figures", action="store_true", help="do not draw the run's figures")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_optimise)
+    s = sub.add_parser("live", help="drag a target point with the mouse and watch the muscles answer")
+    s.add_argument("--model", default="tongue", help="tongue (built-in), artisynth[:PATH] or beam")
+    s.add_argument("--node", default=None, help="the dragged node (default: the middle of the tongue's tip)")
+    s.add_argument("--wa", default=None, help="weight of the L2 regulariser (default: the one-point default)")
+    s.add_argument("--step-matrix", choices=("current", "lagged"), default="lagged",
+                   help="lagged (default here: the faster step) or current (as for track)")
+    s.add_argument("--frames", default=None, help="no window: run N frames (up to 5 steps each) of a scripted drag "
+                   "(a 5 mm circle up and forward, once in 2 simulated seconds)")
+    s.add_argument("--save", default=None, metavar="FILE.png", help="with --frames: write the last frame")
+    s.set_defaults(func=cmd_live)
     return p
 
 

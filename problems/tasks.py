@@ -541,6 +541,26 @@ def get_task(name: str, model: Model, data_dir: str | Path | None = None,
 _CONTROLLER_DEFAULTS = {"beam": {"w_a": 1e-5}}
 
 
+def tip_node(task, x: np.ndarray) -> int:
+    """The task's target node nearest the centroid of all of them (the middle of the tongue's tip): the one
+    point a user drags (``hydrostat live``, studies/live_drag.py)."""
+    nodes = np.asarray(task.nodes)
+    centre = x[nodes].mean(axis=0)
+    return int(nodes[np.argmin(np.linalg.norm(x[nodes] - centre, axis=1))])
+
+
+def one_point_controller_defaults(model: Model) -> dict:
+    """:func:`controller_defaults` for tracking one point in x, y and z: on a tongue the regulariser's weight
+    × 3/42, so that effort weighs against the point's 3 rows as the default does against the paper's 42 (the
+    motion term sums over rows); the beam's own weight is already set for its one tip point."""
+    values = controller_defaults(model)
+    if "w_a" not in values:
+        from hydrostat.control.controller import ControllerSettings
+
+        values["w_a"] = ControllerSettings().w_a * 3 / 42
+    return values
+
+
 def controller_defaults(model: Model) -> dict:
     """Controller settings (ControllerSettings field → value) recommended for ``model``."""
     for prefix, values in _CONTROLLER_DEFAULTS.items():

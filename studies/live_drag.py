@@ -3,7 +3,8 @@ r"""A target dragged in real time: does the tongue tip follow a user's hand? (is
 One tip node (the paper's tip node nearest the centroid of the 14) is the only target, tracked in x, y and
 z (k = 3, so the controller takes the adjoint response), with the 22 unilateral exciters, which can move
 the tip in any direction, and the lagged step matrix; the regulariser's weight w_a is the default's × 3/42,
-so that effort weighs against the one point's 3 rows as the default does against the paper's 42. Its target is a :class:`~hydrostat.control.live.MovableTargets`
+so that effort weighs against the one point's 3 rows as the default does against the paper's 42
+(``problems.tasks.one_point_controller_defaults``). Its target is a :class:`~hydrostat.control.live.MovableTargets`
 that the drag moves along a circle in the sagittal (x–z) plane: radius ``--radius`` mm, centred
 ``--radius`` mm above the tip's rest position, once round in ``--period`` s starting at the rest position,
 then held there for a quarter period.
@@ -41,18 +42,12 @@ from hydrostat.fe.step import Simulator, StepSettings
 from hydrostat.output.io import write_json
 from hydrostat.output.provenance import machine
 from problems import chosen_model, model_and_named_task, study_parser
+from problems.tasks import one_point_controller_defaults, tip_node
 
 OUT = Path(__file__).resolve().parents[1] / "results" / "live_drag"
 #: the exciter set that can move the tip in every direction (and its task's tip nodes)
 TASK = "left-lateral-bending"
 INPUT_HZ = 60.0
-
-
-def tip_node(task, x: np.ndarray) -> int:
-    """The task's target node nearest the centroid of all of them (the tip's middle)."""
-    nodes = np.asarray(task.nodes)
-    centre = x[nodes].mean(axis=0)
-    return int(nodes[np.argmin(np.linalg.norm(x[nodes] - centre, axis=1))])
 
 
 def drag_path(rest: np.ndarray, radius: float, period: float):
@@ -74,16 +69,12 @@ def delay(target: np.ndarray, actual: np.ndarray, h: float, most: int) -> float:
     return float(np.argmin(costs) * h)
 
 
-#: the regulariser's weight against the one point's 3 rows as the default's against the paper's 42 rows (the
-#: motion term sums over rows): with the default w_a the one point would weigh 14× less against effort
-SETTINGS = ControllerSettings(w_a=ControllerSettings().w_a * 3 / 42)
-
-
 def _controller(model, node: int):
     sim = Simulator(model, StepSettings(step_matrix="lagged"))
     targets = Targets.of_nodes([node])
     reference = MovableTargets(targets, sim.state.x)
-    return TrackingController(sim, targets, reference, settings=SETTINGS), reference
+    settings = ControllerSettings(**one_point_controller_defaults(model))
+    return TrackingController(sim, targets, reference, settings=settings), reference
 
 
 def run_scheduled(model, node, path, steps, bar) -> dict:
@@ -202,7 +193,8 @@ def main(argv=None) -> dict:
     h = StepSettings().h
     steps = int(np.ceil(seconds / h - 1e-9))
     result = {"model": model.name, "activations": len(model.exciter_names), "tip_node": node,
-              "radius_m": radius, "period_s": period, "input_hz": INPUT_HZ, "h_s": h, "w_a": SETTINGS.w_a}
+              "radius_m": radius, "period_s": period, "input_hz": INPUT_HZ, "h_s": h,
+              "w_a": one_point_controller_defaults(model)["w_a"]}
     with tqdm(total=steps, desc="scheduled drag", unit="step") as bar:
         result["scheduled"] = run_scheduled(model, node, path, steps, bar)
     with tqdm(desc="paced drag (wall clock)", unit="step") as bar:

@@ -139,3 +139,19 @@ def test_track_records_the_target_response_and_refuses_an_adjoint_horizon(tmp_pa
     with pytest.raises(SystemExit) as e:
         main(["track", "upward-bending", "--model", "beam", "--target-response", "transpose"])
     assert e.value.code == 2 and "invalid choice: 'transpose'" in capsys.readouterr().err
+
+
+def test_live_runs_a_scripted_drag_without_a_window_and_refuses_what_it_cannot_do(tmp_path, capsys):
+    """--frames runs the drag and --save writes its last frame; without a display (Agg here) and without
+    --frames the command says what to do instead; --save alone and a node outside the mesh are refused."""
+    png = tmp_path / "live.png"
+    assert main(["live", "--model", "beam", "--frames", "2", "--save", str(png)]) == 0
+    assert png.stat().st_size > 10_000
+    assert "steps to t =" in capsys.readouterr().out
+    assert main(["live", "--model", "beam"]) == 2
+    assert "--frames N --save FILE.png" in capsys.readouterr().err
+    assert main(["live", "--model", "beam", "--save", str(png)]) == 2
+    assert "give --frames N" in capsys.readouterr().err
+    assert main(["live", "--model", "beam", "--frames", "1", "--node", "100000"]) == 2
+    assert "is not a node of" in capsys.readouterr().err
+    assert main(["live", "--model", "beam", "--frames", "0"]) == 2

@@ -32,10 +32,11 @@ def test_the_delay_is_the_shift_that_matches_the_paths():
 
 
 def test_the_tip_node_is_the_task_node_nearest_their_centroid():
-    study = load_study("live_drag")
+    from problems.tasks import tip_node
+
     x = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [0.9, 0.2, 0], [5, 5, 5]])
     # centroid (0.975, 0.05, 0): node 1 at 0.056, node 3 at 0.168; node 4 is not a task node
-    assert study.tip_node(SimpleNamespace(nodes=[0, 1, 2, 3]), x) == 1
+    assert tip_node(SimpleNamespace(nodes=[0, 1, 2, 3]), x) == 1
 
 
 @pytest.fixture(scope="module")
