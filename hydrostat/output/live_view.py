@@ -19,6 +19,7 @@ from matplotlib.figure import Figure
 
 from ..control.controller import TrackingController
 from ..control.live import MovableTargets
+from ..errors import SimulationError
 from ..validate import integer, positive
 from .figures import _MM, FIBRE_CMAP, _PostureView
 
@@ -118,7 +119,13 @@ class LiveView:
         return timer
 
     def _frame(self) -> None:
-        self.tick()
+        try:
+            self.tick()
+        except SimulationError as e:  # stop stepping, keep the window and the last good state in it
+            self._timer.stop()
+            self.controller.sim.state = e.last_good_state
+            self._draw()
+            self.title.set_text(f"stopped at t = {e.last_good_state.t:.2f} s: {e}")
         self.fig.canvas.draw_idle()
 
     def _draw(self, now: float | None = None) -> None:

@@ -81,3 +81,22 @@ def test_bad_settings_are_refused(view):
         LiveView(view.controller, view.reference, max_steps_per_frame=0)
     with pytest.raises(HydrostatError, match="no target point named"):
         LiveView(view.controller, view.reference, point="tip")
+
+
+def test_a_failed_step_stops_the_frames_and_shows_why(view, monkeypatch):
+    """A step that fails in a frame stops the timer, keeps the last good state on screen and says why in the
+    title, instead of failing again at every frame."""
+    from hydrostat.errors import SimulationError
+
+    view.tick()
+    good = view.controller.sim.state
+
+    def failing(index):
+        raise SimulationError("element 3 inverted", index, good)
+
+    monkeypatch.setattr(view.controller, "step", failing)
+    timer = view.start()
+    view._frame()
+    assert view.controller.sim.state is good
+    assert "stopped at t = 0.01 s: element 3 inverted" in view.title.get_text()
+    timer.stop()
