@@ -385,3 +385,17 @@ def test_broken_real_probe_names_file_and_line(data_dir, tongue, tmp_path):
     p.write_bytes(b"\n".join(lines))
     with pytest.raises(ArtisynthFormatError, match="^upbend_final.txt line 4: expected 43 numbers"):
         get_task("upward-bending", tongue, tmp_path)
+
+
+def test_one_point_defaults_weigh_effort_against_three_rows_as_the_tasks_do_against_42():
+    """A tongue's regulariser for one tracked point is the default's × 3/42 (the motion term sums over rows);
+    the beam's own weight, set for its one tip point, is kept."""
+    from hydrostat.control.controller import ControllerSettings
+    from problems.tasks import controller_defaults, one_point_controller_defaults
+
+    class _Named:
+        def __init__(self, name):
+            self.name = name
+
+    assert one_point_controller_defaults(_Named("tongue_unilateral"))["w_a"] == ControllerSettings().w_a * 3 / 42
+    assert one_point_controller_defaults(_Named("beam")) == controller_defaults(_Named("beam"))
