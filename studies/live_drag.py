@@ -111,7 +111,7 @@ def run_paced(model, node, path, seconds, bar) -> dict:
         return time.perf_counter() - start < seconds
 
     try:
-        log = run.run(int(10 * seconds / h), on_step=until_done)
+        log = run.run(int(10 * seconds / h), on_step=until_done)[1:]  # (without the warm-up step)
     finally:
         stop.set()
         mover.join()

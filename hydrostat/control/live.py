@@ -137,9 +137,9 @@ class PacedRun:
 
 
 def pacing_summary(log: list[PacedStep], h: float) -> dict:
-    """What a paced run met: median, 95th percentile and slowest compute time of its steps after the first
-    (ms; the first does the one-off analysis), the share of those slower than ``h``, the largest start
-    lateness, and the wall time over the simulated time."""
+    """What one :meth:`PacedRun.run` call met (its steps, ``log``): median, 95th percentile and slowest
+    compute time of its steps after the first (ms; the first does the one-off analysis), the share of those
+    slower than ``h``, the largest start lateness, and the wall time over the simulated time."""
     h = positive("h", h, "time step, s")
     if len(log) < 2:
         raise ParameterError("log", f"{len(log)} step(s)", "at least 2 steps (the first is left out)")
