@@ -464,38 +464,40 @@ def cmd_live(args) -> int:
     without a window)."""
     import matplotlib
 
-    from problems import get_model_with_exciters
-    from problems.tasks import TASK_EXCITERS, get_task, one_point_controller_defaults, tip_node
+    from problems.tasks import drag_path, drag_setup, one_point_controller_defaults
 
-    from .control.controller import ControllerSettings, TrackingController
-    from .control.live import MovableTargets
-    from .control.targets import Targets
+    from .control.controller import ControllerSettings
+    from .control.live import point_controller
     from .fe.step import Simulator, StepSettings
     from .output.live_view import LiveView
 
     frames = _opt_int("--frames", args.frames, "frames of a scripted drag without a window", minimum=1)
     w_a = _opt_real("--wa", args.wa, "weight of the L2 activation regulariser", minimum=0.0, maximum=1e12)
     save = Path(args.save) if args.save else None
-    if save is not None and frames is None:
-        raise HydrostatError("--save writes the last frame of a scripted drag: give --frames N with it")
+    if save is not None:
+        if frames is None:
+            raise HydrostatError("--save writes the last frame of a scripted drag: give --frames N with it")
+        if save.suffix.lower() not in (".png", ".pdf", ".svg"):
+            raise HydrostatError(f"--save {save}: name a .png, .pdf or .svg file")
+        if not save.resolve().parent.is_dir():
+            raise HydrostatError(f"--save {save}: the folder {save.resolve().parent} does not exist")
     if frames is None and matplotlib.get_backend().lower() in ("agg", "pdf", "ps", "svg", "cairo", "template"):
         raise HydrostatError(f"live needs a window, and matplotlib's backend {matplotlib.get_backend()!r} "
                              "draws none (no display?): run it where a display is, or use --frames N --save FILE.png "
                              "for a scripted drag without one")
-    model = get_model_with_exciters(args.model, TASK_EXCITERS["left-lateral-bending"])
-    task = get_task("left-lateral-bending", model)
+    node = _opt_int("--node", args.node, "the dragged node's index", minimum=0)
+    model, task, tip, forward = drag_setup(args.model)
     _require_plausible(model, task)
-    node = tip_node(task, model.mesh.nodes) if args.node is None else \
-        _opt_int("--node", args.node, "the dragged node's index", minimum=0)
-    if node >= len(model.mesh.nodes):
-        raise HydrostatError(f"--node {node} is not a node of {model.name} (nodes 0…{len(model.mesh.nodes) - 1})")
+    in_elements = model.mesh.nodes_in_elements()
+    if node is not None and (node >= len(in_elements) or not in_elements[node]):
+        raise HydrostatError(f"--node {node} is not a node of {model.name}'s elements "
+                             f"(nodes 0…{len(in_elements) - 1}, those of some element)")
+    node = tip if node is None else node
     sim = Simulator(model, StepSettings(step_matrix=args.step_matrix))
-    targets = Targets.of_nodes([node])
-    reference = MovableTargets(targets, sim.state.x)
     values = one_point_controller_defaults(model)
     if w_a is not None:
         values["w_a"] = w_a
-    controller = TrackingController(sim, targets, reference, settings=ControllerSettings(**values))
+    controller, reference = point_controller(sim, node, ControllerSettings(**values))
     if frames is None:
         import matplotlib.pyplot as plt
 
@@ -503,12 +505,12 @@ def cmd_live(args) -> int:
         view.start()
         print(f"hydrostat live: drag the red cross (node {node}) on {model.name}; close the window to stop")
         plt.show()
-    else:  # a hand drawing a circle of 5 mm radius in the x–z plane, up and forward first, once in 2 simulated s
-        view = LiveView(controller, reference)
-        rest = sim.state.x[node].copy()
-        for _ in range(frames):
-            phase = 2 * np.pi * min(sim.state.t / 2.0, 1.0)
-            reference.move_point(0, rest + 5e-3 * np.array([-np.sin(phase), 0.0, 1.0 - np.cos(phase)]))
+    else:  # the circle of studies/live_drag.py, by a clock that each frame advances by one frame's time
+        frame = 0
+        view = LiveView(controller, reference, clock=lambda: frame * view.frame_ms * 1e-3)
+        path = drag_path(sim.state.x[node], 5e-3, 2.0, forward)
+        for frame in range(frames):
+            reference.move_point(0, path(sim.state.t))
             view.tick()
         if save is not None:
             view.fig.savefig(save, dpi=100)
@@ -635,12 +637,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_optimise)
     s = sub.add_parser("live", help="drag a target point with the mouse and watch the muscles answer")
     s.add_argument("--model", default="tongue", help="tongue (built-in), artisynth[:PATH] or beam")
-    s.add_argument("--node", default=None, help="the dragged node (default: the middle of the tongue's tip)")
+    s.add_argument("--node", default=None, help="the dragged node (default: the tip node nearest the centroid "
+                   "of the model's tip targets)")
     s.add_argument("--wa", default=None, help="weight of the L2 regulariser (default: the one-point default)")
     s.add_argument("--step-matrix", choices=("current", "lagged"), default="lagged",
                    help="lagged (default here: the faster step) or current (as for track)")
-    s.add_argument("--frames", default=None, help="no window: run N frames (up to 5 steps each) of a scripted drag "
-                   "(a 5 mm circle up and forward, once in 2 simulated seconds)")
+    s.add_argument("--frames", default=None, help="no window: run N frames of 40 ms (4 steps of 10 ms) of a scripted "
+                   "drag (a 5 mm circle, forward and up first, once in 2 s: 50 frames)")
     s.add_argument("--save", default=None, metavar="FILE.png", help="with --frames: write the last frame")
     s.set_defaults(func=cmd_live)
     return p

@@ -541,6 +541,39 @@ def get_task(name: str, model: Model, data_dir: str | Path | None = None,
 _CONTROLLER_DEFAULTS = {"beam": {"w_a": 1e-5}}
 
 
+#: the task whose exciter set (the 22 unilateral muscles) moves the tip in every direction, and whose tip
+#: nodes :func:`tip_node` picks the dragged one from (``hydrostat live``, studies/live_drag.py)
+DRAG_TASK = "left-lateral-bending"
+
+
+def drag_setup(spec: str, artisynth_dir: str | None = None):
+    """(model, task, node, forward) for dragging one target: the model ``spec`` with :data:`DRAG_TASK`'s
+    exciters, that task, the dragged :func:`tip_node` and the sign of x that points from the body to the tip
+    (−1 on the tongues, whose tip is at small x; +1 on the beam)."""
+    from . import get_model_with_exciters, model_spec
+
+    model = get_model_with_exciters(model_spec(spec, artisynth_dir), TASK_EXCITERS[DRAG_TASK])
+    base = spec.partition(":")[0]
+    task = get_task(DRAG_TASK, model, data_dir=artisynth_dir if base == "artisynth" else None)
+    x = model.mesh.nodes
+    node = tip_node(task, x)
+    forward = 1.0 if x[node, 0] > x[model.mesh.nodes_in_elements(), 0].mean() else -1.0
+    return model, task, node, forward
+
+
+def drag_path(rest: np.ndarray, radius: float, period: float, forward: float):
+    """p(t) (3,): once round a circle in the x–z plane from ``rest`` (its lowest point), centred ``radius``
+    above it, forward (``forward``, the sign of x towards the tip) and up first, in ``period`` s; then held
+    at ``rest``."""
+    rest = np.asarray(rest, dtype=float)
+
+    def position(t: float) -> np.ndarray:
+        phase = 2 * np.pi * min(max(t, 0.0), period) / period
+        return rest + radius * np.array([forward * np.sin(phase), 0.0, 1.0 - np.cos(phase)])
+
+    return position
+
+
 def tip_node(task, x: np.ndarray) -> int:
     """The task's target node nearest the centroid of all of them (the middle of the tongue's tip): the one
     point a user drags (``hydrostat live``, studies/live_drag.py)."""

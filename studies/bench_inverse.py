@@ -221,8 +221,9 @@ def main():
                 print(f"{r['model_name']:36s} m={m:2d} {step_matrix:7s} {r['dof']:5d} DOF: forward {r['forward_ms']:6.1f}  "
                       f"H {r['h_ms']:5.1f}  QP {r['qp_ms']:5.2f}  total {r['total_ms']:6.1f} ms/step  "
                       f"controller/forward {r['controller_over_forward']:.2f}  real time ×{r['realtime_factor']:.1f}  "
-                      f"total/factorisation {r['total_over_factorisation']:.2f}  p95 {r['total_ms_p95']:.1f} ms  "
-                      f"late {100 * r['late_step_share']:.0f} %", flush=True)
+                      f"total/factorisation {r['total_over_factorisation']:.2f}" + (
+                          f"  p95 {r['total_ms_p95']:.1f} ms  late {100 * r['late_step_share']:.0f} %"
+                          if r["total_ms_p95"] is not None else ""), flush=True)
     print(f"paper ({PAPER['cpu']}, {PAPER['dof']} DOF): forward {PAPER['forward_ms']:.0f} ms, controller "
           f"{PAPER['controller_ms']['11']:.0f} ms (11) / {PAPER['controller_ms']['22']:.0f} ms (22): "
           f"controller/forward 3.7 / 6.2, real time ×{(104 + 386) / 10:.0f} / ×{(104 + 643) / 10:.0f}")

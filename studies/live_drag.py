@@ -5,9 +5,9 @@ z (k = 3, so the controller takes the adjoint response), with the 22 unilateral 
 the tip in any direction, and the lagged step matrix; the regulariser's weight w_a is the default's × 3/42,
 so that effort weighs against the one point's 3 rows as the default does against the paper's 42
 (``problems.tasks.one_point_controller_defaults``). Its target is a :class:`~hydrostat.control.live.MovableTargets`
-that the drag moves along a circle in the sagittal (x–z) plane: radius ``--radius`` mm, centred
-``--radius`` mm above the tip's rest position, once round in ``--period`` s starting at the rest position,
-then held there for a quarter period.
+that the drag moves along a circle in the sagittal (x–z) plane (``problems.tasks.drag_path``): radius
+``--radius`` mm, centred ``--radius`` mm above the tip's rest position, forward and up first, once round in
+``--period`` s starting at the rest position, then held there for a quarter period.
 
 Two runs of the same drag:
 
@@ -19,9 +19,10 @@ Two runs of the same drag:
   enough for real time: how well the controller follows the drag itself, reproducible.
 
 Reported: the paced run's step times (median, 95th percentile, slowest, share slower than h, the largest
-lateness, wall over simulated time), and for both runs the tip's RMS and largest distance from its target
-and how far the tip trails the target along the circle (the delay, s, at which the tip's path best matches
-the target's, by least squares over shifts of whole steps).
+lateness, wall over simulated time; its first step left out), and for both runs the tip's RMS and largest
+distance from the hand (where the hand is as each step ends) and how far the tip trails it: the shift of
+whole steps at which the tip's path best matches the hand's (least squares), in steps and in the hand's
+time (the paced run's steps last wall / simulated × h of it).
 
 Writes results/live_drag/live_drag.json and live_drag.png. Usage:
 python studies/live_drag.py [--artisynth PATH] [--model artisynth|tongue] [--radius 5] [--period 2]
@@ -35,66 +36,52 @@ from pathlib import Path
 
 import numpy as np
 
-from hydrostat.control.controller import ControllerSettings, TrackingController
-from hydrostat.control.live import MovableTargets, PacedRun, pacing_summary
-from hydrostat.control.targets import Targets
+from hydrostat.control.controller import ControllerSettings
+from hydrostat.control.live import PacedRun, pacing_summary, point_controller
 from hydrostat.fe.step import Simulator, StepSettings
 from hydrostat.output.io import write_json
 from hydrostat.output.provenance import machine
-from problems import chosen_model, model_and_named_task, study_parser
-from problems.tasks import one_point_controller_defaults, tip_node
+from problems import chosen_model, study_parser
+from problems.tasks import DRAG_TASK, drag_path, drag_setup, one_point_controller_defaults
 
 OUT = Path(__file__).resolve().parents[1] / "results" / "live_drag"
-#: the exciter set that can move the tip in every direction (and its task's tip nodes)
-TASK = "left-lateral-bending"
 INPUT_HZ = 60.0
 
 
-def drag_path(rest: np.ndarray, radius: float, period: float):
-    """p(t) (3,): once round a circle in the x–z plane through ``rest`` (its lowest point), centred
-    ``radius`` above it, in ``period`` s, then held at ``rest``."""
-    centre = rest + np.array([0.0, 0.0, radius])
-
-    def position(t: float) -> np.ndarray:
-        phase = 2 * np.pi * min(max(t, 0.0), period) / period
-        return centre + radius * np.array([np.sin(phase), 0.0, -np.cos(phase)])
-
-    return position
-
-
-def delay(target: np.ndarray, actual: np.ndarray, h: float, most: int) -> float:
-    """The shift d·h (0 ≤ d ≤ ``most`` steps) minimising Σ |actual[k + d] − target[k]|²: how far the tip's
-    path trails the target's."""
-    costs = [np.sum((actual[d:] - target[:len(target) - d]) ** 2) / (len(target) - d) for d in range(most + 1)]
-    return float(np.argmin(costs) * h)
+def delay(hand: np.ndarray, actual: np.ndarray, most: int) -> int:
+    """The shift d (0 ≤ d ≤ ``most`` steps) minimising the mean of |actual[k + d] − hand[k]|²: by how many
+    steps the tip's path trails the hand's."""
+    costs = [np.sum((actual[d:] - hand[:len(hand) - d]) ** 2) / (len(hand) - d) for d in range(most + 1)]
+    return int(np.argmin(costs))
 
 
 def _controller(model, node: int):
     sim = Simulator(model, StepSettings(step_matrix="lagged"))
-    targets = Targets.of_nodes([node])
-    reference = MovableTargets(targets, sim.state.x)
-    settings = ControllerSettings(**one_point_controller_defaults(model))
-    return TrackingController(sim, targets, reference, settings=settings), reference
+    return point_controller(sim, node, ControllerSettings(**one_point_controller_defaults(model)))
 
 
 def run_scheduled(model, node, path, steps, bar) -> dict:
     controller, reference = _controller(model, node)
     h = controller.sim.settings.h
+    hand = []
 
     def follow(step):
-        reference.move_point(0, path((step.index + 1) * h))  # what the next step tracks
+        hand.append(path(step.t))  # where the hand is as the step ends
+        reference.move_point(0, hand[-1])  # what the next step tracks
         bar.update()
 
     log = PacedRun(controller, clock=lambda: 0.0, sleep=lambda s: None).run(steps, on_step=follow)
     controller.sim.wait_for_factorisation()
-    return _tracking(log, h) | {"steps": len(log), "response": controller.describe()["target_response"]}
+    out = _tracking(log, np.array(hand))
+    out["delay_s"] = out["delay_steps"] * h  # the simulated time is the hand's here
+    return out | {"steps": len(log), "response": controller.describe()["target_response"]}
 
 
 def run_paced(model, node, path, seconds, bar) -> dict:
     controller, reference = _controller(model, node)
     h = controller.sim.settings.h
     run = PacedRun(controller)
-    run.run(1)  # the one-off analysis before the hand starts (left out of the summary as the first step)
+    run.run(1)  # the one-off analysis before the hand starts
     stop = threading.Event()
     start = time.perf_counter()
 
@@ -105,28 +92,32 @@ def run_paced(model, node, path, seconds, bar) -> dict:
 
     mover = threading.Thread(target=hand, daemon=True)
     mover.start()
+    at_end = []
 
     def until_done(step):
+        at_end.append(reference(0.0))  # where the hand is as the step ends
         bar.update()
-        return time.perf_counter() - start < seconds
+        return len(at_end) < 3 or time.perf_counter() - start < seconds  # (at least 3: a summary needs 2)
 
     try:
-        log = run.run(int(10 * seconds / h), on_step=until_done)[1:]  # (without the warm-up step)
+        log = run.run(int(10 * seconds / h), on_step=until_done)
     finally:
         stop.set()
         mover.join()
         controller.sim.wait_for_factorisation()
-    return _tracking(log, h) | pacing_summary(log, h) | {"moves": reference.moves,
-                                                          "wall_s": time.perf_counter() - start}
+    out = _tracking(log, np.array(at_end)) | pacing_summary(log, h)
+    # a step of simulated time lasted wall / simulated × h of the hand's time
+    out["delay_s"] = out["delay_steps"] * out["wall_over_simulated"] * h
+    return out | {"moves": reference.moves, "wall_s": time.perf_counter() - start}
 
 
-def _tracking(log, h) -> dict:
-    target = np.array([s.target for s in log])
+def _tracking(log, hand: np.ndarray) -> dict:
+    """The tip against the hand at each step's end: RMS and largest distance, and the delay in steps."""
     actual = np.array([s.actual for s in log])
-    d = np.linalg.norm(actual - target, axis=1)
+    d = np.linalg.norm(actual - hand, axis=1)
     return {"rms_error_m": float(np.sqrt(np.mean(d ** 2))), "max_error_m": float(d.max()),
-            "delay_s": delay(target, actual, h, most=min(50, len(log) // 2)),
-            "_target": target, "_actual": actual, "_compute_ms": np.array([s.compute_ms for s in log]),
+            "delay_steps": delay(hand, actual, most=min(50, len(log) // 2)),
+            "_hand": hand, "_actual": actual, "_compute_ms": np.array([s.compute_ms for s in log]),
             "_t": np.array([s.t for s in log])}
 
 
@@ -139,7 +130,7 @@ def figure(result: dict, path: Path, rest: np.ndarray, h: float) -> None:
     fig, axes = plt.subplots(1, 3, figsize=(13, 4.2))
     for ax, name in zip(axes[:2], ("scheduled", "paced")):
         r = result[name]
-        T, A = (r["_target"] - rest) * 1e3, (r["_actual"] - rest) * 1e3
+        T, A = (r["_hand"] - rest) * 1e3, (r["_actual"] - rest) * 1e3
         ax.plot(T[:, 0], T[:, 2], color="tab:red", lw=1.2, label="target (the hand)")
         ax.plot(A[:, 0], A[:, 2], color="tab:blue", lw=1.2, label="tip")
         ax.plot([0], [0], "ko", ms=4, label="rest")
@@ -168,13 +159,13 @@ def figure(result: dict, path: Path, rest: np.ndarray, h: float) -> None:
 
 
 def main(argv=None) -> dict:
-    """Run the study; returns what it wrote, with each run's per-step arrays (``_target``, ``_actual``,
+    """Run the study; returns what it wrote, with each run's per-step arrays (``_hand``, ``_actual``,
     ``_compute_ms``, ``_t``) and the drag's ``path``."""
     from tqdm import tqdm
 
     from hydrostat.validate import positive
 
-    parser = study_parser(__doc__, (TASK,))
+    parser = study_parser(__doc__, (DRAG_TASK,))
     parser.add_argument("--radius", type=float, default=5.0, help="the circle's radius, mm")
     parser.add_argument("--period", type=float, default=2.0, help="seconds once round the circle")
     parser.add_argument("--out", type=Path, default=OUT)
@@ -185,16 +176,15 @@ def main(argv=None) -> dict:
     if name == "beam":
         parser.error("--model beam has no tongue tip: choose artisynth or tongue")
     load_start = os.getloadavg()
-    model, task = model_and_named_task(name, TASK, args.artisynth)
+    model, task, node, forward = drag_setup(name, args.artisynth)
     x = model.mesh.nodes
-    node = tip_node(task, x)
-    path = drag_path(x[node], radius, period)
+    path = drag_path(x[node], radius, period, forward)
     seconds = 1.25 * period
     h = StepSettings().h
     steps = int(np.ceil(seconds / h - 1e-9))
     result = {"model": model.name, "activations": len(model.exciter_names), "tip_node": node,
               "radius_m": radius, "period_s": period, "input_hz": INPUT_HZ, "h_s": h,
-              "w_a": one_point_controller_defaults(model)["w_a"]}
+              "w_a": one_point_controller_defaults(model)["w_a"], "forward_x_sign": forward}
     with tqdm(total=steps, desc="scheduled drag", unit="step") as bar:
         result["scheduled"] = run_scheduled(model, node, path, steps, bar)
     with tqdm(desc="paced drag (wall clock)", unit="step") as bar:

@@ -141,9 +141,12 @@ def test_track_records_the_target_response_and_refuses_an_adjoint_horizon(tmp_pa
     assert e.value.code == 2 and "invalid choice: 'transpose'" in capsys.readouterr().err
 
 
-def test_live_runs_a_scripted_drag_without_a_window_and_refuses_what_it_cannot_do(tmp_path, capsys):
-    """--frames runs the drag and --save writes its last frame; without a display (Agg here) and without
-    --frames the command says what to do instead; --save alone and a node outside the mesh are refused."""
+def test_live_runs_a_scripted_drag_without_a_window_and_refuses_what_it_cannot_do(tmp_path, capsys, monkeypatch):
+    """--frames runs the drag and --save writes its last frame; without a display and without --frames the
+    command says what to do instead; --save alone, a bad --save path and a node outside the mesh are refused."""
+    import matplotlib
+
+    monkeypatch.setattr(matplotlib, "get_backend", lambda: "agg")  # no display, whatever this machine has
     png = tmp_path / "live.png"
     assert main(["live", "--model", "beam", "--frames", "2", "--save", str(png)]) == 0
     assert png.stat().st_size > 10_000
@@ -154,4 +157,8 @@ def test_live_runs_a_scripted_drag_without_a_window_and_refuses_what_it_cannot_d
     assert "give --frames N" in capsys.readouterr().err
     assert main(["live", "--model", "beam", "--frames", "1", "--node", "100000"]) == 2
     assert "is not a node of" in capsys.readouterr().err
+    assert main(["live", "--model", "beam", "--frames", "1", "--save", str(tmp_path / "no" / "x.png")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["live", "--model", "beam", "--frames", "1", "--save", str(tmp_path / "x.gif")]) == 2
+    assert ".png, .pdf or .svg" in capsys.readouterr().err
     assert main(["live", "--model", "beam", "--frames", "0"]) == 2

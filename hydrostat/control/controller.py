@@ -302,18 +302,24 @@ class StepMemo:
     """A reference p*(t) that evaluates each t once until :meth:`clear`: one step asks for p*(t_k) and
     p*(t_{k+1}) several times (target velocity, feedback, the QP's position terms, the record), ~30 µs a
     spline evaluation on the tongue tasks. The controller clears it at every step, so a reference that
-    changes between steps (a target dragged by a user) is read afresh. Values are read-only arrays."""
+    changes between steps (a target dragged by a user) is read afresh. A reference whose
+    ``time_independent`` attribute is true (:class:`~hydrostat.control.live.MovableTargets`) is read once
+    per step for every t. Values are read-only arrays."""
 
     def __init__(self, fn: Callable[[float], np.ndarray]):
         self.fn = fn
-        self._values: dict[float, np.ndarray] = {}
+        # a reference without a schedule (a target moved by a user's thread) is read once per step, so that
+        # the step's two ends, its feedback and its QP see one snapshot, not a move made between two reads
+        self._independent = bool(getattr(fn, "time_independent", False))
+        self._values: dict[float | None, np.ndarray] = {}
 
     def __call__(self, t: float) -> np.ndarray:
-        value = self._values.get(float(t))
+        key = None if self._independent else float(t)
+        value = self._values.get(key)
         if value is None:
             value = np.array(self.fn(t), dtype=float)
             value.flags.writeable = False
-            self._values[float(t)] = value
+            self._values[key] = value
         return value
 
     def clear(self) -> None:

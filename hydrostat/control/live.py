@@ -3,14 +3,14 @@ r"""Interactive tracking: targets moved from outside the run, steps paced by the
 A clinician drags a target point and the muscles answer: the controller's reference is a
 :class:`MovableTargets`, whose positions another thread (a mouse handler, a motion tracker, a script)
 sets at any time with :meth:`MovableTargets.move_point` or :meth:`MovableTargets.move`. Each controlled
-step reads the latest positions once (the controller's :class:`~hydrostat.control.controller.StepMemo` is
-cleared every step), so a move reaches the muscles at the next step.
+step reads the latest positions once, for all its times (the controller's
+:class:`~hydrostat.control.controller.StepMemo`, cleared every step, keeps one snapshot of a
+``time_independent`` reference), so a move reaches the muscles at the next step, whole.
 
-A moved target has no known velocity: both ends of the step read the same positions, the step's mean
+A moved target has no known velocity: both ends of the step see the same positions, the step's mean
 target velocity (p*(t + h) − p*(t))/h is zero, and the controller's position feedback (p* − p)/τ
-(``ControllerSettings.feedback_time``) alone pulls the points towards it. A point held still is reached
-as e^{−t/τ} would have it when the muscles can follow; a target dragged at speed v is trailed by about
-v τ.
+(``ControllerSettings.feedback_time``) alone pulls the points towards it, so a dragged target is
+trailed by a lag of the order of τ (measured in ``results/live_drag/``).
 
 :class:`PacedRun` steps the controller against the wall clock: step k is due at k h after the run starts.
 It never skips a step (each carries the dynamics), so a step that takes longer than h makes the later
@@ -35,6 +35,9 @@ from .targets import Targets
 class MovableTargets:
     """p*(t) (k,) in the rows of ``targets``, set from outside the run; starts at the rows' values in the
     nodal positions ``x`` (N, 3). Safe to move from any thread while a run reads it."""
+
+    #: read once per step for all times (:class:`~hydrostat.control.controller.StepMemo`)
+    time_independent = True
 
     def __init__(self, targets: Targets, x: np.ndarray):
         self.targets = targets
@@ -115,10 +118,11 @@ class PacedRun:
 
     def run(self, steps: int, on_step: Callable[[PacedStep], bool | None] | None = None) -> list[PacedStep]:
         """Take up to ``steps`` steps; ``on_step(step)`` after each may move targets, and stops the run by
-        returning False. Returns :attr:`log` (this run's steps appended)."""
+        returning False. Returns this call's steps (also appended to :attr:`log`), what
+        :func:`pacing_summary` takes."""
         steps = integer("steps", steps, "steps of the paced run", minimum=1)
         h = self.controller.sim.settings.h
-        start = self.clock()
+        start, first = self.clock(), len(self.log)
         for k in range(steps):
             due = start + k * h
             now = self.clock()
@@ -133,16 +137,20 @@ class PacedRun:
             self.log.append(entry)
             if on_step is not None and on_step(entry) is False:
                 break
-        return self.log
+        return self.log[first:]
 
 
 def pacing_summary(log: list[PacedStep], h: float) -> dict:
-    """What one :meth:`PacedRun.run` call met (its steps, ``log``): median, 95th percentile and slowest
-    compute time of its steps after the first (ms; the first does the one-off analysis), the share of those
-    slower than ``h``, the largest start lateness, and the wall time over the simulated time."""
+    """What one :meth:`PacedRun.run` call met (the steps it returned, ``log``): median, 95th percentile and
+    slowest compute time of its steps after the first (ms; a run's first step may carry one-off work, a
+    solver's analysis or the start of a thread), the share of those slower than ``h``, the largest start
+    lateness, and the wall time over the simulated time."""
     h = positive("h", h, "time step, s")
     if len(log) < 2:
         raise ParameterError("log", f"{len(log)} step(s)", "at least 2 steps (the first is left out)")
+    due = np.array([s.due_s for s in log])
+    if due[0] != 0.0 or (np.diff(due) <= 0).any():
+        raise ParameterError("log", "steps of several runs", "the steps of one PacedRun.run call (due from 0 on)")
     compute = np.array([s.compute_ms for s in log[1:]])
     wall = log[-1].due_s + (log[-1].late_ms + log[-1].compute_ms) * 1e-3
     return {"steps": len(log), "compute_ms_median": float(np.median(compute)),
@@ -150,3 +158,17 @@ def pacing_summary(log: list[PacedStep], h: float) -> dict:
             "late_step_share": float(np.mean(compute > h * 1e3)),
             "max_late_ms": float(max(s.late_ms for s in log)),
             "wall_over_simulated": wall / (len(log) * h)}
+
+
+def point_controller(sim, node: int, settings=None) -> tuple[TrackingController, MovableTargets]:
+    """A controller of ``sim`` tracking one node in x, y and z towards a :class:`MovableTargets` that starts
+    at the node's position (what a user drags), and that reference. ``settings``: the controller's
+    (:class:`~hydrostat.control.controller.ControllerSettings`; a tongue's one-point weights are
+    ``problems.tasks.one_point_controller_defaults``)."""
+    from .controller import ControllerSettings
+
+    node = integer("node", node, "the tracked node's index", minimum=0, maximum=len(sim.state.x) - 1)
+    targets = Targets.of_nodes([node])
+    reference = MovableTargets(targets, sim.state.x)
+    controller = TrackingController(sim, targets, reference, settings=settings or ControllerSettings())
+    return controller, reference

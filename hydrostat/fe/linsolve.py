@@ -719,7 +719,7 @@ def make_solver(name: str = "auto", n: int | None = None, threads: int | None = 
                     raise
                 # 'auto' still runs, on the slower solver, and says why
                 warnings.warn(f"linear_solver='auto' uses SuperLU: {e}", SolverFallbackWarning, stacklevel=2)
-        return SaddlePoint(n, inner or SuperLUCholesky())
+        return SaddlePoint(n, inner if inner is not None else SuperLUCholesky())
     if name == "superlu-kkt":
         return SuperLU()
     if name in ("mumps", "ldl", "csparse", "qr"):

@@ -3,10 +3,10 @@ r"""A window in which the user drags a target point and the model's muscles answ
 The lateral (x–z) view of :func:`~hydrostat.output.figures.posture_figure`: surface, rest outline, fibres
 coloured by activation, the target point (red cross, draggable with the mouse) and the tracked node (yellow
 dot). Every frame (a matplotlib timer, ``frame_ms``) takes the controlled steps the wall clock asks for
-since the last frame, at most ``max_steps_per_frame``: when the machine is slower than real time, the
-simulation falls behind the wall clock instead of the window freezing (and the steps it could not take are
-forgiven, so that it never fast-forwards to catch up after a pause), and the title says by how much
-(wall time over simulated time) and what a step cost. A drag moves the target in x and z; y keeps its value.
+since the last frame (none when it is ahead), at most ``max_steps_per_frame``: when the machine is slower
+than real time, the simulation falls behind the wall clock instead of the window freezing (and the steps
+it could not take are forgiven, so that it never fast-forwards to catch up after a pause), and the title
+says by how much (wall time over simulated time) and what a step cost. A drag moves the target in x and z; y keeps its value.
 """
 from __future__ import annotations
 
@@ -19,8 +19,8 @@ from matplotlib.figure import Figure
 
 from ..control.controller import TrackingController
 from ..control.live import MovableTargets
-from ..errors import SimulationError
-from ..validate import integer, positive
+from ..errors import HydrostatError, SimulationError
+from ..validate import integer, real
 from .figures import _MM, FIBRE_CMAP, _PostureView
 
 
@@ -29,7 +29,8 @@ class LiveView:
     the mouse moves (index or name, as :meth:`MovableTargets.move_point` takes it).
 
     ``figure``: draw into this one (default: a new :class:`matplotlib.figure.Figure`; ``hydrostat live`` passes
-    a pyplot window). ``clock``: seconds, for tests."""
+    a pyplot window). ``clock``: seconds, what paces the frames (a test's, or a scripted run's simulated
+    clock); a step's cost is always measured on the wall clock."""
 
     #: how near the target (in pixels) a press must be to pick it up
     PICK_PIXELS = 12.0
@@ -37,18 +38,23 @@ class LiveView:
     def __init__(self, controller: TrackingController, reference: MovableTargets, point: int | str = 0,
                  figure: Figure | None = None, frame_ms: float = 40.0, max_steps_per_frame: int = 5,
                  clock: Callable[[], float] = time.perf_counter):
+        if getattr(controller.reference, "fn", None) is not reference:
+            raise HydrostatError("LiveView: reference must be the controller's own reference (the MovableTargets "
+                                 "it was built with, e.g. by hydrostat.control.live.point_controller)")
         self.controller, self.reference, self.clock = controller, reference, clock
         self.rows = reference.rows_of(point)
         self.point = point
         targets = reference.targets
         self.point_index = int(np.flatnonzero(targets.target_nodes == targets.nodes[self.rows[0]])[0])
-        self.frame_ms = positive("frame_ms", frame_ms, "milliseconds between frames", maximum=10_000.0)
+        self.frame_ms = real("frame_ms", frame_ms, "milliseconds between frames (a timer's whole milliseconds)",
+                             minimum=1.0, maximum=10_000.0)
         self.max_steps_per_frame = integer("max_steps_per_frame", max_steps_per_frame,
                                            "controlled steps one frame may take", minimum=1)
         sim = controller.sim
         model = sim.model
-        self.E = model.muscles.excitation_matrix(model.muscles.segments(model.mesh)) if sim.m else None
-        seg_nodes = model.muscles.segments(model.mesh).nodes if sim.m else np.zeros((0, 2), dtype=np.int64)
+        segments = model.muscles.segments(model.mesh) if sim.m else None
+        self.E = model.muscles.excitation_matrix(segments) if sim.m else None
+        seg_nodes = segments.nodes if sim.m else np.zeros((0, 2), dtype=np.int64)
         faces, _ = model.mesh.surface_faces()
         rest = sim.state.x * _MM
         self.fig = figure if figure is not None else Figure(figsize=(7.5, 6))
@@ -92,20 +98,20 @@ class LiveView:
 
     # -- the clock -------------------------------------------------------------------------------------
     def tick(self) -> int:
-        """Take the steps due since the last frame (at least one, at most :attr:`max_steps_per_frame`) and
-        redraw; returns how many were taken."""
+        """Take the steps due since the last frame (none when the simulation is ahead of the clock, at most
+        :attr:`max_steps_per_frame`) and redraw; returns how many were taken."""
         now = self.clock()
         if self._start is None:
             self._start = self._first = now
         h = self.controller.sim.settings.h
-        due = int((now - self._start) / h) + 1 - self.steps_taken
-        n = min(max(due, 1), self.max_steps_per_frame)
+        due = int(np.floor((now - self._start) / h + 1e-9)) + 1 - self.steps_taken  # (k h exactly due at k h)
+        n = min(max(due, 0), self.max_steps_per_frame)
         if due > n:  # behind by more than a frame may take: forgive the rest, rather than fast-forward later
             self._start += (due - n) * h
         for _ in range(n):
-            t0 = self.clock()
+            t0 = time.perf_counter()  # (the cost always on the wall clock, whatever paces the frames)
             self.controller.step(self.steps_taken)
-            self.step_ms.append((self.clock() - t0) * 1e3)
+            self.step_ms.append((time.perf_counter() - t0) * 1e3)
             self.steps_taken += 1
         self._draw(now)
         return n
@@ -121,11 +127,12 @@ class LiveView:
     def _frame(self) -> None:
         try:
             self.tick()
-        except SimulationError as e:  # stop stepping, keep the window and the last good state in it
+        except HydrostatError as e:  # stop stepping; keep the window, and the last good state in it
             self._timer.stop()
-            self.controller.sim.state = e.last_good_state
+            if isinstance(e, SimulationError):
+                self.controller.sim.state = e.last_good_state
             self._draw()
-            self.title.set_text(f"stopped at t = {e.last_good_state.t:.2f} s: {e}")
+            self.title.set_text(f"stopped at t = {self.controller.sim.state.t:.2f} s: {e}")
         self.fig.canvas.draw_idle()
 
     def _draw(self, now: float | None = None) -> None:

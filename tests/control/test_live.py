@@ -35,7 +35,7 @@ def _controller(model, targets=None):
 
 def test_moved_rows_take_the_direction_times_the_position_from_any_thread(beam_model):
     """A point's rows become direction · position (exactly), by index or name; the other points keep theirs;
-    moves from a second thread are seen whole."""
+    a move made from a second thread is read back."""
     x = beam_model.mesh.nodes
     tip = beam_model.node_sets["tip"][:2]
     d = np.array([[1.0, 2.0, 2.0]]) / 3.0
@@ -155,8 +155,8 @@ def test_a_failed_step_leaves_every_finished_one_in_the_log(beam_model, monkeypa
     with pytest.raises(SimulationError):
         run.run(10)
     assert [s.index for s in run.log] == [0, 1, 2]
-    assert run.run(1) is run.log  # a second run continues the count
-    assert [s.index for s in run.log] == [0, 1, 2, 3]
+    second = run.run(1)  # a second run continues the count, and returns its own steps
+    assert [s.index for s in second] == [3] and [s.index for s in run.log] == [0, 1, 2, 3]
 
 
 def test_a_run_stops_when_told_and_refuses_a_nonsense_length(beam_model):
@@ -167,3 +167,31 @@ def test_a_run_stops_when_told_and_refuses_a_nonsense_length(beam_model):
         run.run(0)
     with pytest.raises(HydrostatError, match="at least 2 steps"):
         pacing_summary(run.log[:1], 0.01)
+    run.run(2)
+    with pytest.raises(HydrostatError, match="several runs"):
+        pacing_summary(run.log, 0.01)  # two runs' steps, each due from 0
+
+
+def test_a_step_sees_one_snapshot_of_a_target_moved_while_it_runs(beam_model, monkeypatch):
+    """A move made between the step's reads of p*(t) and p*(t + h) must not become a target velocity Δ/h:
+    the step reads the moved reference once for all its times. Here every read of the reference moves the
+    target (the worst a second thread could do), and the step's mean target velocity stays zero."""
+    controller, reference = _controller(beam_model)
+    real = MovableTargets.__call__
+    reads = []
+
+    def moving_read(self, t):
+        value = real(self, t)
+        reads.append(t)
+        self.move(value + 1e-3)  # the hand moves right after each read
+        return value
+
+    monkeypatch.setattr(MovableTargets, "__call__", moving_read)
+    controller.reference.clear()
+    t = controller.sim.state.t
+    np.testing.assert_array_equal(controller.step_velocity(t), 0.0)
+    assert len(reads) == 1  # p*(t) and p*(t + h): one read
+    first = controller.reference(t)
+    np.testing.assert_array_equal(controller.reference(t + 0.5), first)
+    controller.reference.clear()  # the next step reads afresh: the moves made since are seen
+    np.testing.assert_array_equal(controller.reference(t), first + 1e-3)

@@ -65,15 +65,15 @@ def test_each_frame_takes_the_steps_due_within_its_limit(view):
     view.clock.now += 3.5 * h
     assert view.tick() == 3  # steps 1, 2, 3 were due
     view.clock.now += 100 * h
-    assert view.tick() == 4  # behind the clock: at most max_steps_per_frame, the other 93 forgiven
+    assert view.tick() == 4  # behind the clock: at most max_steps_per_frame, the other 96 forgiven
     view.clock.now += 2.0 * h
-    assert view.tick() == 2  # in step with the clock again, not fast-forwarding to pay the 93 back
+    assert view.tick() == 2  # in step with the clock again, not fast-forwarding to pay the 96 back
     view.clock.now += 0.2 * h
-    assert view.tick() == 1  # ahead of the clock: still one, so the picture moves
-    assert view.steps_taken == 11 and len(view.step_ms) == 11
-    assert view.controller.sim.state.t == pytest.approx(11 * h)
-    # the title's wall time runs from the first frame, forgiven steps included: 105.7 h over 11 h
-    assert "wall / simulated 9.61" in view.title.get_text()
+    assert view.tick() == 0  # ahead of the clock (frames faster than h): no step, only a redraw
+    assert view.steps_taken == 10 and len(view.step_ms) == 10
+    assert view.controller.sim.state.t == pytest.approx(10 * h)
+    # the title's wall time runs from the first frame, forgiven steps included: 105.7 h over 10 h
+    assert "wall / simulated 10.57" in view.title.get_text()
 
 
 def test_bad_settings_are_refused(view):
@@ -81,22 +81,44 @@ def test_bad_settings_are_refused(view):
         LiveView(view.controller, view.reference, max_steps_per_frame=0)
     with pytest.raises(HydrostatError, match="no target point named"):
         LiveView(view.controller, view.reference, point="tip")
+    with pytest.raises(HydrostatError, match="frame_ms"):
+        LiveView(view.controller, view.reference, frame_ms=0.5)
+    other = MovableTargets(view.reference.targets, view.controller.sim.state.x)
+    with pytest.raises(HydrostatError, match="the controller's own reference"):
+        LiveView(view.controller, other)
 
 
-def test_a_failed_step_stops_the_frames_and_shows_why(view, monkeypatch):
-    """A step that fails in a frame stops the timer, keeps the last good state on screen and says why in the
-    title, instead of failing again at every frame."""
+class _Timer:
+    def __init__(self):
+        self.running = True
+
+    def stop(self):
+        self.running = False
+
+
+@pytest.mark.parametrize("failure", ["simulation", "solver"])
+def test_a_failed_step_stops_the_frames_and_shows_why(view, monkeypatch, failure):
+    """A step that fails in a frame stops the timer, puts the last good state on screen (a failed simulation
+    step's; a failed QP leaves the state as it was) and says why in the title, instead of failing again at
+    every frame."""
     from hydrostat.errors import SimulationError
 
     view.tick()
-    good = view.controller.sim.state
+    good = view.controller.sim.state.copy()
+    view.controller.sim.state.x = view.controller.sim.state.x + 1e-3  # what a failing step might leave
 
     def failing(index):
-        raise SimulationError("element 3 inverted", index, good)
+        if failure == "simulation":
+            raise SimulationError("element 3 inverted", index, good)
+        raise HydrostatError("every activation solver failed")
 
     monkeypatch.setattr(view.controller, "step", failing)
-    timer = view.start()
+    view._timer = _Timer()
+    view.clock.now += view.controller.sim.settings.h  # a step is due
     view._frame()
-    assert view.controller.sim.state is good
-    assert "stopped at t = 0.01 s: element 3 inverted" in view.title.get_text()
-    timer.stop()
+    assert not view._timer.running
+    if failure == "simulation":
+        assert view.controller.sim.state is good
+        assert "stopped at t = 0.01 s: element 3 inverted" in view.title.get_text()
+    else:
+        assert "every activation solver failed" in view.title.get_text()

@@ -9,26 +9,37 @@ import pytest
 from conftest import load_study
 
 
-def test_the_drag_goes_once_round_the_circle_from_rest_and_holds():
-    study = load_study("live_drag")
+def test_the_drag_goes_once_round_the_circle_from_rest_forward_and_up_first_and_holds():
+    from problems.tasks import drag_path
+
     rest, r, period = np.array([0.06, 0.001, 0.09]), 5e-3, 2.0
-    path = study.drag_path(rest, r, period)
-    np.testing.assert_allclose(path(0.0), rest, rtol=0, atol=1e-17)
-    np.testing.assert_allclose(path(period / 2), rest + [0, 0, 2 * r], rtol=0, atol=1e-16)
-    np.testing.assert_allclose(path(period / 4), rest + [r, 0, r], rtol=0, atol=1e-16)  # forward first
-    centre = rest + [0, 0, r]
-    radii = [np.linalg.norm(path(t) - centre) for t in np.linspace(0, period, 37)]
-    np.testing.assert_allclose(radii, r, rtol=1e-12)
-    np.testing.assert_allclose(path(period + 0.3), rest, rtol=0, atol=1e-16)
+    for forward in (-1.0, 1.0):
+        path = drag_path(rest, r, period, forward)
+        np.testing.assert_allclose(path(0.0), rest, rtol=0, atol=1e-17)
+        np.testing.assert_allclose(path(period / 2), rest + [0, 0, 2 * r], rtol=0, atol=1e-16)
+        np.testing.assert_allclose(path(period / 4), rest + [forward * r, 0, r], rtol=0, atol=1e-16)
+        centre = rest + [0, 0, r]
+        radii = [np.linalg.norm(path(t) - centre) for t in np.linspace(0, period, 37)]
+        np.testing.assert_allclose(radii, r, rtol=1e-12)
+        np.testing.assert_allclose(path(period + 0.3), rest, rtol=0, atol=1e-16)
+
+
+def test_forward_points_to_the_tip():
+    """On the tongues the tip is at small x, so forward is −x (problems/tasks.py's axes)."""
+    from problems.tasks import drag_setup
+
+    model, task, node, forward = drag_setup("tongue")
+    assert forward == -1.0 and node in set(np.asarray(task.nodes).tolist())
+    assert len(model.exciter_names) == 22
 
 
 def test_the_delay_is_the_shift_that_matches_the_paths():
     study = load_study("live_drag")
     t = np.arange(120) * 0.01
-    target = np.stack([np.sin(3 * t), np.zeros_like(t), np.cos(2 * t)], axis=1)
-    actual = np.vstack([np.repeat(target[:1], 4, axis=0), target[:-4]])  # the same path, 4 steps later
-    assert study.delay(target, actual, 0.01, most=10) == pytest.approx(0.04, rel=1e-12)
-    assert study.delay(target, target, 0.01, most=10) == 0.0
+    hand = np.stack([np.sin(3 * t), np.zeros_like(t), np.cos(2 * t)], axis=1)
+    actual = np.vstack([np.repeat(hand[:1], 4, axis=0), hand[:-4]])  # the same path, 4 steps later
+    assert study.delay(hand, actual, most=10) == 4
+    assert study.delay(hand, hand, most=10) == 0
 
 
 def test_the_tip_node_is_the_task_node_nearest_their_centroid():
@@ -60,13 +71,15 @@ def test_a_short_drag_writes_its_json_and_figure(tongue_run):
     assert (out / "live_drag.png").stat().st_size > 10_000
 
 
-def test_the_scheduled_run_tracks_the_path_at_each_steps_time_and_moves_the_tip(tongue_run):
-    """Step k tracks p(k h) exactly (the move after step k − 1 reaches it), and the tip leaves rest towards
-    the target (the run is a real controlled run, not a rest)."""
+def test_the_scheduled_run_is_scored_against_the_hand_at_each_steps_end_and_moves_the_tip(tongue_run):
+    """The tip after step k is compared with the hand at t_{k+1} = (k + 1) h, exactly the path there, and the
+    tip leaves rest towards it (the run is a real controlled run, not a rest)."""
     _, result = tongue_run
     run, h = result["scheduled"], result["h_s"]
-    expected = np.array([result["path"](k * h) for k in range(len(run["_target"]))])
-    np.testing.assert_array_equal(run["_target"], expected)
-    rest = expected[0]
-    moved = np.linalg.norm(run["_actual"][-1] - rest)
+    expected = np.array([result["path"]((k + 1) * h) for k in range(len(run["_hand"]))])
+    np.testing.assert_array_equal(run["_hand"], expected)
+    np.testing.assert_allclose(run["_t"], h * np.arange(1, len(expected) + 1), rtol=1e-12)
+    d = np.linalg.norm(run["_actual"] - run["_hand"], axis=1)
+    assert run["rms_error_m"] == pytest.approx(np.sqrt(np.mean(d ** 2)), rel=1e-12)
+    moved = np.linalg.norm(run["_actual"][-1] - result["path"](0.0))
     assert moved > 0.1 * result["radius_m"]
