@@ -69,17 +69,19 @@ class MovableTargets:
             self._values = values
             self.moves += 1
 
-    def rows_of(self, point: int | str) -> np.ndarray:
-        """The rows of target point ``point`` (index or name, as :meth:`move_point` takes it)."""
+    def index_of(self, point: int | str) -> int:
+        """The index in :attr:`Targets.target_nodes` of target point ``point`` (index or name, as
+        :meth:`move_point` takes it)."""
         names = self.targets.point_names
         if isinstance(point, str):
             if point not in names:
                 raise HydrostatError(f"no target point named {point!r}; the points are: {', '.join(names)}")
-            index = names.index(point)
-        else:
-            index = integer("target point", point, "index into Targets.target_nodes", minimum=0,
-                            maximum=len(names) - 1)
-        return np.flatnonzero(self.targets.nodes == self.targets.target_nodes[index])
+            return names.index(point)
+        return integer("target point", point, "index into Targets.target_nodes", minimum=0, maximum=len(names) - 1)
+
+    def rows_of(self, point: int | str) -> np.ndarray:
+        """The rows of target point ``point`` (index or name, as :meth:`move_point` takes it)."""
+        return np.flatnonzero(self.targets.nodes == self.targets.target_nodes[self.index_of(point)])
 
 
 @dataclass(frozen=True)

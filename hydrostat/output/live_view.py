@@ -44,8 +44,7 @@ class LiveView:
         self.controller, self.reference, self.clock = controller, reference, clock
         self.rows = reference.rows_of(point)
         self.point = point
-        targets = reference.targets
-        self.point_index = int(np.flatnonzero(targets.target_nodes == targets.nodes[self.rows[0]])[0])
+        self.point_index = reference.index_of(point)
         self.frame_ms = real("frame_ms", frame_ms, "milliseconds between frames (a timer's whole milliseconds)",
                              minimum=1.0, maximum=10_000.0)
         self.max_steps_per_frame = integer("max_steps_per_frame", max_steps_per_frame,
