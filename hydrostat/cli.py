@@ -473,6 +473,10 @@ def cmd_live(args) -> int:
 
     frames = _opt_int("--frames", args.frames, "frames of a scripted drag without a window", minimum=1)
     w_a = _opt_real("--wa", args.wa, "weight of the L2 activation regulariser", minimum=0.0, maximum=1e12)
+    window = _opt_real("--velocity-window", args.velocity_window,
+                       "milliseconds of moves the target velocity is estimated over (0: none)", minimum=0.0,
+                       maximum=10_000.0)
+    window = window * 1e-3 if window else None
     save = Path(args.save) if args.save else None
     if save is not None:
         if frames is None:
@@ -497,17 +501,20 @@ def cmd_live(args) -> int:
     values = one_point_controller_defaults(model)
     if w_a is not None:
         values["w_a"] = w_a
-    controller, reference = point_controller(sim, node, ControllerSettings(**values))
+    frame, frame_ms = 0, 40.0
+    # a scripted drag moves its target, and estimates its velocity, by a clock each frame advances by a frame
+    clock = time.perf_counter if frames is None else (lambda: frame * frame_ms * 1e-3)
+    controller, reference = point_controller(sim, node, ControllerSettings(**values), velocity_window=window,
+                                             clock=clock)
     if frames is None:
         import matplotlib.pyplot as plt
 
-        view = LiveView(controller, reference, figure=plt.figure(figsize=(8, 6.5)))
+        view = LiveView(controller, reference, figure=plt.figure(figsize=(8, 6.5)), frame_ms=frame_ms)
         view.start()
         print(f"hydrostat live: drag the red cross (node {node}) on {model.name}; close the window to stop")
         plt.show()
     else:  # the circle of studies/live_drag.py, by a clock that each frame advances by one frame's time
-        frame = 0
-        view = LiveView(controller, reference, clock=lambda: frame * view.frame_ms * 1e-3)
+        view = LiveView(controller, reference, clock=clock, frame_ms=frame_ms)
         path = drag_path(sim.state.x[node], 5e-3, 2.0, forward)
         for frame in range(frames):
             reference.move_point(0, path(sim.state.t))
@@ -642,6 +649,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--wa", default=None, help="weight of the L2 regulariser (default: the one-point default)")
     s.add_argument("--step-matrix", choices=("current", "lagged"), default="lagged",
                    help="lagged (default here: the faster step) or current (as for track)")
+    s.add_argument("--velocity-window", default="100", metavar="MS",
+                   help="estimate the dragged target's velocity from its moves over the last MS milliseconds and "
+                   "lead the tip by it (default 100; 0: position feedback only, the tip trails by ~τ)")
     s.add_argument("--frames", default=None, help="no window: run N frames of 40 ms (4 steps of 10 ms) of a scripted "
                    "drag (a 5 mm circle, forward and up first, once in 2 s: 50 frames)")
     s.add_argument("--save", default=None, metavar="FILE.png", help="with --frames: write the last frame")

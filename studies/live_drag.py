@@ -9,23 +9,28 @@ that the drag moves along a circle in the sagittal (x–z) plane (``problems.tas
 ``--radius`` mm, centred ``--radius`` mm above the tip's rest position, forward and up first, once round in
 ``--period`` s starting at the rest position, then held there for a quarter period.
 
-Two runs of the same drag:
+Two ways the target moves, each run twice: with the position feedback alone (a moved target has no known
+velocity) and with the target's velocity estimated from the moves over the last ``--velocity-window`` ms
+(:meth:`~hydrostat.control.live.MovableTargets.velocity`, given to the controller as ṗ*):
 
 - **paced** (:class:`~hydrostat.control.live.PacedRun`): a second thread moves the target at 60 Hz by the
   wall clock, as a mouse handler would, while the controller steps in time with the wall clock. On a
   machine whose step takes longer than h the simulation falls behind the hand, and the hand's circle takes
   fewer simulated seconds: this is what a user meets here. Its numbers depend on the machine and its load.
+  Its velocity is per second of the wall clock, which is per simulated second only when the run keeps up.
 - **scheduled**: the target moves by the simulated time (on every step, same path), as on a machine fast
-  enough for real time: how well the controller follows the drag itself, reproducible.
+  enough for real time: how well the controller follows the drag itself, reproducible. Its velocity is
+  estimated on the simulated time.
 
-Reported: the paced run's step times (median, 95th percentile, slowest, share slower than h, the largest
-lateness, wall over simulated time; its first step left out), and for both runs the tip's RMS and largest
+Reported: the paced runs' step times (median, 95th percentile, slowest, share slower than h, the largest
+lateness, wall over simulated time; the first step left out), and for every run the tip's RMS and largest
 distance from the hand (where the hand is as each step ends) and how far the tip trails it: the shift of
 whole steps at which the tip's path best matches the hand's (least squares), in steps and in the hand's
 time (the paced run's steps last wall / simulated × h of it).
 
 Writes results/live_drag/live_drag.json and live_drag.png. Usage:
 python studies/live_drag.py [--artisynth PATH] [--model artisynth|tongue] [--radius 5] [--period 2]
+                            [--velocity-window 100]
 """
 from __future__ import annotations
 
@@ -55,17 +60,20 @@ def delay(hand: np.ndarray, actual: np.ndarray, most: int) -> int:
     return int(np.argmin(costs))
 
 
-def _controller(model, node: int):
+def _controller(model, node: int, window: float | None, clock=time.perf_counter):
     sim = Simulator(model, StepSettings(step_matrix="lagged"))
-    return point_controller(sim, node, ControllerSettings(**one_point_controller_defaults(model)))
+    return point_controller(sim, node, ControllerSettings(**one_point_controller_defaults(model)),
+                            velocity_window=window, clock=clock)
 
 
-def run_scheduled(model, node, path, steps, bar) -> dict:
-    controller, reference = _controller(model, node)
+def run_scheduled(model, node, path, steps, bar, window: float | None = None) -> dict:
+    now = [0.0]  # the hand's time: the simulated time of the last step's end
+    controller, reference = _controller(model, node, window, clock=lambda: now[0])
     h = controller.sim.settings.h
     hand = []
 
     def follow(step):
+        now[0] = step.t
         hand.append(path(step.t))  # where the hand is as the step ends
         reference.move_point(0, hand[-1])  # what the next step tracks
         bar.update()
@@ -77,8 +85,8 @@ def run_scheduled(model, node, path, steps, bar) -> dict:
     return out | {"steps": len(log), "response": controller.describe()["target_response"]}
 
 
-def run_paced(model, node, path, seconds, bar) -> dict:
-    controller, reference = _controller(model, node)
+def run_paced(model, node, path, seconds, bar, window: float | None = None) -> dict:
+    controller, reference = _controller(model, node, window)
     h = controller.sim.settings.h
     run = PacedRun(controller)
     run.run(1)  # the one-off analysis before the hand starts
@@ -121,35 +129,48 @@ def _tracking(log, hand: np.ndarray) -> dict:
             "_t": np.array([s.t for s in log])}
 
 
+RUNS = (("scheduled", "scheduled", False), ("scheduled_velocity", "scheduled", True),
+        ("paced", "paced", False), ("paced_velocity", "paced", True))
+"""(key, how the target moves, whether the controller takes the target's estimated velocity)"""
+
+
 def figure(result: dict, path: Path, rest: np.ndarray, h: float) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(13, 4.2))
-    for ax, name in zip(axes[:2], ("scheduled", "paced")):
-        r = result[name]
-        T, A = (r["_hand"] - rest) * 1e3, (r["_actual"] - rest) * 1e3
-        ax.plot(T[:, 0], T[:, 2], color="tab:red", lw=1.2, label="target (the hand)")
-        ax.plot(A[:, 0], A[:, 2], color="tab:blue", lw=1.2, label="tip")
+    fig, axes = plt.subplots(1, 3, figsize=(14, 5.4))
+    window = result["velocity_window_s"] * 1e3
+    for ax, how in zip(axes[:2], ("scheduled", "paced")):
+        T = (result[how]["_hand"] - rest) * 1e3
+        ax.plot(T[:, 0], T[:, 2], color="tab:red", lw=1.4, label="target (the hand)")
+        for key, colour, label in ((how, "tab:blue", "tip, feedback only"),
+                                   (f"{how}_velocity", "tab:green", f"tip, + velocity over {window:.0f} ms")):
+            r = result[key]
+            A = (r["_actual"] - rest) * 1e3
+            ax.plot(A[:, 0], A[:, 2], color=colour, lw=1.1,
+                    label=f"{label}: RMS {r['rms_error_m'] * 1e3:.2f} mm, trails {r['delay_s'] * 1e3:.0f} ms")
         ax.plot([0], [0], "ko", ms=4, label="rest")
         ax.set_aspect("equal")
         ax.set_xlabel("x − rest (mm)")
         ax.set_ylabel("z − rest (mm)")
-        ax.set_title(f"{name}: RMS {r['rms_error_m'] * 1e3:.2f} mm, trails by {r['delay_s'] * 1e3:.0f} ms", fontsize=9)
-        ax.legend(fontsize=7, loc="lower right")
+        ax.set_title(f"{how}", fontsize=9)
+        ax.legend(fontsize=6.5, loc="upper center", bbox_to_anchor=(0.5, -0.16))
     ax = axes[2]
+    for key, colour in (("paced", "tab:blue"), ("paced_velocity", "tab:green")):
+        r = result[key]
+        ax.plot(np.arange(len(r["_compute_ms"])), r["_compute_ms"], lw=0.8, color=colour,
+                label=f"{key.replace('_', ' + ')}: p95 {r['compute_ms_p95']:.1f} ms")
     r = result["paced"]
-    ax.plot(np.arange(len(r["_compute_ms"])), r["_compute_ms"], lw=0.8, color="tab:blue", label="controlled step")
     ax.axhline(h * 1e3, color="k", lw=1, ls="--", label=f"time step h = {h * 1e3:.0f} ms (real time)")
-    ax.axhline(r["compute_ms_p95"], color="tab:orange", lw=1, ls=":", label=f"95th percentile {r['compute_ms_p95']:.1f} ms")
-    ax.set_ylim(0, max(2.5 * h * 1e3, 1.1 * np.percentile(r["_compute_ms"][1:], 99)))
+    top = max(np.percentile(result[k]["_compute_ms"][1:], 99) for k in ("paced", "paced_velocity"))
+    ax.set_ylim(0, max(2.5 * h * 1e3, 1.1 * top))
     ax.set_xlabel("step")
     ax.set_ylabel("wall time (ms)")
-    ax.set_title(f"paced: {100 * r['late_step_share']:.0f} % of steps slower than h, "
+    ax.set_title(f"paced steps: {100 * r['late_step_share']:.0f} % slower than h, "
                  f"wall / simulated {r['wall_over_simulated']:.2f}", fontsize=9)
-    ax.legend(fontsize=7, loc="upper right")
+    ax.legend(fontsize=6.5, loc="upper center", bbox_to_anchor=(0.5, -0.16))
     fig.suptitle(f"a tip target dragged round a circle on {result['model']} (one point, "
                  f"{result['activations']} activations, {result['response']} response, lagged step matrix)", fontsize=10)
     fig.tight_layout()
@@ -168,8 +189,11 @@ def main(argv=None) -> dict:
     parser = study_parser(__doc__, (DRAG_TASK,))
     parser.add_argument("--radius", type=float, default=5.0, help="the circle's radius, mm")
     parser.add_argument("--period", type=float, default=2.0, help="seconds once round the circle")
+    parser.add_argument("--velocity-window", type=float, default=100.0,
+                        help="ms of the hand's moves the target velocity is estimated over (the runs with it)")
     parser.add_argument("--out", type=Path, default=OUT)
     args = parser.parse_args(argv)
+    window = positive("--velocity-window", args.velocity_window, "ms", maximum=10_000.0) * 1e-3
     radius = positive("--radius", args.radius, "mm", maximum=30.0) * 1e-3
     period = positive("--period", args.period, "s", maximum=60.0)
     name = chosen_model(parser, args)
@@ -184,17 +208,23 @@ def main(argv=None) -> dict:
     steps = int(np.ceil(seconds / h - 1e-9))
     result = {"model": model.name, "activations": len(model.exciter_names), "tip_node": node,
               "radius_m": radius, "period_s": period, "input_hz": INPUT_HZ, "h_s": h,
-              "w_a": one_point_controller_defaults(model)["w_a"], "forward_x_sign": forward}
-    with tqdm(total=steps, desc="scheduled drag", unit="step") as bar:
-        result["scheduled"] = run_scheduled(model, node, path, steps, bar)
-    with tqdm(desc="paced drag (wall clock)", unit="step") as bar:
-        result["paced"] = run_paced(model, node, path, seconds, bar)
+              "w_a": one_point_controller_defaults(model)["w_a"], "forward_x_sign": forward,
+              "velocity_window_s": window}
+    for key, how, with_velocity in RUNS:
+        w = window if with_velocity else None
+        label = f"{how} drag" + (", velocity" if with_velocity else "") + (" (wall clock)" if how == "paced" else "")
+        with tqdm(total=steps if how == "scheduled" else None, desc=label, unit="step") as bar:
+            if how == "scheduled":
+                result[key] = run_scheduled(model, node, path, steps, bar, w)
+            else:
+                result[key] = run_paced(model, node, path, seconds, bar, w)
+    result["scheduled_velocity"].pop("response")
     result["response"] = result["scheduled"].pop("response")
     figure(result, args.out / "live_drag.png", x[node], h)
     public = {k: ({kk: vv for kk, vv in v.items() if not kk.startswith("_")} if isinstance(v, dict) else v)
               for k, v in result.items()}
     write_json(args.out / "live_drag.json", public | {"machine": machine(load_start)})
-    for run in ("scheduled", "paced"):
+    for run, _, _ in RUNS:
         r = public[run]
         print(f"{run}: RMS {r['rms_error_m'] * 1e3:.2f} mm, max {r['max_error_m'] * 1e3:.2f} mm, "
               f"trails by {r['delay_s'] * 1e3:.0f} ms")

@@ -141,6 +141,37 @@ def test_track_records_the_target_response_and_refuses_an_adjoint_horizon(tmp_pa
     assert e.value.code == 2 and "invalid choice: 'transpose'" in capsys.readouterr().err
 
 
+def test_live_leads_the_tip_by_the_targets_velocity_on_the_scripted_clock_unless_told_not_to(capsys, monkeypatch):
+    """By default the dragged target's velocity is estimated over 100 ms and given to the controller; a
+    scripted drag's moves and estimate run on its frame clock (frame k at 40 k ms), so they do not depend on
+    the machine; --velocity-window 0 leaves the feedback alone, and a negative window is refused by name."""
+    import matplotlib
+
+    import hydrostat.control.live as live
+
+    monkeypatch.setattr(matplotlib, "get_backend", lambda: "agg")
+    made = []
+    original = live.point_controller
+
+    def recording(*a, **kw):
+        made.append(original(*a, **kw))
+        return made[-1]
+
+    monkeypatch.setattr(live, "point_controller", recording)
+    assert main(["live", "--model", "beam", "--frames", "3"]) == 0
+    controller, reference = made[-1]
+    assert reference.velocity_window == pytest.approx(0.1, rel=1e-15)
+    assert controller.reference_velocity == reference.velocity
+    assert reference.clock() == pytest.approx(2 * 0.04, rel=1e-15)  # (the last frame's time)
+    assert np.linalg.norm(reference.velocity()) > 0  # the circle has started
+    assert main(["live", "--model", "beam", "--frames", "2", "--velocity-window", "0"]) == 0
+    controller, reference = made[-1]
+    assert reference.velocity_window is None and controller.reference_velocity is None
+    capsys.readouterr()
+    assert main(["live", "--model", "beam", "--frames", "1", "--velocity-window", "-5"]) == 2
+    assert "--velocity-window" in capsys.readouterr().err
+
+
 def test_live_runs_a_scripted_drag_without_a_window_and_refuses_what_it_cannot_do(tmp_path, capsys, monkeypatch):
     """--frames runs the drag and --save writes its last frame; without a display and without --frames the
     command says what to do instead; --save alone, a bad --save path and a node outside the mesh are refused."""

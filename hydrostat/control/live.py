@@ -10,7 +10,11 @@ step reads the latest positions once, for all its times (the controller's
 A moved target has no known velocity: both ends of the step see the same positions, the step's mean
 target velocity (p*(t + h) − p*(t))/h is zero, and the controller's position feedback (p* − p)/τ
 (``ControllerSettings.feedback_time``) alone pulls the points towards it, so a dragged target is
-trailed by a lag of the order of τ (measured in ``results/live_drag/``).
+trailed by a lag of the order of τ. With ``velocity_window`` W a :class:`MovableTargets` also estimates
+the target's velocity, the slope of the least-squares line through the target as it was held over the last
+W seconds of its clock (:meth:`MovableTargets.velocity`), and :func:`point_controller` gives it to the
+controller as ṗ*, so the tip is led by the hand's velocity rather than pulled by its distance (both
+measured in ``results/live_drag/``).
 
 :class:`PacedRun` steps the controller against the wall clock: step k is due at k h after the run starts.
 It never skips a step (each carries the dynamics), so a step that takes longer than h makes the later
@@ -21,30 +25,44 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 
 from ..errors import HydrostatError
-from ..validate import ParameterError, integer, positive, reals
+from ..validate import ParameterError, integer, positive, real, reals
 from .controller import TrackingController
 from .targets import Targets
 
 
 class MovableTargets:
     """p*(t) (k,) in the rows of ``targets``, set from outside the run; starts at the rows' values in the
-    nodal positions ``x`` (N, 3). Safe to move from any thread while a run reads it."""
+    nodal positions ``x`` (N, 3). Safe to move from any thread while a run reads it.
+
+    ``velocity_window``: W, seconds of ``clock`` over which :meth:`velocity` estimates the target's
+    velocity (None: no estimate). ``clock``: the time of a move and of a velocity read, s (the wall clock
+    for a user's hand; a scripted drag passes its simulated time)."""
 
     #: read once per step for all times (:class:`~hydrostat.control.controller.StepMemo`)
     time_independent = True
 
-    def __init__(self, targets: Targets, x: np.ndarray):
+    def __init__(self, targets: Targets, x: np.ndarray, velocity_window: float | None = None,
+                 clock: Callable[[], float] = time.perf_counter):
         self.targets = targets
         self._values = np.array(targets.measure(np.asarray(x, dtype=float)), dtype=float)
         self._lock = threading.Lock()
         self.moves = 0
         """How many times the positions were set."""
+        self.velocity_window = None if velocity_window is None else \
+            real("velocity_window", velocity_window, "seconds of moves the target velocity is estimated over",
+                 minimum=1e-6, maximum=60.0)
+        """W of :meth:`velocity`, s, or None."""
+        self.clock = clock
+        # (time, values) of the start and of each move, oldest first; the newest older than W is kept, since
+        # its value holds into the window
+        self._held = deque([(clock(), self._values)])
 
     def __call__(self, t: float) -> np.ndarray:
         """The latest positions (``t`` is ignored: a moved target has no schedule)."""
@@ -55,8 +73,7 @@ class MovableTargets:
         """Set every row: ``values`` (k,) in the rows of :attr:`targets` (finite)."""
         values = reals("target positions", values, "p* in the target rows, m", shape=self._values.shape)
         with self._lock:
-            self._values = values.copy()
-            self.moves += 1
+            self._set(values.copy())
 
     def move_point(self, point: int | str, position) -> None:
         """Put target point ``point`` (its index in :attr:`Targets.target_nodes` or its name in
@@ -66,8 +83,46 @@ class MovableTargets:
         with self._lock:
             values = self._values.copy()
             values[rows] = self.targets.directions[rows] @ position
-            self._values = values
-            self.moves += 1
+            self._set(values)
+
+    def _set(self, values: np.ndarray) -> None:  # (under the lock)
+        self._values = values
+        self.moves += 1
+        if self.velocity_window is not None:
+            now = self.clock()
+            self._held.append((now, values))
+            while len(self._held) > 1 and self._held[1][0] <= now - self.velocity_window:
+                self._held.popleft()
+
+    def velocity(self, t: float | None = None) -> np.ndarray:
+        r"""The target's velocity (k,), m per second of :attr:`clock`: the slope of the least-squares line
+        through the target as held over the window [c − W, c] (c the clock now),
+
+            v = ∫ (s − s̄)(p*(s) − p̄) ds / ∫ (s − s̄)² ds,
+
+        p*(s) the value last set at or before s (a piecewise-constant signal, so the integrals are sums over
+        the holds). Moves at a steady velocity v every Δ seconds give v (1 − 1/N²) for a window of N = W/Δ
+        whole intervals ending at a move; once the target stops, the estimate falls to zero within W.
+        ``t`` is ignored (the controller's ṗ*(t) signature). The window starts where the target was made
+        when that is later than c − W."""
+        if self.velocity_window is None:
+            raise HydrostatError("this MovableTargets estimates no velocity: make it with velocity_window=W "
+                                 "(seconds, e.g. 0.1), or point_controller(..., velocity_window=W)")
+        with self._lock:
+            now = self.clock()
+            held = list(self._held)
+        times = np.array([s for s, _ in held])
+        values = np.array([v for _, v in held])
+        values = values - values[-1]  # (about the latest: a held target's estimate is exactly zero)
+        start = np.clip(times, now - self.velocity_window, now) - now  # (times about now: no cancellation)
+        end = np.append(start[1:], 0.0)
+        length = end - start
+        s1, s2 = (end ** 2 - start ** 2) / 2, (end ** 3 - start ** 3) / 3
+        S0, S1, S2 = length.sum(), s1.sum(), s2.sum()
+        denominator = S0 * S2 - S1 ** 2
+        if not denominator > 0:  # (no time held yet)
+            return np.zeros(values.shape[1])
+        return (S0 * (s1 @ values) - S1 * (length @ values)) / denominator
 
     def index_of(self, point: int | str) -> int:
         """The index in :attr:`Targets.target_nodes` of target point ``point`` (index or name, as
@@ -162,15 +217,18 @@ def pacing_summary(log: list[PacedStep], h: float) -> dict:
             "wall_over_simulated": wall / (len(log) * h)}
 
 
-def point_controller(sim, node: int, settings=None) -> tuple[TrackingController, MovableTargets]:
+def point_controller(sim, node: int, settings=None, velocity_window: float | None = None,
+                     clock: Callable[[], float] = time.perf_counter) -> tuple[TrackingController, MovableTargets]:
     """A controller of ``sim`` tracking one node in x, y and z towards a :class:`MovableTargets` that starts
     at the node's position (what a user drags), and that reference. ``settings``: the controller's
     (:class:`~hydrostat.control.controller.ControllerSettings`; a tongue's one-point weights are
-    ``problems.tasks.one_point_controller_defaults``)."""
+    ``problems.tasks.one_point_controller_defaults``). With ``velocity_window`` (s) the controller takes the
+    reference's :meth:`MovableTargets.velocity` on ``clock`` as the target velocity ṗ*."""
     from .controller import ControllerSettings
 
     node = integer("node", node, "the tracked node's index", minimum=0, maximum=len(sim.state.x) - 1)
     targets = Targets.of_nodes([node])
-    reference = MovableTargets(targets, sim.state.x)
-    controller = TrackingController(sim, targets, reference, settings=settings or ControllerSettings())
+    reference = MovableTargets(targets, sim.state.x, velocity_window=velocity_window, clock=clock)
+    controller = TrackingController(sim, targets, reference, settings=settings or ControllerSettings(),
+                                    reference_velocity=reference.velocity if velocity_window is not None else None)
     return controller, reference

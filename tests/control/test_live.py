@@ -195,3 +195,99 @@ def test_a_step_sees_one_snapshot_of_a_target_moved_while_it_runs(beam_model, mo
     np.testing.assert_array_equal(controller.reference(t + 0.5), first)
     controller.reference.clear()  # the next step reads afresh: the moves made since are seen
     np.testing.assert_array_equal(controller.reference(t), first + 1e-3)
+
+
+# -- the target's estimated velocity ----------------------------------------------------------------------
+
+def _held_slope(moves, start_value, window, now):
+    """An independent estimate: np.polyfit through the held signal sampled densely over the window (the
+    target made at time 0 with ``start_value``)."""
+    times = np.array([0.0] + [t for t, _ in moves])
+    values = np.array([start_value] + [v for _, v in moves])
+    start = max(0.0, now - window)
+    s = start + (np.arange(400_000) + 0.5) * (now - start) / 400_000  # (midpoints: the held value on each)
+    held = values[np.searchsorted(times, s, side="right") - 1]
+    return np.polyfit(s - now, held, 1)[0]
+
+
+def test_steady_moves_give_the_velocity_times_one_minus_one_over_n_squared(beam_model):
+    """Moves at v every Δ, read at a move with a window of N = 6 whole intervals: the held staircase is the
+    ramp less a sawtooth whose least-squares slope is v/N² (closed form), so the estimate is v (1 − 1/N²)."""
+    targets = Targets.of_nodes([_tip_centre(beam_model)])
+    now = [0.0]
+    reference = MovableTargets(targets, np.zeros_like(beam_model.mesh.nodes), velocity_window=0.1,
+                               clock=lambda: now[0])
+    v, step = np.array([0.01, -0.02, 0.005]), 0.1 / 6
+    for i in range(1, 40):
+        now[0] = i * step
+        reference.move_point(0, v * now[0])
+    np.testing.assert_allclose(reference.velocity(), v * (1 - 1 / 36), rtol=1e-10)
+    assert len(reference._held) <= 8  # (what is older than the window is let go)
+
+
+def test_the_estimate_is_the_slope_through_the_held_target_and_falls_to_zero_when_it_stops(beam_model):
+    """Irregular moves (random times and places) against a dense polyfit through the held signal, read inside
+    the moves, after the last and with the window reaching back before the target was made; zero once the
+    window holds one value."""
+    rng = np.random.default_rng(3)
+    targets = Targets.of_nodes([_tip_centre(beam_model)])
+    now = [0.0]
+    x = np.zeros_like(beam_model.mesh.nodes)
+    reference = MovableTargets(targets, x, velocity_window=0.08, clock=lambda: now[0])
+    moves = []
+    for t in np.cumsum(rng.uniform(0.003, 0.03, 25)):
+        now[0] = t
+        p = rng.normal(size=3) * 1e-3
+        reference.move_point(0, p)
+        moves.append((t, p))
+        if len(moves) in (1, 4, 25):  # the first moves' window starts where the target was made
+            np.testing.assert_allclose(reference.velocity(), _held_slope(moves, np.zeros(3), 0.08, t),
+                                       rtol=1e-4, atol=1e-9)
+    for later in (0.01, 0.05):
+        now[0] = moves[-1][0] + later
+        np.testing.assert_allclose(reference.velocity(), _held_slope(moves, np.zeros(3), 0.08, now[0]),
+                                   rtol=1e-4, atol=1e-9)
+    now[0] = moves[-1][0] + 0.08  # (the window's start rounds to within ~1e-17 s of the last move)
+    np.testing.assert_allclose(reference.velocity(), 0.0, rtol=0, atol=1e-12)
+    now[0] = moves[-1][0] + 0.081
+    np.testing.assert_array_equal(reference.velocity(), np.zeros(3))
+
+
+def test_a_velocity_wants_a_window_and_a_sound_one(beam_model):
+    targets = Targets.of_nodes([_tip_centre(beam_model)])
+    with pytest.raises(HydrostatError, match="velocity_window=W"):
+        MovableTargets(targets, beam_model.mesh.nodes).velocity()
+    for bad in (0.0, -0.1, np.nan, "soon"):
+        with pytest.raises(HydrostatError, match="velocity_window"):
+            MovableTargets(targets, beam_model.mesh.nodes, velocity_window=bad)
+
+
+def test_the_velocity_removes_the_feedbacks_lag_behind_a_ramp(beam_model):
+    """A target moved along a ramp at v after each step (on the simulated clock). With d_k = p*_k − p_k the
+    gap at a step's start, a step closes p_{k+1} = p_k + h v̂ + (h/τ) d_k, so d settles at τ (v − v̂): v τ
+    by the feedback alone (v̂ = 0), v τ / N² with the estimated velocity v̂ = v (1 − 1/N²), N = W / h = 10
+    (closed forms; the beam tracks one point exactly up to its regulariser). The controller is given the
+    estimate as ṗ*."""
+    from hydrostat.control.live import point_controller
+
+    v = np.array([0.0, 0.0, 4e-3])  # m/s
+    gaps = {}
+    for window in (None, 0.1):
+        now = [0.0]
+        sim = Simulator(beam_model)
+        controller, reference = point_controller(sim, _tip_centre(beam_model), BEAM, velocity_window=window,
+                                                 clock=lambda: now[0])
+        assert (controller.reference_velocity is None) == (window is None)
+        rest = reference(0.0).copy()
+
+        def ramp(step):
+            now[0] = step.t
+            reference.move(rest + v * step.t)
+
+        log = PacedRun(controller, clock=lambda: 0.0, sleep=lambda s: None).run(60, on_step=ramp)
+        if window is not None:
+            np.testing.assert_allclose(controller.step_velocity(sim.state.t), v * (1 - 1 / 100), rtol=1e-10, atol=1e-15)
+        gaps[window] = np.linalg.norm(reference(0.0) - log[-1].actual)  # (the hand where the last step ended)
+    tau = controller.settings.feedback_time
+    assert gaps[None] == pytest.approx(np.linalg.norm(v) * tau, rel=0.02)
+    assert gaps[0.1] == pytest.approx(np.linalg.norm(v) * tau / 100, rel=0.1)

@@ -68,6 +68,9 @@ def test_a_short_drag_writes_its_json_and_figure(tongue_run):
         assert key in paced
     assert paced["moves"] > 0 and paced["steps"] >= 2
     assert data["scheduled"]["steps"] == 13  # 1.25 × 0.1 s at h = 10 ms
+    # each way of moving also with the target's velocity estimated over the default 100 ms
+    assert data["velocity_window_s"] == pytest.approx(0.1, rel=1e-15)
+    assert data["scheduled_velocity"]["steps"] == 13 and data["paced_velocity"]["moves"] > 0
     assert (out / "live_drag.png").stat().st_size > 10_000
 
 
@@ -83,3 +86,7 @@ def test_the_scheduled_run_is_scored_against_the_hand_at_each_steps_end_and_move
     assert run["rms_error_m"] == pytest.approx(np.sqrt(np.mean(d ** 2)), rel=1e-12)
     moved = np.linalg.norm(run["_actual"][-1] - result["path"](0.0))
     assert moved > 0.1 * result["radius_m"]
+    # the same hand with the velocity estimated: the same targets, a tip led by more than rounding
+    led = result["scheduled_velocity"]
+    np.testing.assert_array_equal(led["_hand"], run["_hand"])
+    assert np.abs(led["_actual"] - run["_actual"]).max() > 1e-3 * result["radius_m"]
