@@ -464,11 +464,8 @@ def cmd_live(args) -> int:
     without a window)."""
     import matplotlib
 
-    from problems.tasks import drag_path, drag_setup, one_point_controller_defaults
+    from problems.tasks import drag_controller, drag_path, drag_setup
 
-    from .control.controller import ControllerSettings
-    from .control.live import point_controller
-    from .fe.step import Simulator, StepSettings
     from .output.live_view import LiveView
 
     frames = _opt_int("--frames", args.frames, "frames of a scripted drag without a window", minimum=1)
@@ -497,15 +494,12 @@ def cmd_live(args) -> int:
         raise HydrostatError(f"--node {node} is not a node of {model.name}'s elements "
                              f"(nodes 0…{len(in_elements) - 1}, those of some element)")
     node = tip if node is None else node
-    sim = Simulator(model, StepSettings(step_matrix=args.step_matrix))
-    values = one_point_controller_defaults(model)
-    if w_a is not None:
-        values["w_a"] = w_a
     frame, frame_ms = 0, 40.0
     # a scripted drag moves its target, and estimates its velocity, by a clock each frame advances by a frame
     clock = time.perf_counter if frames is None else (lambda: frame * frame_ms * 1e-3)
-    controller, reference = point_controller(sim, node, ControllerSettings(**values), velocity_window=window,
-                                             clock=clock)
+    controller, reference = drag_controller(model, node, args.step_matrix, w_a=w_a, velocity_window=window,
+                                            clock=clock)
+    sim = controller.sim
     if frames is None:
         import matplotlib.pyplot as plt
 

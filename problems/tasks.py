@@ -594,6 +594,26 @@ def one_point_controller_defaults(model: Model) -> dict:
     return values
 
 
+def drag_controller(model: Model, node: int, step_matrix: str = "lagged", w_a: float | None = None,
+                    velocity_window: float | None = None, clock=None):
+    """(controller, reference) of a dragged target on ``node`` (``hydrostat.control.live.point_controller``):
+    a new simulator of ``model`` with ``step_matrix``, the :func:`one_point_controller_defaults` (``w_a``
+    replacing theirs when given), the target's velocity estimated over ``velocity_window`` s on ``clock``
+    (default: the wall clock) when given."""
+    import time
+
+    from hydrostat.control.controller import ControllerSettings
+    from hydrostat.control.live import point_controller
+    from hydrostat.fe.step import Simulator, StepSettings
+
+    values = one_point_controller_defaults(model)
+    if w_a is not None:
+        values["w_a"] = w_a
+    sim = Simulator(model, StepSettings(step_matrix=step_matrix))
+    return point_controller(sim, node, ControllerSettings(**values), velocity_window=velocity_window,
+                            clock=clock or time.perf_counter)
+
+
 def controller_defaults(model: Model) -> dict:
     """Controller settings (ControllerSettings field → value) recommended for ``model``."""
     for prefix, values in _CONTROLLER_DEFAULTS.items():

@@ -41,13 +41,12 @@ from pathlib import Path
 
 import numpy as np
 
-from hydrostat.control.controller import ControllerSettings
-from hydrostat.control.live import PacedRun, pacing_summary, point_controller
-from hydrostat.fe.step import Simulator, StepSettings
+from hydrostat.control.live import PacedRun, pacing_summary
+from hydrostat.fe.step import StepSettings
 from hydrostat.output.io import write_json
 from hydrostat.output.provenance import machine
 from problems import chosen_model, study_parser
-from problems.tasks import DRAG_TASK, drag_path, drag_setup, one_point_controller_defaults
+from problems.tasks import DRAG_TASK, drag_controller, drag_path, drag_setup, one_point_controller_defaults
 
 OUT = Path(__file__).resolve().parents[1] / "results" / "live_drag"
 INPUT_HZ = 60.0
@@ -60,15 +59,9 @@ def delay(hand: np.ndarray, actual: np.ndarray, most: int) -> int:
     return int(np.argmin(costs))
 
 
-def _controller(model, node: int, window: float | None, clock=time.perf_counter):
-    sim = Simulator(model, StepSettings(step_matrix="lagged"))
-    return point_controller(sim, node, ControllerSettings(**one_point_controller_defaults(model)),
-                            velocity_window=window, clock=clock)
-
-
 def run_scheduled(model, node, path, steps, bar, window: float | None = None) -> dict:
     now = [0.0]  # the hand's time: the simulated time of the last step's end
-    controller, reference = _controller(model, node, window, clock=lambda: now[0])
+    controller, reference = drag_controller(model, node, velocity_window=window, clock=lambda: now[0])
     h = controller.sim.settings.h
     hand = []
 
@@ -86,7 +79,7 @@ def run_scheduled(model, node, path, steps, bar, window: float | None = None) ->
 
 
 def run_paced(model, node, path, seconds, bar, window: float | None = None) -> dict:
-    controller, reference = _controller(model, node, window)
+    controller, reference = drag_controller(model, node, velocity_window=window)
     h = controller.sim.settings.h
     run = PacedRun(controller)
     run.run(1)  # the one-off analysis before the hand starts

@@ -22,6 +22,13 @@ def distorted_patch(rng, n=3, size=0.03, amount=0.2):
     return type(mesh)(X, mesh.elements)
 
 
+def beam_tip_centre(model) -> int:
+    """The centre node of the beam's tip face (the tip node nearest the beam's axis)."""
+    X = model.mesh.nodes
+    tip = model.node_sets["tip"]
+    return int(tip[np.argmin(np.linalg.norm(X[tip, 1:], axis=1))])
+
+
 @pytest.fixture(scope="session")
 def data_dir() -> Path:
     """The ArtiSynth tongue folder from $HYDROSTAT_ARTISYNTH_DIR: tests that use it

@@ -66,7 +66,8 @@ ACTUAL_STYLE = dict(marker="o", markerfacecolor="#ffd400", markeredgecolor="blac
                     markersize=4.0, linestyle="none")
 #: fibre activation colours: dark (idle) to bright (fully active), readable on the light grey surface
 FIBRE_CMAP = "viridis"
-_MM = 1e3
+#: millimetres per metre: the figures draw positions in mm
+MM = 1e3
 _AXES = "xyz"
 
 
@@ -158,8 +159,8 @@ def tip_tracking_figure(record: RunRecord, spread: bool = True) -> Figure:
     """
     _check_record(record)
     t = np.asarray(record.times, dtype=float)
-    target = np.asarray(record.targets, dtype=float).reshape(len(t), -1) * _MM
-    actual = np.asarray(record.actual, dtype=float).reshape(len(t), -1) * _MM
+    target = np.asarray(record.targets, dtype=float).reshape(len(t), -1) * MM
+    actual = np.asarray(record.actual, dtype=float).reshape(len(t), -1) * MM
     rows = _row_axes(record.target_labels)
     n_nodes = len(np.unique(np.asarray(record.target_nodes)))
     fig = Figure(figsize=(7.5, 1.9 * len(rows) + 2.4), layout="constrained")
@@ -177,7 +178,7 @@ def tip_tracking_figure(record: RunRecord, spread: bool = True) -> Figure:
         ax.set_ylabel(f"{name} (mm)")
         ax.grid(True, color="#ececec", linewidth=0.6)
         ax.margins(x=0)
-    err = record.node_errors() * _MM
+    err = record.node_errors() * MM
     ax = axes[-1]
     ax.plot(t, err, color=ERROR_COLOUR, linewidth=1.4, gid="error")
     ax.set_ylabel("RMS error (mm)")
@@ -185,7 +186,7 @@ def tip_tracking_figure(record: RunRecord, spread: bool = True) -> Figure:
     ax.set_ylim(0, max(float(err.max()) * 1.15, 1e-3))
     ax.grid(True, color="#ececec", linewidth=0.6)
     ax.margins(x=0)
-    ax.text(0.995, 0.95, f"RMS over the run {record.rms_tip_error * _MM:.2f} mm, max {err.max():.2f} mm",
+    ax.text(0.995, 0.95, f"RMS over the run {record.rms_tip_error * MM:.2f} mm, max {err.max():.2f} mm",
             transform=ax.transAxes, ha="right", va="top", fontsize=8, color="#444444")
     handles = [Line2D([], [], color=TARGET_COLOUR, linestyle="--", linewidth=1.4, label="target"),
                Line2D([], [], color=ACTUAL_COLOUR, linewidth=1.6, label="actual")]
@@ -316,11 +317,21 @@ def _views(model: Model, record: RunRecord) -> list[tuple[str, int, int, np.ndar
     sign = 1.0 if tip_low else -1.0
     front = (f"front (facing the tip, looking along {'+' if tip_low else '−'}x)", 1, 2,
              np.array([sign, 0.0, 0.0]), tip_low)
-    return [("lateral (x–z, looking along +y)", 0, 2, np.array([0.0, 1.0, 0.0]), False), front]
+    return [lateral_view(), front]
 
 
-class _PostureView:
-    """One panel of a posture: surface painted far to near, outlines, fibres, tip markers; redrawable per frame."""
+def lateral_view(title: str = "lateral (x–z, looking along +y)") -> tuple[str, int, int, np.ndarray, bool]:
+    """The lateral panel's view for :class:`PostureView`: the x–z plane seen along +y, titled ``title``."""
+    return (title, 0, 2, np.array([0.0, 1.0, 0.0]), False)
+
+
+class PostureView:
+    """One panel of a posture: surface painted far to near, outlines, fibres, tip markers; redrawable per frame.
+
+    ``view``: (title, horizontal axis, vertical axis, viewing direction, reversed horizontal axis), e.g.
+    :func:`lateral_view`; ``rest`` (N, 3) the outline drawn dashed, in mm (:data:`MM`); ``seg_nodes`` (S, 2)
+    the fibre segments' end nodes, coloured by ``cmap`` under ``norm``; ``faces`` the surface quads
+    (``Mesh.surface_faces``). :meth:`update` draws a state."""
 
     def __init__(self, ax, view, rest: np.ndarray, seg_nodes: np.ndarray, faces: np.ndarray, norm: Normalize,
                  cmap: str, rest_label: str):
@@ -388,7 +399,7 @@ class _Posture:
         for i in states:
             x = np.asarray(record.positions[i], dtype=float)
             pts += [x[shown], _markers(record, x, i)[0]]
-        pts = np.vstack(pts) * _MM
+        pts = np.vstack(pts) * MM
         lo, hi = pts.min(axis=0), pts.max(axis=0)
         pad = 0.05 * (hi - lo).max()
         lo, hi = lo - pad, hi + pad
@@ -399,7 +410,7 @@ class _Posture:
         self.fig = Figure(figsize=(figwidth, fig_h), layout="constrained")
         axes = self.fig.subplots(1, 2, width_ratios=widths)
         norm = Normalize(0.0, 1.0)
-        self.views = [_PostureView(ax, v, rest * _MM, seg.nodes, faces, norm, cmap, rest_label)
+        self.views = [PostureView(ax, v, rest * MM, seg.nodes, faces, norm, cmap, rest_label)
                       for ax, v in zip(axes, views)]
         for pv in self.views:
             pv.limits(lo, hi)
@@ -423,8 +434,8 @@ class _Posture:
         goal, actual = _markers(r, x, i)
         a_seg = self.segment_activation(i)
         for pv in self.views:
-            pv.update(x * _MM, a_seg, goal * _MM, actual * _MM)
-        err = r.node_errors()[i] * _MM
+            pv.update(x * MM, a_seg, goal * MM, actual * MM)
+        err = r.node_errors()[i] * MM
         self.title.set_text(f"{r.task} on {r.model}: t = {r.times[i]:.3f} s (state {i} of {len(r.times) - 1}), "
                             f"RMS tip error {err:.2f} mm")
 

@@ -14,6 +14,7 @@ from hydrostat.control.targets import Targets
 from hydrostat.control.terms import L1, L2, Bounds, Effort, MotionTarget, Paralysis, Term
 from problems.beam import beam
 from problems.tasks import get_task
+from conftest import beam_tip_centre
 
 
 @pytest.fixture(scope="module")
@@ -298,13 +299,6 @@ def _beam_for_tracking():
 BEAM = ControllerSettings(w_a=1e-5)
 
 
-def _tip_centre(model):
-    """The centre node of the beam's tip face."""
-    X = model.mesh.nodes
-    tip = model.node_sets["tip"]
-    return tip[np.argmin(np.linalg.norm(X[tip, 1:], axis=1))]
-
-
 class _CentreTask:
     """A task's motion applied to one node (a target that the beam can reach exactly)."""
 
@@ -321,7 +315,7 @@ def test_beam_tip_follows_the_target(name):
     """The tip centre follows each task's path with RMS error < 10 % of the
     peak displacement, and the controlled run is reproduced open loop."""
     model = _beam_for_tracking()
-    task = _CentreTask(get_task(name, model), _tip_centre(model))
+    task = _CentreTask(get_task(name, model), beam_tip_centre(model))
     sim = Simulator(model)
     rec = track(sim, task, settings=BEAM, progress=False, frames=False)
     assert rec.rms_tip_error < 0.10 * rec.peak_displacement
@@ -344,7 +338,7 @@ def test_rigid_tip_face_targets_leave_a_shape_error():
 
 def test_unreachable_target_gives_bounded_activations_and_a_warning():
     model = _beam_for_tracking()
-    node = _tip_centre(model)
+    node = beam_tip_centre(model)
     far = model.mesh.nodes[node] + np.array([0.0, 0.0, 0.10])  # 10 cm above the tip
 
     class Far:
@@ -367,7 +361,7 @@ def test_interrupted_run_continues_to_the_same_result(tmp_path, step_matrix):
     rounding: the record keeps the simulator's continuation (λ, the constraint predictor's history, a lagged
     run's next matrix), not only positions, velocities and activations."""
     model = _beam_for_tracking()
-    task = _CentreTask(get_task("upward-bending", model), _tip_centre(model))
+    task = _CentreTask(get_task("upward-bending", model), beam_tip_centre(model))
     st = StepSettings(step_matrix=step_matrix)
     full = track(Simulator(model, st), task, settings=BEAM, steps=30, progress=False, frames=False)
     out = tmp_path / "run"
@@ -499,7 +493,7 @@ def test_adjoint_response_tracks_as_the_direct_one_with_k_back_solves(monkeypatc
     2e-7 of the largest) and through them the positions (4e-9 of the largest coordinate)."""
     model = _beam_for_tracking()
     task = get_task("upward-bending", model)
-    node = _tip_centre(model)
+    node = beam_tip_centre(model)
     targets = Targets.of_nodes([node], axes="z")
     reference = lambda t: np.asarray(task.position(t)).mean(axis=-2)[2:3]  # noqa: E731
     runs = {}
@@ -527,7 +521,7 @@ def test_the_adjoint_step_taken_is_the_direct_response_at_the_chosen_activations
     direct response, to the unrefined solves' accuracy; its prediction J_m u⁺ too."""
     model = _beam_for_tracking()
     task = get_task("upward-bending", model)
-    node = _tip_centre(model)
+    node = beam_tip_centre(model)
     reference = lambda t: np.asarray(task.position(t)).mean(axis=-2)[2:3]  # noqa: E731
     sim = Simulator(model)
     ctl = TrackingController(sim, Targets.of_nodes([node], axes="z"), reference,
@@ -569,7 +563,7 @@ def test_adjoint_response_is_refused_where_the_full_response_is_needed():
     from hydrostat.validate import ParameterError
 
     model = _beam_for_tracking()
-    node = _tip_centre(model)
+    node = beam_tip_centre(model)
     targets = Targets.of_nodes([node], axes="z")
     ref = lambda t: np.zeros(1)  # noqa: E731
     adjoint = ControllerSettings(target_response="adjoint")
@@ -587,7 +581,7 @@ def test_the_reference_is_read_once_per_time_and_step_and_afresh_each_step():
     """A step asks for p*(t_k) and p*(t_{k+1}) several times: each is evaluated once; a reference that
     changes between steps (a target dragged by a user) is read anew at the next step."""
     model = _beam_for_tracking()
-    node = _tip_centre(model)
+    node = beam_tip_centre(model)
     calls = []
     offset = [0.0]
 

@@ -10,15 +10,10 @@ from hydrostat.control.targets import Targets
 from hydrostat.errors import HydrostatError, SimulationError
 from hydrostat.fe.step import Simulator
 from problems.beam import beam
+from conftest import beam_tip_centre
 
 #: the beam's muscles and its one target point want a small regulariser (as tests/control/test_controller.py)
 BEAM = ControllerSettings(w_a=1e-5)
-
-
-def _tip_centre(model):
-    X = model.mesh.nodes
-    tip = model.node_sets["tip"]
-    return int(tip[np.argmin(np.linalg.norm(X[tip, 1:], axis=1))])
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +23,7 @@ def beam_model():
 
 def _controller(model, targets=None):
     sim = Simulator(model)
-    targets = targets or Targets.of_nodes([_tip_centre(model)])
+    targets = targets or Targets.of_nodes([beam_tip_centre(model)])
     reference = MovableTargets(targets, sim.state.x)
     return TrackingController(sim, targets, reference, settings=BEAM), reference
 
@@ -60,7 +55,7 @@ def test_moved_rows_take_the_direction_times_the_position_from_any_thread(beam_m
 
 
 def test_bad_moves_are_refused_by_name(beam_model):
-    targets = Targets.of_nodes([_tip_centre(beam_model)])
+    targets = Targets.of_nodes([beam_tip_centre(beam_model)])
     reference = MovableTargets(targets, beam_model.mesh.nodes)
     with pytest.raises(HydrostatError, match=r"no target point named 'tip'.*the points are"):
         reference.move_point("tip", [0, 0, 0])
@@ -213,7 +208,7 @@ def _held_slope(moves, start_value, window, now):
 def test_steady_moves_give_the_velocity_times_one_minus_one_over_n_squared(beam_model):
     """Moves at v every Δ, read at a move with a window of N = 6 whole intervals: the held staircase is the
     ramp less a sawtooth whose least-squares slope is v/N² (closed form), so the estimate is v (1 − 1/N²)."""
-    targets = Targets.of_nodes([_tip_centre(beam_model)])
+    targets = Targets.of_nodes([beam_tip_centre(beam_model)])
     now = [0.0]
     reference = MovableTargets(targets, np.zeros_like(beam_model.mesh.nodes), velocity_window=0.1,
                                clock=lambda: now[0])
@@ -230,7 +225,7 @@ def test_the_estimate_is_the_slope_through_the_held_target_and_falls_to_zero_whe
     the moves, after the last and with the window reaching back before the target was made; zero once the
     window holds one value."""
     rng = np.random.default_rng(3)
-    targets = Targets.of_nodes([_tip_centre(beam_model)])
+    targets = Targets.of_nodes([beam_tip_centre(beam_model)])
     now = [0.0]
     x = np.zeros_like(beam_model.mesh.nodes)
     reference = MovableTargets(targets, x, velocity_window=0.08, clock=lambda: now[0])
@@ -254,7 +249,7 @@ def test_the_estimate_is_the_slope_through_the_held_target_and_falls_to_zero_whe
 
 
 def test_a_velocity_wants_a_window_and_a_sound_one(beam_model):
-    targets = Targets.of_nodes([_tip_centre(beam_model)])
+    targets = Targets.of_nodes([beam_tip_centre(beam_model)])
     with pytest.raises(HydrostatError, match="velocity_window=W"):
         MovableTargets(targets, beam_model.mesh.nodes).velocity()
     for bad in (0.0, -0.1, np.nan, "soon"):
@@ -275,7 +270,7 @@ def test_the_velocity_removes_the_feedbacks_lag_behind_a_ramp(beam_model):
     for window in (None, 0.1):
         now = [0.0]
         sim = Simulator(beam_model)
-        controller, reference = point_controller(sim, _tip_centre(beam_model), BEAM, velocity_window=window,
+        controller, reference = point_controller(sim, beam_tip_centre(beam_model), BEAM, velocity_window=window,
                                                  clock=lambda: now[0])
         assert (controller.reference_velocity is None) == (window is None)
         rest = reference(0.0).copy()

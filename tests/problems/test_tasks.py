@@ -399,3 +399,21 @@ def test_one_point_defaults_weigh_effort_against_three_rows_as_the_tasks_do_agai
 
     assert one_point_controller_defaults(_Named("tongue_unilateral"))["w_a"] == ControllerSettings().w_a * 3 / 42
     assert one_point_controller_defaults(_Named("beam")) == controller_defaults(_Named("beam"))
+
+
+def test_the_drag_controller_is_the_one_point_controller_with_its_defaults_or_the_given_weight():
+    """problems.tasks.drag_controller, shared by ``hydrostat live`` and studies/live_drag.py: the one-point
+    defaults, ``w_a`` replacing theirs, the step matrix asked for, and the velocity estimate on the clock."""
+    from hydrostat.control.controller import ControllerSettings
+    from problems.tasks import drag_controller, drag_setup
+
+    model, _, node, _ = drag_setup("tongue")
+    controller, reference = drag_controller(model, node)
+    assert controller.settings.w_a == ControllerSettings().w_a * 3 / 42
+    assert controller.sim.settings.step_matrix == "lagged" and controller.reference_velocity is None
+    assert controller.targets.target_nodes.tolist() == [node]
+    controller, reference = drag_controller(model, node, "current", w_a=0.5, velocity_window=0.2,
+                                            clock=lambda: 7.0)
+    assert controller.settings.w_a == 0.5 and controller.sim.settings.step_matrix == "current"
+    assert reference.velocity_window == 0.2 and reference.clock() == 7.0
+    assert controller.reference_velocity == reference.velocity
