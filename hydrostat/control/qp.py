@@ -26,6 +26,7 @@ import sys
 import time
 import warnings
 from dataclasses import dataclass, field
+from typing import Callable
 
 import casadi as ca
 import numpy as np
@@ -69,12 +70,26 @@ class QPResult:
     """Wall time of all attempts."""
     failures: list[str] = field(default_factory=list)
     """Messages of solvers that failed before ``solver`` succeeded."""
-    objective: float = float("nan")
+    _objective: float | Callable[[], float] = field(default=float("nan"), repr=False)
+    """The objective's value at the solution, or a function that gives it (:attr:`objective`)."""
     plan: np.ndarray | None = None
     """A horizon's whole plan (N, m), whose first row is ``a``; None for the local QP."""
     auxiliary: np.ndarray | None = None
     """The terms' auxiliary decision variables (empty when none): in declaration order (local QP), or
     each stage's own then the shared ones (horizon, :class:`~hydrostat.control.horizon.CondensedQP`)."""
+
+    @property
+    def objective(self) -> float:
+        """The objective at the solution, from the terms' own expressions: computed at the first use, since a
+        controlled step does not need it (0.1–0.3 ms a step with 22 activations and 42 target rows)."""
+        if callable(self._objective):
+            self._objective = float(self._objective())
+        return self._objective
+
+    def __getstate__(self):  # (pickled with its value: a function of a solver's data does not travel)
+        state = dict(self.__dict__)
+        state["_objective"] = self.objective
+        return state
 
 
 @dataclass(frozen=True)
@@ -385,5 +400,5 @@ class ActivationSolver(SolverChain):
         x = np.clip(np.asarray(sol["x"], dtype=float).ravel(), pb.x_lower, pb.x_upper)
         # the value from the terms' own expressions: the expanded ½xᵀQx + cᵀx + f₀ carries an error of
         # eps·|f₀|, which near exact tracking (f ≪ f₀) can make a sum of squares come out negative
-        return QPResult(x[: pb.m], name, status, time.perf_counter() - t0, failures, float(pb.objective(x, p)),
-                        auxiliary=x[pb.m:])
+        return QPResult(x[: pb.m], name, status, time.perf_counter() - t0, failures,
+                        lambda: float(pb.objective(x, p)), auxiliary=x[pb.m:])

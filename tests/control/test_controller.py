@@ -164,6 +164,20 @@ def test_qp_solvers_take_the_problem_as_data_and_ipopt_as_written(qp_data):
     assert a_qp.objective == pytest.approx(a_ip.objective, rel=1e-6)
 
 
+def test_the_objective_is_computed_when_asked_from_the_terms_and_travels_as_a_value(qp_data):
+    """QPResult.objective is the terms' own expression at the solution, evaluated at the first use (a step
+    does not need it), once; a pickled result (a dask worker's) carries the value."""
+    import pickle
+
+    sim, targets, H_m, v_bar = qp_data
+    pb = ActivationProblem([MotionTarget(1.0), L2(1e-4)], sim.model.exciter_names, np.ones(sim.m), targets, 0.01)
+    r = ActivationSolver(pb, "qpoases", ()).solve(H_m, v_bar, np.zeros(sim.m))
+    assert callable(r._objective)
+    f = float(pb.objective(r.a, pb.parameters(H_m, v_bar, np.zeros(sim.m))))
+    assert r.objective == f and r._objective == f
+    assert pickle.loads(pickle.dumps(ActivationSolver(pb, "qpoases", ()).solve(H_m, v_bar, np.zeros(sim.m)))).objective == f
+
+
 def test_warm_starts_reach_each_kind_of_solver_in_its_own_terms(qp_data):
     """A constrained problem solved step after step: qpOASES (numeric data; warm start x0, lam_x0, lam_a0)
     never fails on its own warm start; when it fails, Ipopt (symbolic; lam_g0) takes over and hands back,
