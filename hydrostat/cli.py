@@ -494,21 +494,18 @@ def cmd_live(args) -> int:
         raise HydrostatError(f"--node {node} is not a node of {model.name}'s elements "
                              f"(nodes 0…{len(in_elements) - 1}, those of some element)")
     node = tip if node is None else node
-    frame, frame_ms = 0, 40.0
-    # a scripted drag moves its target, and estimates its velocity, by a clock each frame advances by a frame
-    clock = time.perf_counter if frames is None else (lambda: frame * frame_ms * 1e-3)
-    controller, reference = drag_controller(model, node, args.step_matrix, w_a=w_a, velocity_window=window,
-                                            clock=clock)
+    controller, reference = drag_controller(model, node, args.step_matrix, w_a=w_a, velocity_window=window)
     sim = controller.sim
     if frames is None:
         import matplotlib.pyplot as plt
 
-        view = LiveView(controller, reference, figure=plt.figure(figsize=(8, 6.5)), frame_ms=frame_ms)
+        view = LiveView(controller, reference, figure=plt.figure(figsize=(8, 6.5)))
         view.start()
         print(f"hydrostat live: drag the red cross (node {node}) on {model.name}; close the window to stop")
         plt.show()
     else:  # the circle of studies/live_drag.py, by a clock that each frame advances by one frame's time
-        view = LiveView(controller, reference, clock=clock, frame_ms=frame_ms)
+        frame = 0
+        view = LiveView(controller, reference, clock=lambda: frame * view.frame_ms * 1e-3)
         path = drag_path(sim.state.x[node], 5e-3, 2.0, forward)
         for frame in range(frames):
             reference.move_point(0, path(sim.state.t))
@@ -644,8 +641,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--step-matrix", choices=("current", "lagged"), default="lagged",
                    help="lagged (default here: the faster step) or current (as for track)")
     s.add_argument("--velocity-window", default="100", metavar="MS",
-                   help="estimate the dragged target's velocity from its moves over the last MS milliseconds and "
-                   "lead the tip by it (default 100; 0: position feedback only, the tip trails by ~τ)")
+                   help="estimate the dragged target's velocity from its moves over the last MS milliseconds of "
+                   "simulated time and lead the tip by it (default 100; 0: position feedback only, the tip trails "
+                   "by ~τ)")
     s.add_argument("--frames", default=None, help="no window: run N frames of 40 ms (4 steps of 10 ms) of a scripted "
                    "drag (a 5 mm circle, forward and up first, once in 2 s: 50 frames)")
     s.add_argument("--save", default=None, metavar="FILE.png", help="with --frames: write the last frame")

@@ -599,9 +599,7 @@ def drag_controller(model: Model, node: int, step_matrix: str = "lagged", w_a: f
     """(controller, reference) of a dragged target on ``node`` (``hydrostat.control.live.point_controller``):
     a new simulator of ``model`` with ``step_matrix``, the :func:`one_point_controller_defaults` (``w_a``
     replacing theirs when given), the target's velocity estimated over ``velocity_window`` s on ``clock``
-    (default: the wall clock) when given."""
-    import time
-
+    (default: the simulated time) when given."""
     from hydrostat.control.controller import ControllerSettings
     from hydrostat.control.live import point_controller
     from hydrostat.fe.step import Simulator, StepSettings
@@ -610,8 +608,7 @@ def drag_controller(model: Model, node: int, step_matrix: str = "lagged", w_a: f
     if w_a is not None:
         values["w_a"] = w_a
     sim = Simulator(model, StepSettings(step_matrix=step_matrix))
-    return point_controller(sim, node, ControllerSettings(**values), velocity_window=velocity_window,
-                            clock=clock or time.perf_counter)
+    return point_controller(sim, node, ControllerSettings(**values), velocity_window=velocity_window, clock=clock)
 
 
 def controller_defaults(model: Model) -> dict:

@@ -10,17 +10,17 @@ that the drag moves along a circle in the sagittal (x–z) plane (``problems.tas
 ``--period`` s starting at the rest position, then held there for a quarter period.
 
 Two ways the target moves, each run twice: with the position feedback alone (a moved target has no known
-velocity) and with the target's velocity estimated from the moves over the last ``--velocity-window`` ms
-(:meth:`~hydrostat.control.live.MovableTargets.velocity`, given to the controller as ṗ*):
+velocity) and with the target's velocity estimated from the moves over the last ``--velocity-window`` ms of
+simulated time (:meth:`~hydrostat.control.live.MovableTargets.velocity`, given to the controller as ṗ*):
 
 - **paced** (:class:`~hydrostat.control.live.PacedRun`): a second thread moves the target at 60 Hz by the
   wall clock, as a mouse handler would, while the controller steps in time with the wall clock. On a
   machine whose step takes longer than h the simulation falls behind the hand, and the hand's circle takes
   fewer simulated seconds: this is what a user meets here. Its numbers depend on the machine and its load.
-  Its velocity is per second of the wall clock, which is per simulated second only when the run keeps up.
+  Its velocity is estimated per simulated second (the moves stamped with the simulated time they reach):
+  when the simulation runs slower than the wall clock, it sees the hand move that much faster.
 - **scheduled**: the target moves by the simulated time (on every step, same path), as on a machine fast
-  enough for real time: how well the controller follows the drag itself, reproducible. Its velocity is
-  estimated on the simulated time.
+  enough for real time: how well the controller follows the drag itself, reproducible.
 
 Reported: the paced runs' step times (median, 95th percentile, slowest, share slower than h, the largest
 lateness, wall over simulated time; the first step left out), and for every run the tip's RMS and largest
@@ -60,13 +60,11 @@ def delay(hand: np.ndarray, actual: np.ndarray, most: int) -> int:
 
 
 def run_scheduled(model, node, path, steps, bar, window: float | None = None) -> dict:
-    now = [0.0]  # the hand's time: the simulated time of the last step's end
-    controller, reference = drag_controller(model, node, velocity_window=window, clock=lambda: now[0])
+    controller, reference = drag_controller(model, node, velocity_window=window)
     h = controller.sim.settings.h
     hand = []
 
     def follow(step):
-        now[0] = step.t
         hand.append(path(step.t))  # where the hand is as the step ends
         reference.move_point(0, hand[-1])  # what the next step tracks
         bar.update()

@@ -141,10 +141,10 @@ def test_track_records_the_target_response_and_refuses_an_adjoint_horizon(tmp_pa
     assert e.value.code == 2 and "invalid choice: 'transpose'" in capsys.readouterr().err
 
 
-def test_live_leads_the_tip_by_the_targets_velocity_on_the_scripted_clock_unless_told_not_to(capsys, monkeypatch):
-    """By default the dragged target's velocity is estimated over 100 ms and given to the controller; a
-    scripted drag's moves and estimate run on its frame clock (frame k at 40 k ms), so they do not depend on
-    the machine; --velocity-window 0 leaves the feedback alone, and a negative window is refused by name."""
+def test_live_leads_the_tip_by_the_targets_velocity_on_the_simulated_clock_unless_told_not_to(capsys, monkeypatch):
+    """By default the dragged target's velocity is estimated over 100 ms and given to the controller, its
+    moves stamped with the simulated time (so a scripted drag's do not depend on the machine);
+    --velocity-window 0 leaves the feedback alone, and a negative window is refused by name."""
     import matplotlib
 
     import hydrostat.control.live as live
@@ -162,7 +162,7 @@ def test_live_leads_the_tip_by_the_targets_velocity_on_the_scripted_clock_unless
     controller, reference = made[-1]
     assert reference.velocity_window == pytest.approx(0.1, rel=1e-15)
     assert controller.reference_velocity == reference.velocity
-    assert reference.clock() == pytest.approx(2 * 0.04, rel=1e-15)  # (the last frame's time)
+    assert reference.clock() == controller.sim.state.t > 0  # (moves stamped with the simulated time)
     assert np.linalg.norm(reference.velocity()) > 0  # the circle has started
     assert main(["live", "--model", "beam", "--frames", "2", "--velocity-window", "0"]) == 0
     controller, reference = made[-1]

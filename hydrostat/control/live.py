@@ -14,7 +14,9 @@ trailed by a lag of the order of τ. With ``velocity_window`` W a :class:`Movabl
 the target's velocity, the slope of the least-squares line through the target as it was held over the last
 W seconds of its clock (:meth:`MovableTargets.velocity`), and :func:`point_controller` gives it to the
 controller as ṗ*, so the tip is led by the hand's velocity rather than pulled by its distance (both
-measured in ``results/live_drag/``).
+measured in ``results/live_drag/``). :func:`point_controller` stamps the moves with the simulated time:
+the velocity the controller needs is the target's per simulated second, which on a machine slower than
+real time is larger than the hand's per wall-clock second (the simulation sees the hand move faster).
 
 :class:`PacedRun` steps the controller against the wall clock: step k is due at k h after the run starts.
 It never skips a step (each carries the dynamics), so a step that takes longer than h makes the later
@@ -42,14 +44,15 @@ class MovableTargets:
     nodal positions ``x`` (N, 3). Safe to move from any thread while a run reads it.
 
     ``velocity_window``: W, seconds of ``clock`` over which :meth:`velocity` estimates the target's
-    velocity (None: no estimate). ``clock``: the time of a move and of a velocity read, s (the wall clock
-    for a user's hand; a scripted drag passes its simulated time)."""
+    velocity (None: no estimate). ``clock``: the time of a move and of a velocity read, s, needed with a
+    window: the simulated time (``lambda: sim.state.t``, what :func:`point_controller` passes) gives the
+    velocity the controller tracks in."""
 
     #: read once per step for all times (:class:`~hydrostat.control.controller.StepMemo`)
     time_independent = True
 
     def __init__(self, targets: Targets, x: np.ndarray, velocity_window: float | None = None,
-                 clock: Callable[[], float] = time.perf_counter):
+                 clock: Callable[[], float] | None = None):
         self.targets = targets
         self._values = np.array(targets.measure(np.asarray(x, dtype=float)), dtype=float)
         self._lock = threading.Lock()
@@ -59,10 +62,13 @@ class MovableTargets:
             real("velocity_window", velocity_window, "seconds of moves the target velocity is estimated over",
                  minimum=1e-6, maximum=60.0)
         """W of :meth:`velocity`, s, or None."""
-        self.clock = clock
+        if self.velocity_window is not None and not callable(clock):
+            raise ParameterError("clock", clock, "a function giving the time in s (e.g. lambda: sim.state.t, the "
+                                 "simulated time), needed with velocity_window")
+        self.clock = clock if clock is not None else time.perf_counter
         # (time, values) of the start and of each move, oldest first; the newest older than W is kept, since
         # its value holds into the window
-        self._held = deque([(clock(), self._values)])
+        self._held = deque([(self.clock(), self._values)])
 
     def __call__(self, t: float) -> np.ndarray:
         """The latest positions (``t`` is ignored: a moved target has no schedule)."""
@@ -218,16 +224,19 @@ def pacing_summary(log: list[PacedStep], h: float) -> dict:
 
 
 def point_controller(sim, node: int, settings=None, velocity_window: float | None = None,
-                     clock: Callable[[], float] = time.perf_counter) -> tuple[TrackingController, MovableTargets]:
+                     clock: Callable[[], float] | None = None) -> tuple[TrackingController, MovableTargets]:
     """A controller of ``sim`` tracking one node in x, y and z towards a :class:`MovableTargets` that starts
     at the node's position (what a user drags), and that reference. ``settings``: the controller's
     (:class:`~hydrostat.control.controller.ControllerSettings`; a tongue's one-point weights are
     ``problems.tasks.one_point_controller_defaults``). With ``velocity_window`` (s) the controller takes the
-    reference's :meth:`MovableTargets.velocity` on ``clock`` as the target velocity ṗ*."""
+    reference's :meth:`MovableTargets.velocity` as the target velocity ṗ*, on ``clock`` (default: the simulated
+    time, ``sim.state.t``; module docstring)."""
     from .controller import ControllerSettings
 
     node = integer("node", node, "the tracked node's index", minimum=0, maximum=len(sim.state.x) - 1)
     targets = Targets.of_nodes([node])
+    if clock is None:
+        clock = lambda: sim.state.t  # noqa: E731  (the time the moves reach the simulation at)
     reference = MovableTargets(targets, sim.state.x, velocity_window=velocity_window, clock=clock)
     controller = TrackingController(sim, targets, reference, settings=settings or ControllerSettings(),
                                     reference_velocity=reference.velocity if velocity_window is not None else None)

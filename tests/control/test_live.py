@@ -248,17 +248,22 @@ def test_the_estimate_is_the_slope_through_the_held_target_and_falls_to_zero_whe
     np.testing.assert_array_equal(reference.velocity(), np.zeros(3))
 
 
-def test_a_velocity_wants_a_window_and_a_sound_one(beam_model):
+def test_a_velocity_wants_a_window_a_sound_one_and_a_clock(beam_model):
     targets = Targets.of_nodes([beam_tip_centre(beam_model)])
     with pytest.raises(HydrostatError, match="velocity_window=W"):
         MovableTargets(targets, beam_model.mesh.nodes).velocity()
     for bad in (0.0, -0.1, np.nan, "soon"):
         with pytest.raises(HydrostatError, match="velocity_window"):
-            MovableTargets(targets, beam_model.mesh.nodes, velocity_window=bad)
+            MovableTargets(targets, beam_model.mesh.nodes, velocity_window=bad, clock=lambda: 0.0)
+    # per second of which clock: it must be said (the simulated time is what a controller tracks in)
+    for bad in (None, 3.0):
+        with pytest.raises(HydrostatError, match=r"clock.*sim\.state\.t"):
+            MovableTargets(targets, beam_model.mesh.nodes, velocity_window=0.1, clock=bad)
 
 
 def test_the_velocity_removes_the_feedbacks_lag_behind_a_ramp(beam_model):
-    """A target moved along a ramp at v after each step (on the simulated clock). With d_k = p*_k − p_k the
+    """A target moved along a ramp at v after each step (stamped with the simulated time, point_controller's
+    default clock). With d_k = p*_k − p_k the
     gap at a step's start, a step closes p_{k+1} = p_k + h v̂ + (h/τ) d_k, so d settles at τ (v − v̂): v τ
     by the feedback alone (v̂ = 0), v τ / N² with the estimated velocity v̂ = v (1 − 1/N²), N = W / h = 10
     (closed forms; the beam tracks one point exactly up to its regulariser). The controller is given the
@@ -268,15 +273,12 @@ def test_the_velocity_removes_the_feedbacks_lag_behind_a_ramp(beam_model):
     v = np.array([0.0, 0.0, 4e-3])  # m/s
     gaps = {}
     for window in (None, 0.1):
-        now = [0.0]
         sim = Simulator(beam_model)
-        controller, reference = point_controller(sim, beam_tip_centre(beam_model), BEAM, velocity_window=window,
-                                                 clock=lambda: now[0])
+        controller, reference = point_controller(sim, beam_tip_centre(beam_model), BEAM, velocity_window=window)
         assert (controller.reference_velocity is None) == (window is None)
         rest = reference(0.0).copy()
 
-        def ramp(step):
-            now[0] = step.t
+        def ramp(step):  # (stamped by point_controller with the simulated time: step.t here)
             reference.move(rest + v * step.t)
 
         log = PacedRun(controller, clock=lambda: 0.0, sleep=lambda s: None).run(60, on_step=ramp)

@@ -412,6 +412,8 @@ def test_the_drag_controller_is_the_one_point_controller_with_its_defaults_or_th
     assert controller.settings.w_a == ControllerSettings().w_a * 3 / 42
     assert controller.sim.settings.step_matrix == "lagged" and controller.reference_velocity is None
     assert controller.targets.target_nodes.tolist() == [node]
+    controller, reference = drag_controller(model, node, velocity_window=0.1)
+    assert reference.clock() == controller.sim.state.t == 0.0  # default: the simulated time
     controller, reference = drag_controller(model, node, "current", w_a=0.5, velocity_window=0.2,
                                             clock=lambda: 7.0)
     assert controller.settings.w_a == 0.5 and controller.sim.settings.step_matrix == "current"
