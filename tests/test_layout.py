@@ -37,3 +37,15 @@ def test_every_library_module_sits_in_a_subpackage():
         warnings.simplefilter("error")
         for sub in ("fe", "control", "output"):
             importlib.import_module(f"hydrostat.{sub}")
+
+
+def test_results_stay_under_25_mb():
+    """results/ holds small committed outputs only (the project's rule: under 25 MB in all); a study whose
+    figures or animations would take it over writes them smaller, or to out/."""
+    from pathlib import Path
+
+    files = [p for p in (Path(__file__).resolve().parents[1] / "results").rglob("*") if p.is_file()]
+    sizes = sorted(((p.stat().st_size, p) for p in files), reverse=True)
+    total = sum(s for s, _ in sizes)
+    largest = ", ".join(f"{p.name} {s / 1e6:.2f} MB" for s, p in sizes[:5])
+    assert total < 25e6, f"results/ holds {total / 1e6:.1f} MB (limit 25 MB); the largest: {largest}"
