@@ -466,14 +466,19 @@ def cmd_live(args) -> int:
 
     from problems.tasks import drag_controller, drag_path, drag_setup
 
+    from .fe.step import StepSettings
     from .output.live_view import LiveView
 
     frames = _opt_int("--frames", args.frames, "frames of a scripted drag without a window", minimum=1)
     w_a = _opt_real("--wa", args.wa, "weight of the L2 activation regulariser", minimum=0.0, maximum=1e12)
-    window = _opt_real("--velocity-window", args.velocity_window,
-                       "milliseconds of moves the target velocity is estimated over (0: none)", minimum=0.0,
-                       maximum=10_000.0)
-    window = window * 1e-3 if window else None
+    window_ms = _opt_real("--velocity-window", args.velocity_window,
+                          "milliseconds of simulated time the target velocity is estimated over (0: none)",
+                          minimum=0.0, maximum=10_000.0)
+    h_ms = 1e3 * StepSettings().h
+    if window_ms and window_ms < 2 * h_ms:  # (one step's moves or fewer: the estimate is zero)
+        raise HydrostatError(f"--velocity-window {window_ms:g}: give 0 (no velocity) or at least two steps, "
+                             f"{2 * h_ms:g} ms (the moves are stamped with the simulated time, a step apart)")
+    window_s = window_ms * 1e-3 if window_ms else None
     save = Path(args.save) if args.save else None
     if save is not None:
         if frames is None:
@@ -494,7 +499,7 @@ def cmd_live(args) -> int:
         raise HydrostatError(f"--node {node} is not a node of {model.name}'s elements "
                              f"(nodes 0…{len(in_elements) - 1}, those of some element)")
     node = tip if node is None else node
-    controller, reference = drag_controller(model, node, args.step_matrix, w_a=w_a, velocity_window=window)
+    controller, reference = drag_controller(model, node, args.step_matrix, w_a=w_a, velocity_window=window_s)
     sim = controller.sim
     if frames is None:
         import matplotlib.pyplot as plt

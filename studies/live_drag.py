@@ -25,12 +25,12 @@ simulated time (:meth:`~hydrostat.control.live.MovableTargets.velocity`, given t
 Reported: the paced runs' step times (median, 95th percentile, slowest, share slower than h, the largest
 lateness, wall over simulated time; the first step left out), and for every run the tip's RMS and largest
 distance from the hand (where the hand is as each step ends) and how far the tip trails it: the shift of
-whole steps at which the tip's path best matches the hand's (least squares), in steps and in the hand's
+whole steps (negative when the tip leads) at which the tip's path best matches the hand's (least squares), in steps and in the hand's
 time (the paced run's steps last wall / simulated × h of it).
 
 Writes results/live_drag/live_drag.json and live_drag.png. Usage:
 python studies/live_drag.py [--artisynth PATH] [--model artisynth|tongue] [--radius 5] [--period 2]
-                            [--velocity-window 100]
+                            [--velocity-window 100] [--wa W]
 """
 from __future__ import annotations
 
@@ -53,14 +53,24 @@ INPUT_HZ = 60.0
 
 
 def delay(hand: np.ndarray, actual: np.ndarray, most: int) -> int:
-    """The shift d (0 ≤ d ≤ ``most`` steps) minimising the mean of |actual[k + d] − hand[k]|²: by how many
-    steps the tip's path trails the hand's."""
-    costs = [np.sum((actual[d:] - hand[:len(hand) - d]) ** 2) / (len(hand) - d) for d in range(most + 1)]
-    return int(np.argmin(costs))
+    """The shift d (−``most`` ≤ d ≤ ``most`` steps) minimising the mean of |actual[k + d] − hand[k]|² over
+    the steps both paths have: by how many steps the tip's path trails the hand's (negative: leads it)."""
+    n = len(hand)
+
+    def cost(d: int) -> float:
+        a, b = (actual[d:], hand[:n - d]) if d >= 0 else (actual[:n + d], hand[-d:])
+        return float(np.mean(np.sum((a - b) ** 2, axis=1)))
+
+    shifts = range(-most, most + 1)
+    return min(shifts, key=lambda d: (cost(d), abs(d)))
 
 
-def run_scheduled(model, node, path, steps, bar, window: float | None = None) -> dict:
-    controller, reference = drag_controller(model, node, velocity_window=window)
+def _lag(seconds: float) -> str:
+    return f"trails by {seconds * 1e3:.0f} ms" if seconds >= 0 else f"leads by {-seconds * 1e3:.0f} ms"
+
+
+def run_scheduled(model, node, path, steps, bar, window: float | None = None, w_a: float | None = None) -> dict:
+    controller, reference = drag_controller(model, node, w_a=w_a, velocity_window=window)
     h = controller.sim.settings.h
     hand = []
 
@@ -76,8 +86,8 @@ def run_scheduled(model, node, path, steps, bar, window: float | None = None) ->
     return out | {"steps": len(log), "response": controller.describe()["target_response"]}
 
 
-def run_paced(model, node, path, seconds, bar, window: float | None = None) -> dict:
-    controller, reference = drag_controller(model, node, velocity_window=window)
+def run_paced(model, node, path, seconds, bar, window: float | None = None, w_a: float | None = None) -> dict:
+    controller, reference = drag_controller(model, node, w_a=w_a, velocity_window=window)
     h = controller.sim.settings.h
     run = PacedRun(controller)
     run.run(1)  # the one-off analysis before the hand starts
@@ -141,7 +151,7 @@ def figure(result: dict, path: Path, rest: np.ndarray, h: float) -> None:
             r = result[key]
             A = (r["_actual"] - rest) * 1e3
             ax.plot(A[:, 0], A[:, 2], color=colour, lw=1.1,
-                    label=f"{label}: RMS {r['rms_error_m'] * 1e3:.2f} mm, trails {r['delay_s'] * 1e3:.0f} ms")
+                    label=f"{label}: RMS {r['rms_error_m'] * 1e3:.2f} mm, {_lag(r['delay_s'])}")
         ax.plot([0], [0], "ko", ms=4, label="rest")
         ax.set_aspect("equal")
         ax.set_xlabel("x − rest (mm)")
@@ -160,7 +170,8 @@ def figure(result: dict, path: Path, rest: np.ndarray, h: float) -> None:
     ax.set_xlabel("step")
     ax.set_ylabel("wall time (ms)")
     ax.set_title(f"paced steps: {100 * r['late_step_share']:.0f} % slower than h, "
-                 f"wall / simulated {r['wall_over_simulated']:.2f}", fontsize=9)
+                 f"wall / simulated {r['wall_over_simulated']:.2f} and "
+                 f"{result['paced_velocity']['wall_over_simulated']:.2f}", fontsize=9)
     ax.legend(fontsize=6.5, loc="upper center", bbox_to_anchor=(0.5, -0.16))
     fig.suptitle(f"a tip target dragged round a circle on {result['model']} (one point, "
                  f"{result['activations']} activations, {result['response']} response, lagged step matrix)", fontsize=10)
@@ -175,16 +186,23 @@ def main(argv=None) -> dict:
     ``_compute_ms``, ``_t``) and the drag's ``path``."""
     from tqdm import tqdm
 
-    from hydrostat.validate import positive
+    from hydrostat.validate import positive, real
 
     parser = study_parser(__doc__, (DRAG_TASK,))
     parser.add_argument("--radius", type=float, default=5.0, help="the circle's radius, mm")
     parser.add_argument("--period", type=float, default=2.0, help="seconds once round the circle")
+    parser.add_argument("--wa", type=float, default=None,
+                        help="weight of the L2 regulariser (default: the one-point default, "
+                        "problems.tasks.one_point_controller_defaults)")
     parser.add_argument("--velocity-window", type=float, default=100.0,
-                        help="ms of the hand's moves the target velocity is estimated over (the runs with it)")
+                        help="ms of simulated time the target velocity is estimated over (the runs with it; at "
+                        "least two steps, 20 ms)")
     parser.add_argument("--out", type=Path, default=OUT)
     args = parser.parse_args(argv)
-    window = positive("--velocity-window", args.velocity_window, "ms", maximum=10_000.0) * 1e-3
+    window = real("--velocity-window", args.velocity_window, "ms of simulated time, at least two steps",
+                  minimum=2e3 * StepSettings().h, maximum=10_000.0) * 1e-3
+    w_a = None if args.wa is None else real("--wa", args.wa, "weight of the L2 regulariser", minimum=0.0,
+                                            maximum=1e12)
     radius = positive("--radius", args.radius, "mm", maximum=30.0) * 1e-3
     period = positive("--period", args.period, "s", maximum=60.0)
     name = chosen_model(parser, args)
@@ -199,16 +217,16 @@ def main(argv=None) -> dict:
     steps = int(np.ceil(seconds / h - 1e-9))
     result = {"model": model.name, "activations": len(model.exciter_names), "tip_node": node,
               "radius_m": radius, "period_s": period, "input_hz": INPUT_HZ, "h_s": h,
-              "w_a": one_point_controller_defaults(model)["w_a"], "forward_x_sign": forward,
+              "w_a": one_point_controller_defaults(model)["w_a"] if w_a is None else w_a, "forward_x_sign": forward,
               "velocity_window_s": window}
     for key, how, with_velocity in RUNS:
         w = window if with_velocity else None
         label = f"{how} drag" + (", velocity" if with_velocity else "") + (" (wall clock)" if how == "paced" else "")
         with tqdm(total=steps if how == "scheduled" else None, desc=label, unit="step") as bar:
             if how == "scheduled":
-                result[key] = run_scheduled(model, node, path, steps, bar, w)
+                result[key] = run_scheduled(model, node, path, steps, bar, w, w_a)
             else:
-                result[key] = run_paced(model, node, path, seconds, bar, w)
+                result[key] = run_paced(model, node, path, seconds, bar, w, w_a)
     result["scheduled_velocity"].pop("response")
     result["response"] = result["scheduled"].pop("response")
     figure(result, args.out / "live_drag.png", x[node], h)
@@ -218,7 +236,7 @@ def main(argv=None) -> dict:
     for run, _, _ in RUNS:
         r = public[run]
         print(f"{run}: RMS {r['rms_error_m'] * 1e3:.2f} mm, max {r['max_error_m'] * 1e3:.2f} mm, "
-              f"trails by {r['delay_s'] * 1e3:.0f} ms")
+              f"{_lag(r['delay_s'])}")
     p = public["paced"]
     print(f"paced: step median {p['compute_ms_median']:.1f} ms, p95 {p['compute_ms_p95']:.1f}, max "
           f"{p['compute_ms_max']:.1f}; {100 * p['late_step_share']:.0f} % slower than h; wall/simulated "

@@ -170,6 +170,8 @@ def test_live_leads_the_tip_by_the_targets_velocity_on_the_simulated_clock_unles
     capsys.readouterr()
     assert main(["live", "--model", "beam", "--frames", "1", "--velocity-window", "-5"]) == 2
     assert "--velocity-window" in capsys.readouterr().err
+    assert main(["live", "--model", "beam", "--frames", "1", "--velocity-window", "15"]) == 2  # one step's moves
+    assert "at least two steps, 20 ms" in capsys.readouterr().err
 
 
 def test_live_runs_a_scripted_drag_without_a_window_and_refuses_what_it_cannot_do(tmp_path, capsys, monkeypatch):

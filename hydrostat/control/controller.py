@@ -146,8 +146,9 @@ class TrackingController:
 
     ``reference(t)`` returns the target positions p*(t) (k,) in the rows of
     ``targets``; ``terms`` default to the paper's objective from ``settings``;
-    ``reference_velocity(t)``, if given, the exact ṗ*(t) (k,) that the velocity
-    targets are taken from (module doc).
+    ``reference_velocity(t)``, if given, ṗ*(t) (k,), which the velocity targets are
+    taken from (module doc): a task's exact one, or an estimate
+    (:meth:`~hydrostat.control.live.MovableTargets.velocity` of a dragged target).
     """
 
     def __init__(self, sim: Simulator, targets: Targets, reference: Callable[[float], np.ndarray],

@@ -327,7 +327,7 @@ class HorizonController(TrackingController):
         qp = solver.solve(*data, step=step_index)
         plan = qp.a.reshape(N, m)
         self._plan, self._plan_start = plan, (step_index if step_index is not None else 0)
-        result = QPResult(plan[0].copy(), qp.solver, qp.status, qp.seconds, qp.failures, lambda: qp.objective, plan,
+        result = QPResult(plan[0].copy(), qp.solver, qp.status, qp.seconds, qp.failures, qp.objective, plan,
                           qp.auxiliary)
         x = R.first[:, 0] + R.first[:, 1:] @ plan[0]
         return result, x, self.J @ x[:n], t_response

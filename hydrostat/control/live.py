@@ -17,6 +17,10 @@ controller as ṗ*, so the tip is led by the hand's velocity rather than pulled 
 measured in ``results/live_drag/``). :func:`point_controller` stamps the moves with the simulated time:
 the velocity the controller needs is the target's per simulated second, which on a machine slower than
 real time is larger than the hand's per wall-clock second (the simulation sees the hand move faster).
+A move made while step k runs is stamped t_k, the time that step reads the estimate at, so its hold has
+no length yet and no weight in that step's estimate: the step's velocity depends only on the moves made
+before it, whenever it reads it. A horizon controller would hold a moved target for its whole horizon
+(its stages track that one position); the velocity estimate is for the local controller.
 
 :class:`PacedRun` steps the controller against the wall clock: step k is due at k h after the run starts.
 It never skips a step (each carries the dynamics), so a step that takes longer than h makes the later
@@ -96,6 +100,9 @@ class MovableTargets:
         self.moves += 1
         if self.velocity_window is not None:
             now = self.clock()
+            # a clock set back (a simulator resumed from an earlier state): the moves after it are undone
+            while self._held and self._held[-1][0] > now:
+                self._held.pop()
             self._held.append((now, values))
             while len(self._held) > 1 and self._held[1][0] <= now - self.velocity_window:
                 self._held.popleft()
@@ -110,7 +117,8 @@ class MovableTargets:
         the holds). Moves at a steady velocity v every Δ seconds give v (1 − 1/N²) for a window of N = W/Δ
         whole intervals ending at a move; once the target stops, the estimate falls to zero within W.
         ``t`` is ignored (the controller's ṗ*(t) signature). The window starts where the target was made
-        when that is later than c − W."""
+        when that is later than c − W. A window of one move interval or less (N ≤ 1) gives zero: W should
+        span at least two moves (two steps, with the simulated time as the clock)."""
         if self.velocity_window is None:
             raise HydrostatError("this MovableTargets estimates no velocity: make it with velocity_window=W "
                                  "(seconds, e.g. 0.1), or point_controller(..., velocity_window=W)")

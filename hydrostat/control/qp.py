@@ -25,7 +25,7 @@ import os
 import sys
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import InitVar, dataclass, field
 from typing import Callable
 
 import casadi as ca
@@ -70,26 +70,33 @@ class QPResult:
     """Wall time of all attempts."""
     failures: list[str] = field(default_factory=list)
     """Messages of solvers that failed before ``solver`` succeeded."""
-    _objective: float | Callable[[], float] = field(default=float("nan"), repr=False)
-    """The objective's value at the solution, or a function that gives it (:attr:`objective`)."""
+    objective: InitVar[float | Callable[[], float]] = float("nan")
+    """The objective at the solution, or a function that gives it: evaluated at the first read of
+    :attr:`objective`, since a controlled step does not read it (the terms' expressions cost 0.3 ms a step
+    with 22 activations and 42 target rows)."""
     plan: np.ndarray | None = None
     """A horizon's whole plan (N, m), whose first row is ``a``; None for the local QP."""
     auxiliary: np.ndarray | None = None
     """The terms' auxiliary decision variables (empty when none): in declaration order (local QP), or
     each stage's own then the shared ones (horizon, :class:`~hydrostat.control.horizon.CondensedQP`)."""
 
-    @property
-    def objective(self) -> float:
-        """The objective at the solution, from the terms' own expressions: computed at the first use, since a
-        controlled step does not need it (0.1–0.3 ms a step with 22 activations and 42 target rows)."""
-        if callable(self._objective):
-            self._objective = float(self._objective())
-        return self._objective
+    def __post_init__(self, objective):
+        self._objective = objective
 
     def __getstate__(self):  # (pickled with its value: a function of a solver's data does not travel)
         state = dict(self.__dict__)
         state["_objective"] = self.objective
         return state
+
+
+def _objective_value(self: QPResult) -> float:
+    if callable(self._objective):
+        self._objective = float(self._objective())
+    return self._objective
+
+
+QPResult.objective = property(_objective_value, doc="The objective at the solution, from the terms' own "
+                              "expressions (the local QP's; a horizon's is its condensed QP's value).")
 
 
 @dataclass(frozen=True)

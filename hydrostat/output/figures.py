@@ -67,7 +67,7 @@ ACTUAL_STYLE = dict(marker="o", markerfacecolor="#ffd400", markeredgecolor="blac
 #: fibre activation colours: dark (idle) to bright (fully active), readable on the light grey surface
 FIBRE_CMAP = "viridis"
 #: millimetres per metre: the figures draw positions in mm
-MM = 1e3
+MM_PER_M = 1e3
 _AXES = "xyz"
 
 
@@ -159,8 +159,8 @@ def tip_tracking_figure(record: RunRecord, spread: bool = True) -> Figure:
     """
     _check_record(record)
     t = np.asarray(record.times, dtype=float)
-    target = np.asarray(record.targets, dtype=float).reshape(len(t), -1) * MM
-    actual = np.asarray(record.actual, dtype=float).reshape(len(t), -1) * MM
+    target = np.asarray(record.targets, dtype=float).reshape(len(t), -1) * MM_PER_M
+    actual = np.asarray(record.actual, dtype=float).reshape(len(t), -1) * MM_PER_M
     rows = _row_axes(record.target_labels)
     n_nodes = len(np.unique(np.asarray(record.target_nodes)))
     fig = Figure(figsize=(7.5, 1.9 * len(rows) + 2.4), layout="constrained")
@@ -178,7 +178,7 @@ def tip_tracking_figure(record: RunRecord, spread: bool = True) -> Figure:
         ax.set_ylabel(f"{name} (mm)")
         ax.grid(True, color="#ececec", linewidth=0.6)
         ax.margins(x=0)
-    err = record.node_errors() * MM
+    err = record.node_errors() * MM_PER_M
     ax = axes[-1]
     ax.plot(t, err, color=ERROR_COLOUR, linewidth=1.4, gid="error")
     ax.set_ylabel("RMS error (mm)")
@@ -186,7 +186,7 @@ def tip_tracking_figure(record: RunRecord, spread: bool = True) -> Figure:
     ax.set_ylim(0, max(float(err.max()) * 1.15, 1e-3))
     ax.grid(True, color="#ececec", linewidth=0.6)
     ax.margins(x=0)
-    ax.text(0.995, 0.95, f"RMS over the run {record.rms_tip_error * MM:.2f} mm, max {err.max():.2f} mm",
+    ax.text(0.995, 0.95, f"RMS over the run {record.rms_tip_error * MM_PER_M:.2f} mm, max {err.max():.2f} mm",
             transform=ax.transAxes, ha="right", va="top", fontsize=8, color="#444444")
     handles = [Line2D([], [], color=TARGET_COLOUR, linestyle="--", linewidth=1.4, label="target"),
                Line2D([], [], color=ACTUAL_COLOUR, linewidth=1.6, label="actual")]
@@ -329,7 +329,7 @@ class PostureView:
     """One panel of a posture: surface painted far to near, outlines, fibres, tip markers; redrawable per frame.
 
     ``view``: (title, horizontal axis, vertical axis, viewing direction, reversed horizontal axis), e.g.
-    :func:`lateral_view`; ``rest`` (N, 3) the outline drawn dashed, in mm (:data:`MM`); ``seg_nodes`` (S, 2)
+    :func:`lateral_view`; ``rest`` (N, 3) the outline drawn dashed, in mm (:data:`MM_PER_M`); ``seg_nodes`` (S, 2)
     the fibre segments' end nodes, coloured by ``cmap`` under ``norm``; ``faces`` the surface quads
     (``Mesh.surface_faces``). :meth:`update` draws a state."""
 
@@ -399,7 +399,7 @@ class _Posture:
         for i in states:
             x = np.asarray(record.positions[i], dtype=float)
             pts += [x[shown], _markers(record, x, i)[0]]
-        pts = np.vstack(pts) * MM
+        pts = np.vstack(pts) * MM_PER_M
         lo, hi = pts.min(axis=0), pts.max(axis=0)
         pad = 0.05 * (hi - lo).max()
         lo, hi = lo - pad, hi + pad
@@ -410,7 +410,7 @@ class _Posture:
         self.fig = Figure(figsize=(figwidth, fig_h), layout="constrained")
         axes = self.fig.subplots(1, 2, width_ratios=widths)
         norm = Normalize(0.0, 1.0)
-        self.views = [PostureView(ax, v, rest * MM, seg.nodes, faces, norm, cmap, rest_label)
+        self.views = [PostureView(ax, v, rest * MM_PER_M, seg.nodes, faces, norm, cmap, rest_label)
                       for ax, v in zip(axes, views)]
         for pv in self.views:
             pv.limits(lo, hi)
@@ -434,8 +434,8 @@ class _Posture:
         goal, actual = _markers(r, x, i)
         a_seg = self.segment_activation(i)
         for pv in self.views:
-            pv.update(x * MM, a_seg, goal * MM, actual * MM)
-        err = r.node_errors()[i] * MM
+            pv.update(x * MM_PER_M, a_seg, goal * MM_PER_M, actual * MM_PER_M)
+        err = r.node_errors()[i] * MM_PER_M
         self.title.set_text(f"{r.task} on {r.model}: t = {r.times[i]:.3f} s (state {i} of {len(r.times) - 1}), "
                             f"RMS tip error {err:.2f} mm")
 

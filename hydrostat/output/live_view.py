@@ -21,7 +21,7 @@ from ..control.controller import TrackingController
 from ..control.live import MovableTargets
 from ..errors import HydrostatError, SimulationError
 from ..validate import integer, real
-from .figures import FIBRE_CMAP, MM, PostureView, lateral_view
+from .figures import FIBRE_CMAP, MM_PER_M, PostureView, lateral_view
 
 
 class LiveView:
@@ -55,7 +55,7 @@ class LiveView:
         self.E = model.muscles.excitation_matrix(segments) if sim.m else None
         seg_nodes = segments.nodes if sim.m else np.zeros((0, 2), dtype=np.int64)
         faces, _ = model.mesh.surface_faces()
-        rest = sim.state.x * MM
+        rest = sim.state.x * MM_PER_M
         self.fig = figure if figure is not None else Figure(figsize=(7.5, 6))
         self.ax = self.fig.add_subplot(1, 1, 1)
         self.view = PostureView(self.ax, lateral_view("lateral (x–z, looking along +y): drag the red cross"), rest,
@@ -82,7 +82,7 @@ class LiveView:
     def on_press(self, event) -> None:
         if event.inaxes is not self.ax or event.button != 1:
             return
-        p = self.target_position() * MM
+        p = self.target_position() * MM_PER_M
         px = self.ax.transData.transform((p[0], p[2]))
         self.dragging = bool(np.hypot(px[0] - event.x, px[1] - event.y) <= self.PICK_PIXELS)
 
@@ -90,7 +90,7 @@ class LiveView:
         if not self.dragging or event.inaxes is not self.ax or event.xdata is None:
             return
         p = self.target_position()
-        self.reference.move_point(self.point, [event.xdata / MM, p[1], event.ydata / MM])
+        self.reference.move_point(self.point, [event.xdata / MM_PER_M, p[1], event.ydata / MM_PER_M])
 
     def on_release(self, event) -> None:
         self.dragging = False
@@ -136,11 +136,11 @@ class LiveView:
 
     def _draw(self, now: float | None = None) -> None:
         sim = self.controller.sim
-        x = sim.state.x * MM
+        x = sim.state.x * MM_PER_M
         a = sim.state.a if len(sim.state.a) == sim.m else np.zeros(sim.m)
         a_seg = np.asarray(self.E @ a, dtype=float) if self.E is not None else np.zeros(0)
-        goal = self.target_position()[None, :] * MM
-        actual = self.reference.targets.points(sim.state.x)[[self.point_index]] * MM
+        goal = self.target_position()[None, :] * MM_PER_M
+        actual = self.reference.targets.points(sim.state.x)[[self.point_index]] * MM_PER_M
         self.view.update(x, a_seg, goal, actual)
         t = sim.state.t
         text = f"t = {t:.2f} s simulated"

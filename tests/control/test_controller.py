@@ -6,7 +6,7 @@ import pytest
 
 from hydrostat.control.controller import ControllerSettings, TrackingController
 from hydrostat.errors import HydrostatError
-from hydrostat.control.qp import QP_SOLVERS, ActivationProblem, ActivationSolver
+from hydrostat.control.qp import QP_SOLVERS, ActivationProblem, ActivationSolver, QPResult
 from hydrostat.output.run import RunRecord, TrackingWarning, replay, track
 from hydrostat.fe.step import Simulator, StepSettings
 from hydrostat.fe.symbolic import step_residual
@@ -165,8 +165,9 @@ def test_qp_solvers_take_the_problem_as_data_and_ipopt_as_written(qp_data):
 
 
 def test_the_objective_is_computed_when_asked_from_the_terms_and_travels_as_a_value(qp_data):
-    """QPResult.objective is the terms' own expression at the solution, evaluated at the first use (a step
-    does not need it), once; a pickled result (a dask worker's) carries the value."""
+    """QPResult.objective is the terms' own expression at the solution, evaluated at the first read (a step
+    does not read it) and once; a value given as a number (or by keyword) is kept; a pickled result (a dask
+    worker's) carries the value."""
     import pickle
 
     sim, targets, H_m, v_bar = qp_data
@@ -175,6 +176,10 @@ def test_the_objective_is_computed_when_asked_from_the_terms_and_travels_as_a_va
     assert callable(r._objective)
     f = float(pb.objective(r.a, pb.parameters(H_m, v_bar, np.zeros(sim.m))))
     assert r.objective == f and r._objective == f
+    calls = []
+    lazy = QPResult(r.a, "qpoases", "ok", 0.0, [], lambda: calls.append(1) or 2.5)
+    assert calls == [] and lazy.objective == 2.5 and lazy.objective == 2.5 and calls == [1]
+    assert QPResult(r.a, "qpoases", "ok", 0.0, objective=1.5).objective == 1.5
     assert pickle.loads(pickle.dumps(ActivationSolver(pb, "qpoases", ()).solve(H_m, v_bar, np.zeros(sim.m)))).objective == f
 
 

@@ -248,6 +248,32 @@ def test_the_estimate_is_the_slope_through_the_held_target_and_falls_to_zero_whe
     np.testing.assert_array_equal(reference.velocity(), np.zeros(3))
 
 
+def test_a_clock_set_back_undoes_the_later_moves(beam_model):
+    """A simulator resumed from an earlier state sets the simulated clock back: the moves stamped after it
+    are dropped, so the estimate is the fresh ramp's (as a new target's) and the history stays short."""
+    targets = Targets.of_nodes([beam_tip_centre(beam_model)])
+    now = [0.0]
+    x = np.zeros_like(beam_model.mesh.nodes)
+    v, step = np.array([0.1, 0.0, 0.0]), 0.01
+
+    def ramp(reference, start):
+        for i in range(1, 40):
+            now[0] = start + i * step
+            reference.move_point(0, v * i * step)
+
+    reference = MovableTargets(targets, x, velocity_window=0.1, clock=lambda: now[0])
+    ramp(reference, 1.0)
+    now[0] = 0.0
+    reference.move_point(0, np.zeros(3))
+    ramp(reference, 0.0)
+    now[0] = 0.0
+    fresh = MovableTargets(targets, x, velocity_window=0.1, clock=lambda: now[0])
+    ramp(fresh, 0.0)
+    np.testing.assert_allclose(reference.velocity(), fresh.velocity(), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(reference.velocity(), v * (1 - 1 / 100), rtol=1e-10)
+    assert len(reference._held) <= 13
+
+
 def test_a_velocity_wants_a_window_a_sound_one_and_a_clock(beam_model):
     targets = Targets.of_nodes([beam_tip_centre(beam_model)])
     with pytest.raises(HydrostatError, match="velocity_window=W"):

@@ -33,13 +33,22 @@ def test_forward_points_to_the_tip():
     assert len(model.exciter_names) == 22
 
 
-def test_the_delay_is_the_shift_that_matches_the_paths():
+def test_the_delay_is_the_signed_shift_that_matches_the_paths():
     study = load_study("live_drag")
     t = np.arange(120) * 0.01
     hand = np.stack([np.sin(3 * t), np.zeros_like(t), np.cos(2 * t)], axis=1)
     actual = np.vstack([np.repeat(hand[:1], 4, axis=0), hand[:-4]])  # the same path, 4 steps later
     assert study.delay(hand, actual, most=10) == 4
     assert study.delay(hand, hand, most=10) == 0
+    ahead = np.vstack([hand[3:], np.repeat(hand[-1:], 3, axis=0)])  # the same path, 3 steps earlier
+    assert study.delay(hand, ahead, most=10) == -3
+
+
+def test_the_study_refuses_a_velocity_window_shorter_than_two_steps():
+    from hydrostat.errors import HydrostatError
+
+    with pytest.raises(HydrostatError, match="--velocity-window"):
+        load_study("live_drag").main(["--model", "tongue", "--velocity-window", "15"])
 
 
 def test_the_tip_node_is_the_task_node_nearest_their_centroid():
