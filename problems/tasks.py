@@ -43,7 +43,7 @@ import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Callable, Literal
 
 import numpy as np
 from scipy.interpolate import CubicHermiteSpline
@@ -595,7 +595,7 @@ def one_point_controller_defaults(model: Model) -> dict:
 
 
 def drag_controller(model: Model, node: int, step_matrix: str = "lagged", w_a: float | None = None,
-                    velocity_window: float | None = None, clock=None):
+                    velocity_window: float | None = None, clock: Callable[[], float] | None = None):
     """(controller, reference) of a dragged target on ``node`` (``hydrostat.control.live.point_controller``):
     a new simulator of ``model`` with ``step_matrix``, the :func:`one_point_controller_defaults` (``w_a``
     replacing theirs when given), the target's velocity estimated over ``velocity_window`` s on ``clock``
