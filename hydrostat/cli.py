@@ -648,7 +648,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--velocity-window", default="100", metavar="MS",
                    help="estimate the dragged target's velocity from its moves over the last MS milliseconds of "
                    "simulated time and lead the tip by it (default 100; 0: position feedback only, the tip trails "
-                   "by ~τ)")
+                   "by ~τ). The estimate is the velocity of MS/2 ago: for a hand that turns within a few windows "
+                   "(a circle in under ~3 MS) shorten it or turn it off")
     s.add_argument("--frames", default=None, help="no window: run N frames of 40 ms (4 steps of 10 ms) of a scripted "
                    "drag (a 5 mm circle, forward and up first, once in 2 s: 50 frames)")
     s.add_argument("--save", default=None, metavar="FILE.png", help="with --frames: write the last frame")

@@ -393,9 +393,12 @@ def _penalised(H_upper: sp.csr_matrix, G: sp.csr_matrix, w: np.ndarray) -> np.nd
     return values
 
 
-def step_timings(ls, a: np.ndarray, history: FactorHistory, ages, spare, rng, tol: float = TOL) -> dict:
+def step_timings(ls, a: np.ndarray, history: FactorHistory, ages, spare, rng, tol: float = TOL,
+                 response_tol: float | None = None) -> dict:
     """Milliseconds of ``fresh`` (factorise into ``spare`` + refined multi-column solve + refined one-column
-    solve) and of ``reuse`` at each age (FGMRES for the two with the stale factorisation), in random order."""
+    solve) and of ``reuse`` at each age (FGMRES for the two with the stale factorisation), in random order.
+    ``response_tol``: the m + 1 columns as the controller takes them instead, unrefined (fresh) or by FGMRES
+    to this backward error (reuse); the one-column solve, the step taken, stays at ``tol``."""
     fresh_A = ls.solver.A
     nA = ls.solver.norm_A
     B = np.column_stack([ls.rhs0, ls.rhs_activation])
@@ -406,7 +409,7 @@ def step_timings(ls, a: np.ndarray, history: FactorHistory, ages, spare, rng, to
         t0 = time.perf_counter()
         ls.refactorize(spare)
         t1 = time.perf_counter()
-        spare.solve(B)
+        spare.solve(B, refine=response_tol is None)
         t2 = time.perf_counter()
         spare.solve(b1)
         t3 = time.perf_counter()
@@ -416,7 +419,7 @@ def step_timings(ls, a: np.ndarray, history: FactorHistory, ages, spare, rng, to
     def run_reuse(age):
         M = stale_precond(history.solver(age))
         t0 = time.perf_counter()
-        gm = fgmres(fresh_A, nA, M, B, tol, true_residual=False)
+        gm = fgmres(fresh_A, nA, M, B, tol if response_tol is None else response_tol, true_residual=False)
         t1 = time.perf_counter()
         gm1 = fgmres(fresh_A, nA, M, b1, tol, true_residual=False)
         t2 = time.perf_counter()
@@ -449,14 +452,17 @@ class _Counter:
 
 # -- a task ------------------------------------------------------------------------------------------------
 def run_task(model_name: str, task_name: str, artisynth: str | None, ages, steps: int | None,
-             detail_every: int, timing: bool, seed: int = 0, progress: bool = True) -> dict:
+             detail_every: int, timing: bool, seed: int = 0, progress: bool = True,
+             response_tol: float | None = None) -> dict:
     from problems import get_model_with_exciters, model_spec
     from problems.tasks import TASK_EXCITERS, controller_defaults, get_task
     from hydrostat.control.controller import ControllerSettings, TrackingController
     from hydrostat.fe.step import Simulator
 
-    model = get_model_with_exciters(model_spec(model_name, artisynth), TASK_EXCITERS.get(task_name))
-    task = get_task(task_name, model, data_dir=artisynth if model_name == "artisynth" else None)
+    base, _, refined = model_name.partition("-")  # "artisynth-refined": the tongue refined once (5920 hexes)
+    options = {"refine": 1} if refined == "refined" else {}
+    model = get_model_with_exciters(model_spec(base, artisynth), TASK_EXCITERS.get(task_name), **options)
+    task = get_task(task_name, model, data_dir=artisynth if base == "artisynth" else None)
     sim = Simulator(model)
     ctl = TrackingController.for_task(sim, task, settings=ControllerSettings(**controller_defaults(model)))
     name = sim.solver.name
@@ -483,7 +489,7 @@ def run_task(model_name: str, task_name: str, artisynth: str | None, ages, steps
                "own_applications": {"multi": sum(1 for c in calls if c > 1), "one": sum(1 for c in calls if c == 1)}}
         row.update(step_measurements(ls, cs.a, history, ages, detail=(k % detail_every == detail_every - 1)))
         if timing:
-            row["timings"] = step_timings(ls, cs.a, history, ages, spare, rng)
+            row["timings"] = step_timings(ls, cs.a, history, ages, spare, rng, response_tol=response_tol)
         counter.take()  # the measurements' own solves with the step's solver
         rows.append(row)
         history.push(ls)
@@ -495,7 +501,8 @@ def run_task(model_name: str, task_name: str, artisynth: str | None, ages, steps
         bar.close()
     return {"model": model_name, "model_name": model.name, "task": task_name, "dof": sim.disc.n,
             "constraints": sim.disc.n_constraints, "hexes": model.mesh.n_elements, "activations": sim.m,
-            "solver": name, "step_matrix": balance, "steps": rows, "summary": summarise(rows, ages, timing)}
+            "solver": name, "step_matrix": balance, "steps": rows,
+            "summary": summarise(rows, ages, timing, response_tol)}
 
 
 def _median(values):
@@ -516,8 +523,10 @@ def _max(values):
     return None if any(x is None for x in v) or not v else max(v)
 
 
-def summarise(rows, ages, timing: bool) -> dict:
-    """Medians over the steps (and worst cases) per age; fresh alongside."""
+def summarise(rows, ages, timing: bool, response_tol: float | None = None) -> dict:
+    """Medians over the steps (and worst cases) per age; fresh alongside. ``response_tol``: the timings'
+    m + 1 columns were taken as the controller takes them (:func:`step_timings`): one unrefined application
+    fresh, FGMRES to that backward error with reuse."""
     out = {"fresh": {"multi": _median(r["fresh"]["multi"] for r in rows),
                      "one": _median(r["fresh"]["one"] for r in rows),
                      "own_multi": _median(r["own_applications"]["multi"] for r in rows),
@@ -566,7 +575,8 @@ def summarise(rows, ages, timing: bool) -> dict:
         f = {k: _median(t["fresh"][k] for t in tr) for k in ("total", "factor", "multi", "one")}
         # the estimate from the fresh path's own cost per application (a GMRES iteration taken to cost one
         # refinement step): t_factor + n_fresh t_apply against n_reuse t_apply
-        t12, t1 = f["multi"] / out["fresh"]["multi"], f["one"] / out["fresh"]["one"]
+        fresh_multi = out["fresh"]["multi"] if response_tol is None else 1
+        t12, t1 = f["multi"] / fresh_multi, f["one"] / out["fresh"]["one"]
         reuse = {}
         for age in ages:
             ts = [t for t in tr if str(age) in t]
@@ -574,9 +584,11 @@ def summarise(rows, ages, timing: bool) -> dict:
                 continue
             r = {k: _median(t[str(age)][k] for t in ts) for k in ("total", "multi", "one")}
             r.update(steps=len(ts), faster_steps=sum(t[str(age)]["total"] < t["fresh"]["total"] for t in ts))
-            a = out["ages"].get(str(age), {})
-            if a.get("fgmres_multi") is not None and a.get("fgmres_one") is not None:
-                r["estimate"] = a["fgmres_multi"] * t12 + a["fgmres_one"] * t1
+            # the timed solves' own counts (at response_tol for the m + 1 columns, when given)
+            counts = [_median_count(t[str(age)]["iterations"][i] for t in ts) for i in (0, 1)]
+            r["iterations"] = {"multi": counts[0], "one": counts[1]}
+            if None not in counts:
+                r["estimate"] = counts[0] * t12 + counts[1] * t1
             reuse[str(age)] = r
         # refactorising every r steps (ages 0 … r − 1 in turn), from the medians, where every age is measured
         cycle = {"1": f["total"]}
@@ -586,8 +598,8 @@ def summarise(rows, ages, timing: bool) -> dict:
                 cycle[str(period)] = float(np.mean(parts))
         # the most applications a stale factorisation may take on the m + 1 columns and still save time
         # (the one-column solve counted as free)
-        break_even = out["fresh"]["multi"] + f["factor"] / t12
-        out["timing_ms"] = {"fresh": f, "reuse": reuse, "per_application": {"multi": t12, "one": t1},
+        break_even = fresh_multi + f["factor"] / t12
+        out["timing_ms"] = {"fresh": f, "reuse": reuse, "response_tolerance": response_tol, "per_application": {"multi": t12, "one": t1},
                             "break_even_multi_applications": break_even,
                             "refactorise_every": cycle,
                             "controlled_step_total": _median(r["step_ms"]["total"] for r in rows[1:])}
@@ -742,13 +754,17 @@ def _running_median(values, width: int = 5) -> np.ndarray:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
-    p.add_argument("--models", nargs="*", default=["artisynth", "tongue"])
+    p.add_argument("--models", nargs="*", default=["artisynth", "tongue"],
+                   help="artisynth, tongue, or artisynth-refined (the ArtiSynth tongue with every hex split into 8)")
     p.add_argument("--tasks", nargs="*", default=list(TASKS))
     p.add_argument("--ages", nargs="*", type=int, default=list(AGES))
     p.add_argument("--steps", type=int, default=None, help="steps per task (default: the whole task)")
     p.add_argument("--detail-every", type=int, default=10,
                    help="every so many steps: H or G stale alone, CG on the regularised P")
     p.add_argument("--no-timing", action="store_true", help="skip the interleaved wall-time measurement")
+    p.add_argument("--response-tolerance", type=float, default=None,
+                   help="time the m + 1 columns as the controller takes them: fresh unrefined against FGMRES "
+                        "to this backward error (default: both refined to 1e-14)")
     p.add_argument("--out", default=str(RESULTS))
     p.add_argument("--plot-only", action="store_true", help="redraw the figure from the JSON written before")
     args = p.parse_args(argv)
@@ -762,12 +778,12 @@ def main(argv=None):
     load_start = os.getloadavg()
     cases = []
     for name in args.models:
-        if name == "artisynth" and not args.artisynth:
+        if name.partition("-")[0] == "artisynth" and not args.artisynth:
             print("skipping the ArtiSynth tongue: pass --artisynth PATH or set HYDROSTAT_ARTISYNTH_DIR")
             continue
         for task in args.tasks:
             case = run_task(name, task, args.artisynth, args.ages, args.steps, args.detail_every,
-                            timing=not args.no_timing)
+                            timing=not args.no_timing, response_tol=args.response_tolerance)
             cases.append(case)
             s = case["summary"]
             print(f"{case['model_name']} {task}: fresh {s['fresh']['multi']:.0f}/{s['fresh']['one']:.0f} "

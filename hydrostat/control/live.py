@@ -50,7 +50,9 @@ class MovableTargets:
     ``velocity_window``: W, seconds of ``clock`` over which :meth:`velocity` estimates the target's
     velocity (None: no estimate). ``clock``: the time of a move and of a velocity read, s, needed with a
     window: the simulated time (``lambda: sim.state.t``, what :func:`point_controller` passes) gives the
-    velocity the controller tracks in."""
+    velocity the controller tracks in. The least-squares slope over W is, for a smooth move, the velocity of
+    about W/2 ago: on a circle of period T it points 180° W/T off, so W should be well under T
+    (results/live_drag/: a 100 ms window helps at T = 0.3 s and hurts at T = 0.1 s)."""
 
     #: read once per step for all times (:class:`~hydrostat.control.controller.StepMemo`)
     time_independent = True

@@ -30,7 +30,7 @@ import tempfile
 import textwrap
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 from matplotlib import colormaps, rc_context
@@ -300,8 +300,22 @@ def _chains(edges: np.ndarray) -> list[list[int]]:
     return chains
 
 
-def _views(model: Model, record: RunRecord) -> list[tuple[str, int, int, np.ndarray, bool]]:
-    """(title, horizontal axis, vertical axis, viewing direction, reversed horizontal axis) of the two panels.
+class View(NamedTuple):
+    """How a posture panel looks at the body: a projection onto two coordinate axes."""
+
+    title: str
+    horizontal: int
+    """The coordinate (0 x, 1 y, 2 z) along the panel's horizontal axis."""
+    vertical: int
+    """The coordinate along its vertical axis."""
+    direction: np.ndarray
+    """The viewing direction (3,), from the viewer into the page: faces far along it are painted first."""
+    reversed: bool
+    """The horizontal axis runs from large to small values (as a viewer on that side sees it)."""
+
+
+def _views(model: Model, record: RunRecord) -> list[View]:
+    """The two panels' views.
 
     Lateral: the x–z plane seen along +y (as :mod:`hydrostat.output.plot`'s
     mid-sagittal panel). Frontal: the y–z plane seen facing the tip, along
@@ -315,27 +329,27 @@ def _views(model: Model, record: RunRecord) -> list[tuple[str, int, int, np.ndar
     nodes = nodes[nodes < len(X)]  # markers are not nodes
     tip_low = len(nodes) == 0 or X[nodes, 0].mean() <= body[:, 0].mean()
     sign = 1.0 if tip_low else -1.0
-    front = (f"front (facing the tip, looking along {'+' if tip_low else '−'}x)", 1, 2,
-             np.array([sign, 0.0, 0.0]), tip_low)
+    front = View(f"front (facing the tip, looking along {'+' if tip_low else '−'}x)", 1, 2,
+                 np.array([sign, 0.0, 0.0]), tip_low)
     return [lateral_view(), front]
 
 
-def lateral_view(title: str = "lateral (x–z, looking along +y)") -> tuple[str, int, int, np.ndarray, bool]:
+def lateral_view(title: str = "lateral (x–z, looking along +y)") -> View:
     """The lateral panel's view for :class:`PostureView`: the x–z plane seen along +y, titled ``title``."""
-    return (title, 0, 2, np.array([0.0, 1.0, 0.0]), False)
+    return View(title, 0, 2, np.array([0.0, 1.0, 0.0]), False)
 
 
 class PostureView:
     """One panel of a posture: surface painted far to near, outlines, fibres, tip markers; redrawable per frame.
 
-    ``view``: (title, horizontal axis, vertical axis, viewing direction, reversed horizontal axis), e.g.
-    :func:`lateral_view`; ``rest`` (N, 3) the outline drawn dashed, in mm (:data:`MM_PER_M`); ``seg_nodes`` (S, 2)
+    ``view``: a :class:`View`, e.g. :func:`lateral_view`; ``rest`` (N, 3) the outline drawn dashed, in mm (:data:`MM_PER_M`); ``seg_nodes`` (S, 2)
     the fibre segments' end nodes, coloured by ``cmap`` under ``norm``; ``faces`` the surface quads
     (``Mesh.surface_faces``). :meth:`update` draws a state."""
 
     def __init__(self, ax, view, rest: np.ndarray, seg_nodes: np.ndarray, faces: np.ndarray, norm: Normalize,
                  cmap: str, rest_label: str):
         self.ax, self.faces, self.seg_nodes = ax, faces, seg_nodes
+        view = View(*view)
         title, self.h, self.v, self.dir, self.flip = view
         hv = [self.h, self.v]
         rest_lines = [rest[c][:, hv] for c in _chains(_silhouette(rest, faces, self.dir))]

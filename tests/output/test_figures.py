@@ -11,8 +11,8 @@ from matplotlib.colors import to_hex
 from PIL import Image
 
 from hydrostat.errors import HydrostatError
-from hydrostat.output.figures import (INACTIVE_COLOUR, MUSCLE_ORDER, activations_figure, animate, peak_activation_table,
-                               posture_figure, save_run_figures, tip_tracking_figure)
+from hydrostat.output.figures import (INACTIVE_COLOUR, MUSCLE_ORDER, View, activations_figure, animate, lateral_view,
+                               peak_activation_table, posture_figure, save_run_figures, tip_tracking_figure)
 from hydrostat.fe.muscles import Exciter
 from hydrostat.output.plot import group_colour
 from hydrostat.output.run import track
@@ -164,6 +164,32 @@ def test_posture_rejects_a_model_with_other_exciters(model, record):
 def _table(text):
     rows = [[c.strip() for c in line.strip().strip("|").split("|")] for line in text.strip().splitlines()]
     return rows[0], rows[2:]
+
+
+def test_the_views_name_their_axes_and_a_plain_tuple_still_serves(model, record):
+    """A panel's view is a View (fields by name); a 5-tuple in the same order draws the same panel."""
+    import matplotlib.pyplot as plt
+    from hydrostat.output.figures import PostureView
+
+    view = lateral_view("side")
+    assert isinstance(view, View) and (view.title, view.horizontal, view.vertical, view.reversed) == ("side", 0, 2, False)
+    np.testing.assert_array_equal(view.direction, [0.0, 1.0, 0.0])
+    seg = model.muscles.segments(model.mesh)
+    rest = model.mesh.nodes * 1e3
+    faces, _ = model.mesh.surface_faces()
+    from matplotlib.colors import Normalize
+
+    fig, axes = plt.subplots(1, 2)
+    try:
+        panels = [PostureView(ax, v, rest, seg.nodes, faces, Normalize(0, 1), "viridis", "rest")
+                  for ax, v in zip(axes, (view, tuple(view)))]
+        for p in panels:
+            p.update(rest, np.zeros(len(seg.nodes)), rest[:1], rest[:1])
+        a, b = (np.asarray(p.surface.get_paths()[0].vertices) for p in panels)
+        np.testing.assert_array_equal(a, b)
+        assert (panels[0].h, panels[0].v) == (panels[1].h, panels[1].v) == (0, 2)
+    finally:
+        plt.close(fig)
 
 
 def test_peak_table_bilateral_and_unilateral_rows():

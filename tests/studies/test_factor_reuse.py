@@ -99,3 +99,22 @@ def test_run_task_on_the_beam_records_consistent_counts():
     s = case["summary"]
     assert s["ages"]["1"]["steps"] == 3 and s["ages"]["2"]["steps"] == 2
     assert set(s["timing_ms"]["reuse"]) == {"1", "2"} and set(s["timing_ms"]["refactorise_every"]) == {"1", "2", "3"}
+
+
+def test_the_controllers_response_tolerance_times_one_fresh_application_against_fgmres_to_it():
+    """With ``response_tol`` the timed m + 1 columns are what the controller takes: one unrefined
+    application of the fresh factorisation, and FGMRES with the stale one stopped at that backward error,
+    so fewer iterations than to 1e-14; the one-column solve (the step taken) still goes to 1e-14. The
+    summary's break-even then counts one fresh application."""
+    fr = _study()
+    case = fr.run_task("beam", "protrusion", None, ages=(1,), steps=4, detail_every=100, timing=True,
+                       progress=False, response_tol=1e-9)
+    for r in case["steps"][1:]:
+        counts = r["timings"]["1"]["iterations"]
+        g = r["ages"]["1"]["fgmres"]
+        assert counts[1] == g["one"]  # the step taken: to 1e-14, as measured
+        assert counts[0] == next(i for i, e in enumerate(g["history"], 1) if e <= 1e-9) < g["multi"]
+    t = case["summary"]["timing_ms"]
+    assert t["response_tolerance"] == 1e-9
+    assert t["break_even_multi_applications"] == pytest.approx(1 + t["fresh"]["factor"] / t["fresh"]["multi"])
+    assert t["reuse"]["1"]["iterations"]["multi"] < case["summary"]["ages"]["1"]["fgmres_multi"]
