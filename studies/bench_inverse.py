@@ -48,9 +48,10 @@ once (5920 hexes, ``refine=1``), run for ``--refined-steps`` steps; the
 rows' medians, and ``total_exponent_runs`` one per repeat, from the two sizes' runs of that repeat, which
 ran minutes apart (their median and range say how far the machine's noise moves the exponent).
 
-Writes results/bench_inverse.json. Usage:
+Writes results/bench_inverse.json; ``--table`` prints the README's performance table from it
+(tests/studies/test_bench_inverse.py checks that the README holds that table). Usage:
 python studies/bench_inverse.py [--artisynth PATH] [--models artisynth artisynth-refined tongue] [--step-matrices current lagged]
-                                [--repeats 3]
+                                [--repeats 3] [--table]
 """
 from __future__ import annotations
 
@@ -184,6 +185,44 @@ def _median_row(runs: list[dict]) -> dict:
     return row
 
 
+#: the table's name of each benchmarked model
+MODEL_LABELS = {"artisynth": "ArtiSynth tongue", "artisynth-refined": "ArtiSynth tongue refined",
+                "tongue": "built-in tongue"}
+TABLE_HEADER = ("| model (hexes, DOF) | m | step matrix | forward ms | controlled step ms (assembly / factor / H / QP / "
+                "finish) | range of the runs | total ÷ factorisation | paper (2.2 GHz Core i7, 2012): forward / "
+                "controlled step ms |\n|---|---|---|---|---|---|---|---|")
+
+
+def markdown_table(data: dict) -> str:
+    """The README's performance table from results/bench_inverse.json's ``data``: one row per case, the
+    paper's forward / controlled step (forward + controller) beside the ArtiSynth tongue's, the fastest
+    controlled step of the ArtiSynth tongue for each activation count in bold; rows by model, activations and
+    step matrix."""
+    paper = data["paper"]
+    cases = data["cases"]
+    best = {}
+    for c in cases:
+        if c["model"] == "artisynth":
+            best[c["activations"]] = min(best.get(c["activations"], np.inf), c["total_ms"])
+    lines = [TABLE_HEADER]
+    order = list(MODEL_LABELS)
+    for c in sorted(cases, key=lambda c: (order.index(c["model"]) if c["model"] in order else len(order),
+                                          c["activations"], c["step_matrix"] != "current")):
+        m = c["activations"]
+        total = f"{c['total_ms']:.1f}"
+        if c["model"] == "artisynth" and c["total_ms"] == best[m]:
+            total = f"**{total}**"
+        phases = " / ".join(f"{c[k]:.{2 if k == 'qp_ms' else 1}f}"
+                            for k in ("assembly_ms", "factor_ms", "h_ms", "qp_ms", "finish_ms"))
+        runs = c.get("total_ms_runs") or [c["total_ms"]]
+        ours = paper["forward_ms"] + paper["controller_ms"][str(m)]
+        theirs = f"{paper['forward_ms']:.0f} / {ours:.0f}" if c["model"] == "artisynth" else "–"
+        lines.append(f"| {MODEL_LABELS.get(c['model'], c['model'])} ({c['hexes']}, {c['dof']}) | {m} | "
+                     f"{c['step_matrix']} | {c['forward_ms']:.1f} | {total} ({phases}) | "
+                     f"{min(runs):.1f}–{max(runs):.1f} | {c['total_over_factorisation']:.1f} | {theirs} |")
+    return "\n".join(lines)
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
@@ -195,7 +234,14 @@ def main():
     p.add_argument("--repeats", type=int, default=3,
                    help="runs of each case, going round the models and step matrices; a row holds the medians over them")
     p.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results" / "bench_inverse.json"))
+    p.add_argument("--table", action="store_true",
+                   help="run nothing: print the README's performance table from the JSON at --out")
     args = p.parse_args()
+    if args.table:
+        import json
+
+        print(markdown_table(json.loads(Path(args.out).read_text())))
+        return
     if args.repeats < 1:
         p.error(f"--repeats must be at least 1, got {args.repeats}")
     load_start = os.getloadavg()

@@ -66,3 +66,31 @@ def test_tail_of_a_run_leaves_out_the_first_step_and_counts_steps_over_the_time_
     assert tail["late_step_share"] == pytest.approx(3 / 8, rel=1e-15)  # 12, 30 and 10.1; 10.0 is on time
     assert study._tail(SimpleNamespace(h=0.01, timings=[{"total": 5.0}])) == {
         "total_ms_p95": None, "total_ms_max": None, "late_step_share": None}
+
+
+def test_the_readme_shows_the_committed_benchmark_as_its_table():
+    """The README's performance table is ``--table`` of results/bench_inverse.json, row for row: a new JSON
+    without the README's table redone (or a hand edit of a figure) fails here."""
+    import json
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    table = load_study("bench_inverse").markdown_table(json.loads((root / "results" / "bench_inverse.json").read_text()))
+    readme = (root / "README.md").read_text()
+    assert table in readme
+
+
+def test_the_table_bolds_the_fastest_artisynth_step_and_puts_the_paper_beside_it_only():
+    study = load_study("bench_inverse")
+    rows = []
+    for model, hexes, sm, total in (("tongue", 960, "current", 30.0), ("artisynth", 740, "lagged", 13.8),
+                                    ("artisynth", 740, "current", 21.8), ("artisynth-refined", 5920, "current", 296.5)):
+        rows.append({**_run(total, 18.0), "model": model, "hexes": hexes, "dof": 3 * hexes, "activations": 11,
+                     "step_matrix": sm, "total_ms_runs": [total - 1, total + 2]})
+    lines = study.markdown_table({"cases": rows, "paper": {"forward_ms": 104.0, "controller_ms": {"11": 386.0}}})
+    body = lines.splitlines()[2:]
+    assert [line.split(" | ")[0] for line in body] == ["| ArtiSynth tongue (740, 2220)"] * 2 + [
+        "| ArtiSynth tongue refined (5920, 17760)", "| built-in tongue (960, 2880)"]
+    assert " current | 18.0 | 21.8 (5.0 / 8.5 / 3.0 / 1.00 / 4.0) | 20.8–23.8 | 2.7 | 104 / 490 |" in body[0]
+    assert "| **13.8** (" in body[1] and "**" not in body[0] + body[2] + body[3]
+    assert body[2].endswith("| – |") and body[3].endswith("| – |")
