@@ -700,9 +700,16 @@ def figure(cases: list[dict], path: Path) -> None:
     tasks = list(dict.fromkeys(c["task"] for c in cases))
     timed = any("timing_ms" in c["summary"] for c in cases)
     per = 2 if timed else 1
-    fig = Figure(figsize=(3.6 * len(tasks), 2.3 * per * len(models)), dpi=100, layout="constrained")
+    fig = Figure(figsize=(max(6.4, 3.6 * len(tasks)), 2.3 * per * len(models) + 0.5), dpi=100,
+                 layout="constrained")
     axes = fig.subplots(per * len(models), len(tasks), squeeze=False, sharex=True)
-    colours = {1: "tab:blue", 2: "tab:green", 5: "tab:orange", 10: "tab:red"}
+    palette = {1: "tab:blue", 2: "tab:green", 3: "tab:purple", 5: "tab:orange", 10: "tab:red"}
+
+    def colour(age: int) -> str:
+        return palette.get(age, f"C{age % 10}")
+
+    run_ages = sorted({int(a) for c in cases for r in c["steps"] for a in r.get("ages", {})})
+    tolerances = {c["summary"].get("timing_ms", {}).get("response_tolerance") for c in cases} - {None}
     for case in cases:
         i, j = per * models.index(case["model"]), tasks.index(case["task"])
         steps = case["steps"]
@@ -712,7 +719,7 @@ def figure(cases: list[dict], path: Path) -> None:
             rs = [r for r in steps if str(age) in r.get("ages", {})]
             for key, style in (("multi", "-"), ("one", ":")):
                 it = [_get(r, "ages", str(age), "fgmres", key) for r in rs]
-                ax.plot([r["step"] for r in rs], [np.nan if v is None else v for v in it], color=colours.get(age),
+                ax.plot([r["step"] for r in rs], [np.nan if v is None else v for v in it], color=colour(age),
                         ls=style, lw=1.2, label=f"age {age}" if key == "multi" else None)
         ax.plot([r["step"] for r in steps], [r["fresh"]["multi"] for r in steps], color="k", lw=1.2, label="fresh")
         ax.set_title(f"{case['model']} ({case['dof']} dof, m = {case['activations']}): {case['task']}", fontsize=8)
@@ -726,7 +733,7 @@ def figure(cases: list[dict], path: Path) -> None:
             ax.plot(ks, _running_median([_get(r, "timings", "fresh", "total") for r in tr]), color="k", lw=1.2)
             for age in ages:
                 ax.plot(ks, _running_median([_get(r, "timings", str(age), "total") for r in tr]),
-                        color=colours.get(age), lw=1.0)
+                        color=colour(age), lw=1.0)
             ax.set_yscale("log")
             ax.yaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
             ax.yaxis.set_major_formatter(ScalarFormatter())
@@ -736,11 +743,13 @@ def figure(cases: list[dict], path: Path) -> None:
                 ax.set_ylabel("ms per step, linear algebra\n(running median of 5)", fontsize=8)
     for ax in axes[-1]:
         ax.set_xlabel("step")
-    handles = [Line2D([], [], color=colours.get(a), label=f"age {a}") for a in sorted(colours)] + [
+    timing = "timing: both solves" + (f"; timed to {min(tolerances):g}" if tolerances else "")
+    handles = [Line2D([], [], color=colour(a), label=f"age {a}") for a in run_ages] + [
         Line2D([], [], color="k", label="fresh factorisation"),
-        Line2D([], [], color="grey", label="m + 1 columns (timing: both solves)"),
+        Line2D([], [], color="grey", label=f"m + 1 columns ({timing})"),
         Line2D([], [], color="grey", ls=":", label="one column")]
-    fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), fontsize=8)
+    fig.legend(handles=handles, loc="outside lower center", ncol=min(len(handles), 4 if len(tasks) > 1 else 3),
+               fontsize=8)
     fig.savefig(path)
 
 
