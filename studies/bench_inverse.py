@@ -215,11 +215,13 @@ def markdown_table(data: dict) -> str:
         phases = " / ".join(f"{c[k]:.{2 if k == 'qp_ms' else 1}f}"
                             for k in ("assembly_ms", "factor_ms", "h_ms", "qp_ms", "finish_ms"))
         runs = c.get("total_ms_runs") or [c["total_ms"]]
-        ours = paper["forward_ms"] + paper["controller_ms"][str(m)]
-        theirs = f"{paper['forward_ms']:.0f} / {ours:.0f}" if c["model"] == "artisynth" else "–"
+        paper_controller = paper["controller_ms"].get(str(m)) if c["model"] == "artisynth" else None
+        # the paper's controlled step is its forward step plus its controller's time
+        papers = "–" if paper_controller is None else \
+            f"{paper['forward_ms']:.0f} / {paper['forward_ms'] + paper_controller:.0f}"
         lines.append(f"| {MODEL_LABELS.get(c['model'], c['model'])} ({c['hexes']}, {c['dof']}) | {m} | "
                      f"{c['step_matrix']} | {c['forward_ms']:.1f} | {total} ({phases}) | "
-                     f"{min(runs):.1f}–{max(runs):.1f} | {c['total_over_factorisation']:.1f} | {theirs} |")
+                     f"{min(runs):.1f}–{max(runs):.1f} | {c['total_over_factorisation']:.1f} | {papers} |")
     return "\n".join(lines)
 
 

@@ -52,6 +52,7 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
+from hydrostat.errors import HydrostatError
 from hydrostat.fe.linsolve import make_solver
 from hydrostat.output.provenance import machine
 
@@ -460,6 +461,8 @@ def run_task(model_name: str, task_name: str, artisynth: str | None, ages, steps
     from hydrostat.fe.step import Simulator
 
     base, _, refined = model_name.partition("-")  # "artisynth-refined": the tongue refined once (5920 hexes)
+    if refined not in ("", "refined"):
+        raise HydrostatError(f"model {model_name!r}: the only suffix is -refined (e.g. artisynth-refined)")
     options = {"refine": 1} if refined == "refined" else {}
     model = get_model_with_exciters(model_spec(base, artisynth), TASK_EXCITERS.get(task_name), **options)
     task = get_task(task_name, model, data_dir=artisynth if base == "artisynth" else None)
@@ -583,7 +586,10 @@ def summarise(rows, ages, timing: bool, response_tol: float | None = None) -> di
             if not ts:
                 continue
             r = {k: _median(t[str(age)][k] for t in ts) for k in ("total", "multi", "one")}
-            r.update(steps=len(ts), faster_steps=sum(t[str(age)]["total"] < t["fresh"]["total"] for t in ts))
+            # a timed solve stopped unconverged (None) is slower than it looks: not counted as faster
+            converged = [t for t in ts if None not in t[str(age)]["iterations"]]
+            r.update(steps=len(ts), unconverged=len(ts) - len(converged),
+                     faster_steps=sum(t[str(age)]["total"] < t["fresh"]["total"] for t in converged))
             # the timed solves' own counts (at response_tol for the m + 1 columns, when given)
             counts = [_median_count(t[str(age)]["iterations"][i] for t in ts) for i in (0, 1)]
             r["iterations"] = {"multi": counts[0], "one": counts[1]}
@@ -703,12 +709,18 @@ def figure(cases: list[dict], path: Path) -> None:
     fig = Figure(figsize=(max(6.4, 3.6 * len(tasks)), 2.3 * per * len(models) + 0.5), dpi=100,
                  layout="constrained")
     axes = fig.subplots(per * len(models), len(tasks), squeeze=False, sharex=True)
+    run_ages = sorted({int(a) for c in cases for r in c["steps"] for a in r.get("ages", {})})
+    # the usual ages keep their colours from figure to figure; any other takes a colour none of them has
+    # (never black or grey, the fresh factorisation's and the legend's line styles)
     palette = {1: "tab:blue", 2: "tab:green", 3: "tab:purple", 5: "tab:orange", 10: "tab:red"}
+    spare = iter(["tab:brown", "tab:pink", "tab:olive", "tab:cyan", "gold", "navy", "teal", "maroon"])
+    for age in run_ages:
+        if age not in palette:
+            palette[age] = next(spare, "tab:cyan")
 
     def colour(age: int) -> str:
-        return palette.get(age, f"C{age % 10}")
+        return palette[age]
 
-    run_ages = sorted({int(a) for c in cases for r in c["steps"] for a in r.get("ages", {})})
     tolerances = {c["summary"].get("timing_ms", {}).get("response_tolerance") for c in cases} - {None}
     for case in cases:
         i, j = per * models.index(case["model"]), tasks.index(case["task"])
@@ -743,7 +755,8 @@ def figure(cases: list[dict], path: Path) -> None:
                 ax.set_ylabel("ms per step, linear algebra\n(running median of 5)", fontsize=8)
     for ax in axes[-1]:
         ax.set_xlabel("step")
-    timing = "timing: both solves" + (f"; timed to {min(tolerances):g}" if tolerances else "")
+    timing = "timing: both solves" + (
+        f"; timed to {', '.join(f'{t:g}' for t in sorted(tolerances))}" if tolerances else "")
     handles = [Line2D([], [], color=colour(a), label=f"age {a}") for a in run_ages] + [
         Line2D([], [], color="k", label="fresh factorisation"),
         Line2D([], [], color="grey", label=f"m + 1 columns ({timing})"),

@@ -187,7 +187,8 @@ def test_the_views_name_their_axes_and_a_plain_tuple_still_serves(model, record)
             p.update(rest, np.zeros(len(seg.nodes)), rest[:1], rest[:1])
         a, b = (np.asarray(p.surface.get_paths()[0].vertices) for p in panels)
         np.testing.assert_array_equal(a, b)
-        assert (panels[0].h, panels[0].v) == (panels[1].h, panels[1].v) == (0, 2)
+        assert (panels[0].h, panels[0].v, panels[0].flip) == (panels[1].h, panels[1].v, panels[1].flip) == (0, 2, False)
+        assert [ax.get_title() for ax in axes] == ["side", "side"]
     finally:
         plt.close(fig)
 

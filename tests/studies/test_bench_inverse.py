@@ -94,3 +94,13 @@ def test_the_table_bolds_the_fastest_artisynth_step_and_puts_the_paper_beside_it
     assert " current | 18.0 | 21.8 (5.0 / 8.5 / 3.0 / 1.00 / 4.0) | 20.8–23.8 | 2.7 | 104 / 490 |" in body[0]
     assert "| **13.8** (" in body[1] and "**" not in body[0] + body[2] + body[3]
     assert body[2].endswith("| – |") and body[3].endswith("| – |")
+
+
+def test_a_case_the_paper_did_not_time_gets_a_dash_not_an_error():
+    study = load_study("bench_inverse")
+    rows = [{**_run(20.0, 18.0), "model": m, "hexes": 740, "dof": 2493, "activations": k, "step_matrix": "current"}
+            for m, k in (("tongue", 14), ("artisynth", 14), ("artisynth", 11))]
+    body = study.markdown_table({"cases": rows, "paper": {"forward_ms": 104.0,
+                                                          "controller_ms": {"11": 386.0}}}).splitlines()[2:]
+    assert [line.endswith("| – |") for line in body] == [False, True, True]  # artisynth 11, artisynth 14, tongue
+    assert body[0].endswith("| 104 / 490 |")

@@ -115,6 +115,31 @@ def test_the_controllers_response_tolerance_times_one_fresh_application_against_
         assert counts[1] == g["one"]  # the step taken: to 1e-14, as measured
         assert counts[0] == next(i for i, e in enumerate(g["history"], 1) if e <= 1e-9) < g["multi"]
     t = case["summary"]["timing_ms"]
-    assert t["response_tolerance"] == 1e-9
+    assert t["response_tolerance"] == 1e-9 and t["reuse"]["1"]["unconverged"] == 0
     assert t["break_even_multi_applications"] == pytest.approx(1 + t["fresh"]["factor"] / t["fresh"]["multi"])
     assert t["reuse"]["1"]["iterations"]["multi"] < case["summary"]["ages"]["1"]["fgmres_multi"]
+
+
+def test_the_fresh_path_solves_the_response_unrefined_only_under_a_response_tolerance(two_steps):
+    """What the timing compares: with ``response_tol`` the fresh factorisation's m + 1 columns are one
+    unrefined solve (the controller's), without it a refined one; the step taken is refined either way."""
+    from types import SimpleNamespace
+
+    fr = _study()
+    old, ls, a = two_steps
+    history = SimpleNamespace(get=lambda age: {}, solver=lambda age: old)
+    for tol, expected in ((1e-9, [False, True]), (None, [True, True])):
+        spare = make_solver(ls.solver.name, n=ls.disc.n)
+        flags, solve = [], spare.solve
+        spare.solve = lambda B, refine=True: (flags.append(refine), solve(B, refine))[1]
+        out = fr.step_timings(ls, a, history, (1,), spare, np.random.default_rng(0), response_tol=tol)
+        assert flags == expected
+        assert out["1"]["iterations"][0] is not None
+
+
+def test_an_unknown_model_suffix_is_refused():
+    from hydrostat.errors import HydrostatError
+
+    with pytest.raises(HydrostatError, match="-refined"):
+        _study().run_task("beam-coarse", "protrusion", None, ages=(1,), steps=1, detail_every=10, timing=False,
+                          progress=False)
