@@ -99,3 +99,25 @@ def test_the_scheduled_run_is_scored_against_the_hand_at_each_steps_end_and_move
     led = result["scheduled_velocity"]
     np.testing.assert_array_equal(led["_hand"], run["_hand"])
     assert np.abs(led["_actual"] - run["_actual"]).max() > 1e-3 * result["radius_m"]
+
+
+@pytest.mark.parametrize("period, helps", [(0.6, True), (0.1, False)])
+def test_the_velocity_estimate_helps_a_slow_drag_and_hurts_a_fast_turn(period, helps):
+    """The scheduled drag of a 2 mm circle on the built-in tongue, with and without the 100 ms velocity
+    estimate (results/live_drag/README.md's table): at T = 0.6 s the tip follows closer (0.46 against
+    0.83 mm RMS) and trails by fewer steps; at T = 0.1 s the estimate, the velocity of ~50 ms ago, points
+    backwards and the tip follows worse (3.20 against 2.08 mm)."""
+    from problems.tasks import drag_path, drag_setup
+
+    study = load_study("live_drag")
+    model, _, node, forward = drag_setup("tongue", None)
+    path = drag_path(model.mesh.nodes[node], 2e-3, period, forward)
+    steps = int(np.ceil(1.25 * period / 0.01 - 1e-9))
+    bar = SimpleNamespace(update=lambda: None)
+    alone = study.run_scheduled(model, node, path, steps, bar)
+    led = study.run_scheduled(model, node, path, steps, bar, window=0.1)
+    if helps:
+        assert led["rms_error_m"] < 0.7 * alone["rms_error_m"]
+        assert led["delay_steps"] < alone["delay_steps"]
+    else:
+        assert led["rms_error_m"] > 1.3 * alone["rms_error_m"]
