@@ -31,6 +31,8 @@ time (the paced run's steps last wall / simulated × h of it).
 Writes results/live_drag/live_drag.json and live_drag.png. Usage:
 python studies/live_drag.py [--artisynth PATH] [--model artisynth|tongue] [--radius 5] [--period 2]
                             [--velocity-window 100] [--wa W]
+python studies/live_drag.py --model tongue --radius 2 --speed-table   (speed_table.json: the estimate against
+                                                                      the circle's period, clean and mouse moves)
 """
 from __future__ import annotations
 
@@ -69,14 +71,23 @@ def _lag(seconds: float) -> str:
     return f"trails by {seconds * 1e3:.0f} ms" if seconds >= 0 else f"leads by {-seconds * 1e3:.0f} ms"
 
 
-def run_scheduled(model, node, path, steps, bar, window: float | None = None, w_a: float | None = None) -> dict:
+def run_scheduled(model, node, path, steps, bar, window: float | None = None, w_a: float | None = None,
+                  mouse_hz: float | None = None, pixel_m: float = 0.0) -> dict:
+    """The drag by the simulated time: after each step the target is put where the hand is as the step
+    ends, or, with ``mouse_hz``, where a mouse reporting at that rate last put it (the hand at its last
+    event), rounded to a grid of ``pixel_m`` (0: not rounded)."""
     controller, reference = drag_controller(model, node, w_a=w_a, velocity_window=window)
     h = controller.sim.settings.h
     hand = []
 
     def follow(step):
         hand.append(path(step.t))  # where the hand is as the step ends
-        reference.move_point(0, hand[-1])  # what the next step tracks
+        target = hand[-1]
+        if mouse_hz is not None:
+            target = np.asarray(path(np.floor(step.t * mouse_hz + 1e-9) / mouse_hz))
+            if pixel_m:
+                target = np.round(target / pixel_m) * pixel_m
+        reference.move_point(0, target)  # what the next step tracks
         bar.update()
 
     log = PacedRun(controller, clock=lambda: 0.0, sleep=lambda s: None).run(steps, on_step=follow)
@@ -120,13 +131,57 @@ def run_paced(model, node, path, seconds, bar, window: float | None = None, w_a:
     return out | {"moves": reference.moves, "wall_s": time.perf_counter() - start}
 
 
+#: the speed table's circle periods (s), velocity windows (s; None: feedback only) and mouse (Hz, pixel m)
+SPEED_PERIODS = (0.1, 0.3, 0.6, 1.0, 2.0)
+SPEED_WINDOWS = (None, 0.1, 0.05)
+MOUSE = (INPUT_HZ, 1e-4)
+
+
+def speed_table(model, node, forward, radius, periods=SPEED_PERIODS, windows=SPEED_WINDOWS, bar=None) -> list[dict]:
+    """Scheduled drags round circles of each period, with each velocity window, the target moved two ways:
+    at every step to where the hand is (``clean``), and as a 60 Hz mouse on a 0.1 mm pixel grid
+    (``mouse``): where the velocity estimate helps, where it hurts, and what a real input's coarser moves
+    change. One row per period and input: the RMS distance from the hand (m) and the delay (steps) per
+    window."""
+    bar = bar if bar is not None else _NoBar()
+    h = StepSettings().h
+    rows = []
+    for period in periods:
+        path = drag_path(model.mesh.nodes[node], radius, period, forward)
+        steps = int(np.ceil(1.25 * period / h - 1e-9))
+        for label, mouse in (("clean", None), ("mouse", MOUSE)):
+            runs = [run_scheduled(model, node, path, steps, bar, w, None, *(mouse or (None, 0.0))) for w in windows]
+            rows.append({"period_s": period, "input": label, "tip_speed_m_s": 2 * np.pi * radius / period,
+                         "windows_s": list(windows), "rms_error_m": [r["rms_error_m"] for r in runs],
+                         "delay_steps": [r["delay_steps"] for r in runs]})
+    return rows
+
+
+class _NoBar:
+    def update(self, n: int = 1) -> None:
+        pass
+
+
+def speed_markdown(rows: list[dict]) -> str:
+    """The speed table as the README shows it: RMS mm and delay in steps per window."""
+    windows = rows[0]["windows_s"]
+    names = ["feedback only" if w is None else f"W = {w * 1e3:.0f} ms" for w in windows]
+    lines = ["| T (tip speed) | input | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(windows)]
+    for r in rows:
+        cells = [f"{e * 1e3:.2f} mm, {d}" for e, d in zip(r["rms_error_m"], r["delay_steps"])]
+        lines.append(f"| {r['period_s']:g} s ({r['tip_speed_m_s'] * 1e3:.0f} mm/s) | {r['input']} | "
+                     + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def _tracking(log, hand: np.ndarray) -> dict:
     """The tip against the hand at each step's end: RMS and largest distance, and the delay in steps."""
     actual = np.array([s.actual for s in log])
     d = np.linalg.norm(actual - hand, axis=1)
     return {"rms_error_m": float(np.sqrt(np.mean(d ** 2))), "max_error_m": float(d.max()),
             "delay_steps": delay(hand, actual, most=min(50, len(log) // 2)),
-            "_hand": hand, "_actual": actual, "_compute_ms": np.array([s.compute_ms for s in log]),
+            "_hand": hand, "_actual": actual, "_target": np.array([s.target for s in log]),
+            "_compute_ms": np.array([s.compute_ms for s in log]),
             "_t": np.array([s.t for s in log])}
 
 
@@ -198,6 +253,10 @@ def main(argv=None) -> dict:
                         help="ms of simulated time the target velocity is estimated over (the runs with it; at "
                         "least two steps, 20 ms)")
     parser.add_argument("--out", type=Path, default=OUT)
+    parser.add_argument("--speed-table", action="store_true",
+                        help="instead: scheduled drags of circles of period 0.1–2 s with no, a 100 ms and a 50 ms "
+                        "velocity window, moved at every step and as a 60 Hz mouse on a 0.1 mm grid; writes "
+                        "speed_table.json and prints the table")
     args = parser.parse_args(argv)
     window = real("--velocity-window", args.velocity_window, "ms of simulated time, at least two steps",
                   minimum=2e3 * StepSettings().h, maximum=10_000.0) * 1e-3
@@ -210,6 +269,14 @@ def main(argv=None) -> dict:
         parser.error("--model beam has no tongue tip: choose artisynth or tongue")
     load_start = os.getloadavg()
     model, task, node, forward = drag_setup(name, args.artisynth)
+    if args.speed_table:
+        with tqdm(desc="speed table", unit="step") as bar:
+            rows = speed_table(model, node, forward, radius, bar=bar)
+        write_json(args.out / "speed_table.json", {"model": model.name, "radius_m": radius, "mouse_hz": MOUSE[0],
+                                                   "pixel_m": MOUSE[1], "rows": rows,
+                                                   "machine": machine(load_start)})
+        print(speed_markdown(rows))
+        return {"speed_table": rows}
     x = model.mesh.nodes
     path = drag_path(x[node], radius, period, forward)
     seconds = 1.25 * period

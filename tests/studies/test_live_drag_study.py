@@ -121,3 +121,31 @@ def test_the_velocity_estimate_helps_a_slow_drag_and_hurts_a_fast_turn(period, h
         assert led["delay_steps"] < alone["delay_steps"]
     else:
         assert led["rms_error_m"] > 1.3 * alone["rms_error_m"]
+
+
+def test_the_speed_table_moves_the_target_as_a_mouse_would_and_tabulates_every_window():
+    """A 60 Hz mouse on a 0.1 mm grid: each step tracks the hand at the mouse's last event before the
+    previous step ended, rounded to the grid; the table has one row per period and input, a cell per
+    window, as the README shows it."""
+    from problems.tasks import drag_path, drag_setup
+
+    study = load_study("live_drag")
+    model, _, node, forward = drag_setup("tongue", None)
+    path = drag_path(model.mesh.nodes[node], 2e-3, 0.1, forward)
+    bar = SimpleNamespace(update=lambda: None)
+    run = study.run_scheduled(model, node, path, 6, bar, mouse_hz=60.0, pixel_m=1e-4)
+    rest = model.mesh.nodes[node]
+    np.testing.assert_array_equal(run["_target"][0], rest)  # the first step: the target where the tip rests
+    for k in range(1, 6):  # step k tracks where the mouse was at its last event before step k − 1 ended
+        event = np.floor(k * 0.01 * 60.0 + 1e-9) / 60.0
+        np.testing.assert_allclose(run["_target"][k], np.round(np.asarray(path(event)) / 1e-4) * 1e-4,
+                                   rtol=0, atol=1e-15)
+    rows = study.speed_table(model, node, forward, 2e-3, periods=(0.1,), windows=(None, 0.1))
+    assert [r["input"] for r in rows] == ["clean", "mouse"]
+    assert all(len(r["rms_error_m"]) == len(r["delay_steps"]) == 2 for r in rows)
+    # the clean row is the plain scheduled drag
+    clean = study.run_scheduled(model, node, path, 13, bar)
+    assert rows[0]["rms_error_m"][0] == pytest.approx(clean["rms_error_m"], rel=1e-9)
+    table = study.speed_markdown(rows).splitlines()
+    assert table[0] == "| T (tip speed) | input | feedback only | W = 100 ms |"
+    assert table[2].startswith("| 0.1 s (126 mm/s) | clean | ") and len(table) == 4
