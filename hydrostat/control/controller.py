@@ -323,6 +323,11 @@ class StepMemo:
             self._values[key] = value
         return value
 
+    @property
+    def time_independent(self) -> bool:
+        """The reference has no schedule (a target moved from outside): one snapshot serves every t."""
+        return self._independent
+
     def clear(self) -> None:
         self._values.clear()
 

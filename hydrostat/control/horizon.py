@@ -291,8 +291,18 @@ class HorizonController(TrackingController):
 
         v*_j is the velocity over stage j's step as in the local controller: (p*(t_{j+1}) − p*(t_j))/h,
         or ṗ*(t_j + h/2) for a reference with a known velocity (:mod:`~hydrostat.control.controller`).
+        A reference without a schedule (a dragged target, :class:`~hydrostat.control.live.MovableTargets`)
+        has one position for every t; with a velocity estimate v̂ (read once) the stages extrapolate it,
+        p*_j = p* + j h v̂, so that their positions agree with their velocities (held, the target would be
+        asked to move at v̂ and to stay put); without one they hold it.
         """
         h = self.sim.settings.h
+        if self.reference.time_independent and self.reference_velocity is not None:
+            v = np.asarray(self.reference_velocity(t + 0.5 * h), dtype=float)
+            P = self.reference(t) + h * np.arange(N + 1)[:, None] * v
+            V = np.tile(v, (N, 1))
+            V[0] = self.target_velocity(t, x)
+            return V, P[1:]
         P = np.array([self.reference(t + j * h) for j in range(N + 1)])
         if self.reference_velocity is None:
             V = (P[1:] - P[:-1]) / h

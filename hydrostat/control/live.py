@@ -19,8 +19,9 @@ the velocity the controller needs is the target's per simulated second, which on
 real time is larger than the hand's per wall-clock second (the simulation sees the hand move faster).
 A move made while step k runs is stamped t_k, the time that step reads the estimate at, so its hold has
 no length yet and no weight in that step's estimate: the step's velocity depends only on the moves made
-before it, whenever it reads it. A horizon controller would hold a moved target for its whole horizon
-(its stages track that one position); the velocity estimate is for the local controller.
+before it, whenever it reads it. A horizon controller holds a moved target over its stages, or, given
+the velocity estimate as ``reference_velocity``, extrapolates it along that velocity
+(:meth:`~hydrostat.control.horizon.HorizonController.stage_targets`).
 
 :class:`PacedRun` steps the controller against the wall clock: step k is due at k h after the run starts.
 It never skips a step (each carries the dynamics), so a step that takes longer than h makes the later

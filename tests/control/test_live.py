@@ -314,3 +314,38 @@ def test_the_velocity_removes_the_feedbacks_lag_behind_a_ramp(beam_model):
     tau = controller.settings.feedback_time
     assert gaps[None] == pytest.approx(np.linalg.norm(v) * tau, rel=0.02)
     assert gaps[0.1] == pytest.approx(np.linalg.norm(v) * tau / 100, rel=0.1)
+
+
+def test_a_horizon_extrapolates_a_dragged_target_along_its_estimated_velocity(beam_model):
+    """With the estimate as its reference velocity a horizon's stages take p*_j = p* + j h v̂ (positions that
+    agree with the stage velocities v̂); without it they hold p*. The first stage's velocity carries the
+    feedback, as locally."""
+    from hydrostat.control.horizon import HorizonController, HorizonSettings
+
+    sim = Simulator(beam_model)
+    targets = Targets.of_nodes([beam_tip_centre(beam_model)])
+    now = [0.0]
+    led = MovableTargets(targets, sim.state.x, velocity_window=0.05, clock=lambda: now[0])
+    held = MovableTargets(targets, sim.state.x)
+    start = targets.measure(sim.state.x)
+    v = np.array([0.0, 0.0, 0.02])
+    for i in range(1, 6):
+        now[0] = i * 0.01
+        for r in (led, held):
+            r.move(start + v * now[0])
+    v_hat = led.velocity()
+    assert np.abs(v_hat - v).max() < 0.2 * np.abs(v).max()  # (N = 5 intervals: v (1 − 1/25))
+    h, N = sim.settings.h, 4
+    horizon = HorizonSettings(n_stages=N)
+    with_v = HorizonController(sim, targets, led, settings=BEAM, horizon=horizon, reference_velocity=led.velocity)
+    without = HorizonController(sim, targets, held, settings=BEAM, horizon=horizon)
+    for ctl in (with_v, without):
+        ctl.reference.clear()
+    V, P = with_v.stage_targets(sim.state.t, sim.state.x, N)
+    p = start + v * now[0]
+    np.testing.assert_allclose(P, p + h * np.arange(1, N + 1)[:, None] * v_hat, rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(V[1:], np.tile(v_hat, (N - 1, 1)))
+    np.testing.assert_allclose(V[0], with_v.target_velocity(sim.state.t, sim.state.x), rtol=0, atol=1e-15)
+    V0, P0 = without.stage_targets(sim.state.t, sim.state.x, N)
+    np.testing.assert_array_equal(P0, np.tile(p, (N, 1)))
+    np.testing.assert_array_equal(V0[1:], 0.0)
