@@ -80,6 +80,17 @@ def _require_plausible(model, task=None, allow_free=False) -> None:
                       warn=lambda c: print(f"hydrostat: warning: {c.name}: {c.message}", file=sys.stderr))
 
 
+def _figure_format(option: str, path: str) -> None:
+    """Refuse a figure file whose suffix matplotlib cannot write, naming the formats it can."""
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    formats = FigureCanvasBase.get_supported_filetypes()
+    suffix = Path(path).suffix.lstrip(".").lower()
+    if suffix not in formats:
+        raise HydrostatError(f"{option} {path}: name a figure file ending in one of "
+                             f"{', '.join('.' + f for f in sorted(formats))}, or an existing directory")
+
+
 def cmd_show(args) -> int:
     """A model's summary (nodes, elements, DOF, constraints, groups), optionally its
     Fig. 1-like picture (PNG) and a ParaView file of mesh and fibres (VTU)."""
@@ -89,6 +100,16 @@ def cmd_show(args) -> int:
 
     from .fe.checks import check_model
 
+    # the output names are checked before the model is built and its summary printed
+    if args.vtu and not Path(args.vtu).is_dir() and Path(args.vtu).suffix != ".vtu":
+        raise HydrostatError(f"--vtu {args.vtu}: name a .vtu file or an existing directory")
+    if args.png and not Path(args.png).is_dir():
+        _figure_format("--png", args.png)
+    from problems import has_exciter_sets
+
+    if args.exciters is not None and not has_exciter_sets(args.model):
+        raise HydrostatError(f"--exciters {args.exciters}: model {args.model} has one exciter set; --exciters "
+                             "chooses between the tongues' (and a model file's) sets")
     model = get_model_with_exciters(args.model, args.exciters)
     print(summary_markdown(model))
     print(f"\nexciters ({len(model.exciter_names)}): {', '.join(model.exciter_names)}")
@@ -96,8 +117,6 @@ def cmd_show(args) -> int:
     _print_checks(checks)
     if args.vtu and Path(args.vtu).is_dir():
         args.vtu = str(Path(args.vtu) / f"{model.name}.vtu")
-    if args.vtu and Path(args.vtu).suffix != ".vtu":
-        raise HydrostatError(f"--vtu {args.vtu}: name a .vtu file or an existing directory")
     if args.png and Path(args.png).is_dir():
         args.png = str(Path(args.png) / f"{model.name}.png")
     if args.png:
@@ -109,6 +128,10 @@ def cmd_show(args) -> int:
 
         print(f"wrote {write_vtu(args.vtu, model)}")
     return 1 if any(c.status == "fail" for c in checks) else 0
+
+
+#: what ``simulate`` activates when --activate is not given: the beam's upper layer, which bends it up
+BEAM_ACTIVATION = ("UL_L=1", "UL_R=1")
 
 
 def cmd_simulate(args) -> int:
@@ -126,6 +149,12 @@ def cmd_simulate(args) -> int:
     model = get_model(args.model)
     _require_plausible(model, allow_free=args.allow_free)
     a = np.zeros(len(model.exciter_names))
+    if args.activate is None:
+        if not set(BEAM_ACTIVATION) <= set(model.exciter_names):
+            raise HydrostatError(f"--activate not given, and its default ({' '.join(BEAM_ACTIVATION)}) is the beam's: "
+                                 f"model {model.name} has the exciters {', '.join(model.exciter_names)}; pass "
+                                 "--activate EXCITER[=A] … (or --activate alone for a passive run)")
+        args.activate = list(BEAM_ACTIVATION)
     for item in args.activate:
         name, eq, val = item.partition("=")
         if name not in model.exciter_names:
@@ -207,6 +236,8 @@ def cmd_track(args) -> int:
     if horizon is not None and args.target_response == "adjoint":
         raise HydrostatError("--target-response adjoint gives the first stage's target rows only; the horizon "
                              "propagates the whole state: use --target-response direct or auto with --horizon")
+    if args.task_file and args.task:
+        raise HydrostatError(f"two tasks given: {args.task!r} and --task {args.task_file}; pass one of them")
     task_file = args.task_file or (args.task if (args.task or "").endswith(".toml") else None)
     if task_file is not None:  # markers from a task file (hydrostat.data.taskfile)
         from problems.files import model_and_task
@@ -324,6 +355,9 @@ def cmd_export(args) -> int:
     """Write a built-in model as a model file (TOML) with its mesh (VTU) beside it."""
     from problems.files import export_model
 
+    if Path(args.out).suffix != ".toml":  # (the mesh goes beside it as .vtu: a .vtu name would be overwritten)
+        raise HydrostatError(f"export {args.out}: name a model file ending in .toml (its mesh is written beside "
+                             "it with the suffix .vtu)")
     path = export_model(args.model, args.out)
     print(f"wrote {path} and its mesh {path.with_suffix('.vtu').name}")
     return 0
@@ -362,13 +396,12 @@ def cmd_replay(args) -> int:
         raise HydrostatError(f"damaged run record: {args.run}: step settings {step} ({e})") from None
     recorded = record.settings.get("provenance")
     if recorded:
-        from problems.tasks import TASK_NAMES, get_task
-
+        # a replay re-runs the recorded activations: only the model must be the run's, not the task (which
+        # may be a task file since moved or edited, or a named task since redefined)
         now = {"model_hash": provenance(model, _NoTask(), record.h)["model_hash"],
                "model_files": model.source.get("files", {})}
-        if record.task in TASK_NAMES and recorded.get("task_hash"):
-            now = provenance(model, get_task(record.task, model), record.h, recorded.get("model_spec"))
-        refuse_differences(recorded, now, f"replay {args.run}")
+        refuse_differences({k: recorded[k] for k in ("model_hash", "model_files") if k in recorded}, now,
+                           f"replay {args.run}")
     sim = Simulator(model, step_settings)
     states = replay(sim, record, progress=not args.quiet)
     dev = np.array([np.abs(s.x - x).max() for s, x in zip(states, record.positions)])
@@ -445,7 +478,7 @@ def cmd_optimise(args) -> int:
     out = _out_dir(args.out if args.out else Path("out") / f"optimise_{args.task}_{model.name}")
     record, result = optimise(sim, task, settings=settings, controller=controller, out=out, steps=steps,
                               progress=not args.quiet, resume=args.resume,
-                              meta={"model_spec": args.model.partition(":")[0]})
+                              meta={"model_spec": model.source.get("spec", args.model)})
     if not args.no_figures:
         _figures(model, record, out, animation=False)
     print(f"{task.name} on {model.name}: {result.method} optimisation {result.status} after {result.iterations} "
@@ -542,7 +575,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--steps", default=50, help="number of steps (≥ 1)")
     s.add_argument("--h", default=0.01, help="time step, s")
     s.add_argument("--allow-free", action="store_true", help="accept a model without fixed nodes (a free body)")
-    s.add_argument("--activate", nargs="*", default=["UL_L=1", "UL_R=1"], metavar="EXCITER[=A]")
+    s.add_argument("--activate", nargs="*", default=None, metavar="EXCITER[=A]",
+                   help=f"activations held for the run (default on the beam: {' '.join(BEAM_ACTIVATION)})")
     s.add_argument("--linear-solver", default="auto")
     s.add_argument("--out", default="out/simulate")
     s.add_argument("--quiet", action="store_true")

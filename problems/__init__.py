@@ -83,11 +83,16 @@ def get_model_with_exciters(spec: str, exciters: str | None = None, **options):
     The tongues build either set (a model file the sets it has); the beam has its one set, so ``exciters`` is
     not passed to it. ``options`` go to the model's builder (e.g. ``refine=1`` for the ArtiSynth tongue).
     """
-    base = split_spec(spec)[0]
-    key = "file" if base.endswith(".toml") else base.partition(":")[0]
-    if key in ("tongue", "artisynth", "file") and exciters is not None:
+    if has_exciter_sets(spec) and exciters is not None:
         return get_model(spec, exciters=exciters, **options)
     return get_model(spec, **options)
+
+
+def has_exciter_sets(spec: str) -> bool:
+    """Whether the model ``spec`` names is built with a choice of exciter sets (the tongues, a model file);
+    the beam has one."""
+    base = split_spec(spec)[0]
+    return base.endswith(".toml") or base.partition(":")[0] in ("tongue", "artisynth")
 
 
 def model_and_named_task(name: str, task_name: str, artisynth_dir: str | None = None):

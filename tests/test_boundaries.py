@@ -437,3 +437,44 @@ def test_cli_horizon_options_are_accepted_meaningfully_or_refused(option, value,
     method = json.loads((out / "summary.json").read_text())["settings"]["method"]
     key = "n_stages" if option == "--horizon" else "stride"
     assert method["method"] == "horizon" and method[key] == int(number)
+
+
+def test_export_refuses_a_name_that_is_not_a_model_file(tmp_path, capsys):
+    """The mesh is written beside the model as .vtu: `export beam beam.vtu` would overwrite the model with it."""
+    for name in ("beam.vtu", "model.txt"):
+        assert main(["export", "beam", str(tmp_path / name)]) == 2
+        assert "ending in .toml" in capsys.readouterr().err
+        assert not (tmp_path / name).exists()
+
+
+def test_show_refuses_a_figure_format_before_building_the_model(tmp_path, capsys):
+    assert main(["show", "beam", "--png", str(tmp_path / "x.xyz")]) == 2
+    err = capsys.readouterr()
+    assert "--png" in err.err and ".png" in err.err and "exciters" not in err.out
+
+
+def test_simulate_without_activate_on_a_model_other_than_the_beam_says_what_to_pass(tmp_path, capsys):
+    assert main(["simulate", "--model", "tongue", "--steps", "1", "--quiet", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "--activate not given" in err and "the beam's" in err and "GGA" in err
+
+
+def test_optimise_records_the_whole_model_spec(data_dir, tmp_path, monkeypatch):
+    """The ArtiSynth data path (and a refinement) are part of the spec a replay rebuilds the model from."""
+    import hydrostat.output.optimise as optimise_module
+
+    seen = {}
+
+    def stop(*args, meta, **kwargs):
+        seen.update(meta)
+        raise HydrostatError("stopped before optimising")
+
+    monkeypatch.setattr(optimise_module, "optimise", stop)
+    spec = f"artisynth:{data_dir}"
+    assert main(["optimise", "protrusion", "--model", spec, "--steps", "2", "--quiet", "--out", str(tmp_path / "o")]) == 2
+    assert seen["model_spec"].startswith(spec)
+
+
+def test_show_refuses_an_exciter_set_on_a_model_with_one(capsys):
+    assert main(["show", "beam", "--exciters", "unilateral"]) == 2
+    assert "has one exciter set" in capsys.readouterr().err

@@ -161,8 +161,7 @@ class TrackingController:
         self.reference_velocity = reference_velocity
         """ṗ*(t) (k,) in the rows of ``targets``, or None: velocity targets by differences (module doc)."""
         disc = sim.disc
-        J = targets.matrix(disc.n_nodes)
-        self.J = J[:, disc.free_dofs_full].tocsr()  # target map on the free dofs
+        self.J = targets.free_matrix(disc)  # target map on the free dofs
         # point_weights (target point id → weight, e.g. a marker task's) shape the default terms only
         self.terms = list(terms) if terms is not None else [MotionTarget(settings.w_m, node_weights=point_weights),
                                                             L2(settings.w_a)]

@@ -77,8 +77,11 @@ class HorizonSettings:
     w_m / h², which weighs one stage like the local velocity term (position error = h × velocity error)."""
 
     def __post_init__(self):
-        validate.integer("n_stages", self.n_stages, "horizon length N in steps", minimum=1)
-        validate.integer("stride", self.stride, "steps between re-plans", minimum=1, maximum=self.n_stages)
+        # (stored as ints: a whole float such as 10.0 passes the checks but cannot size the horizon)
+        object.__setattr__(self, "n_stages", validate.integer("n_stages", self.n_stages, "horizon length N in steps",
+                                                              minimum=1))
+        object.__setattr__(self, "stride", validate.integer("stride", self.stride, "steps between re-plans",
+                                                            minimum=1, maximum=self.n_stages))
         validate.choice("end", self.end, ("hold", "shrink"), "what the horizon does near the movement's end")
         if self.position_weight is not None:
             validate.nonnegative("position_weight", self.position_weight, "weight of the stage position target")

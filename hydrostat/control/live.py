@@ -61,7 +61,15 @@ class MovableTargets:
     def __init__(self, targets: Targets, x: np.ndarray, velocity_window: float | None = None,
                  clock: Callable[[], float] | None = None):
         self.targets = targets
-        self._values = np.array(targets.measure(np.asarray(x, dtype=float)), dtype=float)
+        x = np.asarray(x, dtype=float)
+        if x.ndim != 2 or x.shape[1] != 3 or not np.isfinite(x).all():
+            raise ParameterError("x", f"an array of shape {x.shape}", "finite nodal positions (n_nodes, 3), e.g. "
+                                 "sim.state.x", "where the targets start")
+        try:
+            self._values = np.array(targets.measure(x), dtype=float)
+        except IndexError:
+            raise ParameterError("x", f"{len(x)} nodes", "the nodal positions of the model the targets were made "
+                                 "for (sim.state.x)", "where the targets start") from None
         self._lock = threading.Lock()
         self.moves = 0
         """How many times the positions were set."""

@@ -149,6 +149,22 @@ class Targets:
         J.sum_duplicates()
         return J
 
+    def free_matrix(self, disc) -> sp.csr_matrix:
+        """J_m (k, n) on the free dofs of ``disc`` (a :class:`~hydrostat.fe.assembly.Discretisation`).
+
+        A row with no free dof (a target on fixed nodes, or along a direction only fixed dofs have) cannot
+        move whatever the muscles do: it is refused by its label, instead of being tracked in vain.
+        """
+        J = self.matrix(disc.n_nodes)[:, disc.free_dofs_full].tocsr()
+        moving = J.copy()
+        moving.eliminate_zeros()  # (a marker at a fixed corner has zero weights on the free nodes next to it)
+        stuck = np.flatnonzero(np.diff(moving.indptr) == 0)
+        if stuck.size:
+            labels = ", ".join(self.labels[int(r)] for r in stuck[:6]) + (", …" if stuck.size > 6 else "")
+            raise HydrostatError(f"{stuck.size} target row(s) cannot move: {labels} (on fixed nodes only): "
+                                 "choose target points the model lets move")
+        return J
+
     def measure(self, x: np.ndarray) -> np.ndarray:
         """p = J_m x for nodal positions (or velocities) x (N, 3)."""
         support, coef = self._rows()

@@ -530,6 +530,13 @@ class MotionTarget(ResidualTerm):
                                                  minimum=0.0, shape=(3,)))
 
     def row_weights(self, ctx: StageContext) -> np.ndarray:
+        known = {int(n) for n in np.asarray(ctx.target_nodes).ravel()}
+        unknown = sorted(set(self.node_weights) - known)
+        if unknown:  # (a weight for a point that is not a target would silently weigh nothing)
+            listed = ", ".join(map(str, sorted(known)[:12])) + (", …" if len(known) > 12 else "")
+            raise HydrostatError(f"MotionTarget.node_weights names {', '.join(map(str, unknown))}, which "
+                                 f"{'is not a target point' if len(unknown) == 1 else 'are not target points'} "
+                                 f"of this problem (its points: {listed})")
         w_node = np.array([self.node_weights.get(int(n), 1.0) for n in ctx.target_nodes])
         w_axis = np.asarray(ctx.target_axes) ** 2 @ np.asarray(self.axis_weights, dtype=float)
         return w_node * w_axis

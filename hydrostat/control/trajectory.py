@@ -105,10 +105,18 @@ class TrajectorySettings:
             validate.positive("grid", self.grid, "control grid spacing in seconds")
         validate.choice("method", self.method, METHODS, "trajectory optimisation method")
         validate.choice("optimiser", self.optimiser, OPTIMISERS, "optimiser of the reduced method")
-        validate.integer("max_iter", self.max_iter, "Ipopt iteration limit", minimum=0)
+        # (stored as an int: a whole float such as 100.0 passes the check but cannot count iterations)
+        object.__setattr__(self, "max_iter", validate.integer("max_iter", self.max_iter, "iteration limit",
+                                                              minimum=0))
         validate.positive("tol", self.tol, "stationarity tolerance", maximum=1.0)
         validate.real("decrease_tol", self.decrease_tol, "relative model decrease at which the SQP stops (0: off)",
                       minimum=0.0, maximum=1.0)
+        if self.method == "full" and self.optimiser == "lbfgsb":
+            raise validate.ParameterError("optimiser", self.optimiser, "'ipopt' or the default with method='full'",
+                                          "the full method always uses Ipopt")
+        if self.decrease_tol > 0 and (self.method, self.optimiser) != ("reduced", "sqp"):
+            raise validate.ParameterError("decrease_tol", self.decrease_tol, "0 unless method='reduced' and "
+                                          "optimiser='sqp'", "the SQP's stopping test on its model decrease")
         if self.hessian is not None:
             validate.choice("hessian", self.hessian, HESSIANS, "Hessian approximation")
             if self.method == "reduced" and self.hessian == "exact":
@@ -207,8 +215,7 @@ class TrajectoryProblem:
             bad = [repr(t) for t in self.terms if getattr(t, "mode", "cost") == "constraint" or t._constraints]
             raise HydrostatError(f"method='reduced' takes cost terms only; {', '.join(bad) or 'a term'} adds "
                                  "constraints on the stage quantities: use method='full' or mode='cost'")
-        J = self.targets.matrix(disc.n_nodes)
-        self.J = J[:, disc.free_dofs_full].tocsr()
+        self.J = self.targets.free_matrix(disc)
         x0 = sim.state.x.copy()
         self.x0, self.u0 = x0, disc.reduce(sim.state.u.ravel())
         self.t0 = sim.state.t

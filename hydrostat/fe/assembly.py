@@ -58,9 +58,9 @@ def kernel_threads() -> int:
     """
     from ..validate import environment_integer
 
-    env = environment_integer("HYDROSTAT_THREADS", "threads of the element and segment kernels")
+    env = environment_integer("HYDROSTAT_THREADS", "threads of the element and segment kernels", minimum=1)
     if env is not None:
-        return max(1, env)
+        return env
     cores = os.cpu_count() or 1
     return cores if cores > 2 else 1
 

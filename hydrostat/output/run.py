@@ -490,7 +490,7 @@ def track(sim: Simulator, task, out: str | Path | None = None, settings: Control
     h = sim.settings.h
     n_steps = int(np.ceil(task.duration / h - 1e-9)) if steps is None else \
         v.integer("steps", steps, "number of steps to run", minimum=1, maximum=10_000_000)
-    v.integer("checkpoint_every", checkpoint_every, "steps between checkpoints", minimum=1)
+    checkpoint_every = v.integer("checkpoint_every", checkpoint_every, "steps between checkpoints", minimum=1)
     check_reference(task, h, n_steps)
     if controller is not None:
         ctl = controller

@@ -619,3 +619,14 @@ def test_the_reference_is_read_once_per_time_and_step_and_afresh_each_step():
     assert sorted(calls) == pytest.approx([0.0, h, h, 2 * h])  # t_1 once in each step
     with pytest.raises(ValueError):
         second.target[0] = 0.0  # (the values are shared within the step: read-only)
+
+
+def test_a_target_on_fixed_nodes_is_refused_by_its_label():
+    """Nothing the muscles do moves a fixed node: tracking it would only end in a tracking warning."""
+    model = beam()
+    fixed = int(model.fixed_nodes[0])
+    sim = Simulator(model)
+    hold = lambda t: np.zeros(6)  # noqa: E731
+    with pytest.raises(HydrostatError, match=rf"3 target row\(s\) cannot move: {fixed}\.x, {fixed}\.y, {fixed}\.z"):
+        TrackingController(sim, Targets.of_nodes([beam_tip_centre(model), fixed]), hold)
+    TrackingController(sim, Targets.of_nodes([beam_tip_centre(model)]), lambda t: np.zeros(3))

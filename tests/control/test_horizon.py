@@ -216,6 +216,12 @@ def test_bad_horizon_settings_name_the_value(kw, name):
         HorizonSettings(**kw)
 
 
+def test_whole_float_horizon_lengths_are_stored_as_integers():
+    """(10.0 passes the check, and a float could not size the horizon's arrays at the first step)"""
+    hz = HorizonSettings(n_stages=3.0, stride=2.0)
+    assert (type(hz.n_stages), type(hz.stride), hz.n_stages, hz.stride) == (int, int, 3, 2)
+
+
 class _Cubic(Term):
     def _objective(self, ctx):
         return ca.sum1(ctx.a ** 3)

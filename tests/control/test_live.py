@@ -68,6 +68,14 @@ def test_bad_moves_are_refused_by_name(beam_model):
     assert reference.moves == 0
 
 
+@pytest.mark.parametrize("x, said", [(np.zeros((3, 3)), "3 nodes"), (np.zeros(6), r"shape \(6,\)"),
+                                     (np.full((200, 3), np.nan), "finite")])
+def test_start_positions_that_are_not_the_models_are_refused(beam_model, x, said):
+    targets = Targets.of_nodes([beam_tip_centre(beam_model)])
+    with pytest.raises(HydrostatError, match=said):
+        MovableTargets(targets, x)
+
+
 def test_a_move_reaches_the_next_step_and_the_point_follows_it(beam_model):
     """A target moved after step 2 is what step 3 tracks (the controller reads it afresh each step), and the
     tip, held still until then, moves to within a fifth of the 2 mm by step 40 (τ = 50 ms = 5 steps),

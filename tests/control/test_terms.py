@@ -80,3 +80,11 @@ def test_a_kink_in_a_parameter_leaves_the_term_quadratic_and_exact():
 def test_a_nonsmooth_trajectory_term_is_refused_in_horizons():
     stages = StageTerms([MotionTarget(), PeakChange()], NAMES, np.ones(3), TARGETS, 0.01, 3, "horizon")
     assert repr(PeakChange()) in stages.nonquadratic
+
+
+def test_a_node_weight_for_a_point_that_is_not_a_target_is_refused():
+    """(it would weigh nothing, silently: the run would track every point alike)"""
+    targets = Targets.of_nodes([4, 7])
+    ActivationProblem([MotionTarget(node_weights={7: 0.5}), L2(1e-3)], NAMES, np.ones(3), targets, 0.01)
+    with pytest.raises(HydrostatError, match=r"node_weights names 99999.*its points: 4, 7"):
+        ActivationProblem([MotionTarget(node_weights={99999: 0.0}), L2(1e-3)], NAMES, np.ones(3), targets, 0.01)

@@ -138,10 +138,19 @@ def test_grid_not_dividing_the_movement_is_refused_by_the_problem(small):
                                       (dict(max_iter=-3), "max_iter"), (dict(grid=0.0), "grid"),
                                       (dict(hessian="exact"), "hessian"), (dict(warm_start="best"), "warm_start"),
                                       (dict(hessian="bfgs", method="full"), "hessian"),
-                                      (dict(hessian="gauss-newton", optimiser="lbfgsb"), "hessian")])
+                                      (dict(hessian="gauss-newton", optimiser="lbfgsb"), "hessian"),
+                                      (dict(method="full", optimiser="lbfgsb"), "optimiser"),
+                                      (dict(optimiser="lbfgsb", decrease_tol=1e-4), "decrease_tol"),
+                                      (dict(method="full", decrease_tol=1e-4), "decrease_tol"),
+                                      (dict(max_iter=2.5), "max_iter")])
 def test_bad_settings_name_the_value(kw, name):
     with pytest.raises(ParameterError, match=name):
         TrajectorySettings(**kw)
+
+
+def test_a_whole_float_iteration_limit_is_stored_as_an_integer():
+    assert type(TrajectorySettings(max_iter=3.0).max_iter) is int
+    assert TrajectorySettings(method="full", optimiser="ipopt").optimiser == "ipopt"
 
 
 def test_infeasible_bounds_name_the_exciter_and_values(small):

@@ -34,6 +34,13 @@ def test_export_show_and_track_a_task_file(tmp_path, capsys):
     assert summary["task"] == "ema" and summary["targets"][0] == f"n{tip[0]}.x"
     assert summary["settings"]["model_spec"].endswith("beam.toml")
     assert (out / "tracking.csv").read_text().splitlines()[0].startswith("time,error_m,solver,target_n")
+    # a task-file run replays (only the model is compared: a replay does not read the task)
+    assert main(["replay", str(out), "--quiet"]) == 0
+    assert json.loads((out / "replay.json").read_text())["max_deviation_m"] < 1e-9
+    # a positional task beside --task is refused, not silently dropped
+    assert main(["track", "protrusion", "--task", str(tmp_path / "task.toml"), "--steps", "1", "--quiet",
+                 "--out", str(tmp_path / "two")]) == 2
+    assert "two tasks given" in capsys.readouterr().err
     # the named tasks still run on a model file
     assert main(["track", "protrusion", "--model", str(model_file), "--steps", "2", "--out", str(tmp_path / "p"),
                  "--quiet", "--no-frames", "--no-figures"]) == 0

@@ -41,6 +41,7 @@ def test_kernel_threads_default_to_serial_on_two_cores_and_all_cores_above(monke
     assert assembly.kernel_threads() == 8
     monkeypatch.setenv("HYDROSTAT_THREADS", "2")
     assert assembly.kernel_threads() == 2
-    monkeypatch.setenv("HYDROSTAT_THREADS", "many")
-    with pytest.raises(ValueError, match="HYDROSTAT_THREADS"):
-        assembly.kernel_threads()
+    for bad in ("many", "0", "-3"):  # (0 and negative counts were once taken as 1)
+        monkeypatch.setenv("HYDROSTAT_THREADS", bad)
+        with pytest.raises(ValueError, match="HYDROSTAT_THREADS"):
+            assembly.kernel_threads()
