@@ -105,11 +105,13 @@ def cmd_show(args) -> int:
         raise HydrostatError(f"--vtu {args.vtu}: name a .vtu file or an existing directory")
     if args.png and not Path(args.png).is_dir():
         _figure_format("--png", args.png)
-    from problems import has_exciter_sets
+    from problems.files import exciter_set_names
 
-    if args.exciters is not None and not has_exciter_sets(args.model):
-        raise HydrostatError(f"--exciters {args.exciters}: model {args.model} has one exciter set; --exciters "
-                             "chooses between the tongues' (and a model file's) sets")
+    sets = exciter_set_names(args.model) if args.exciters is not None else None
+    if sets is not None and args.exciters not in sets:
+        raise HydrostatError(f"--exciters {args.exciters}: model {args.model} " + (
+            f"has the exciter sets {', '.join(sets)}" if sets else "has one exciter set, which has no name: "
+            "leave --exciters out"))
     model = get_model_with_exciters(args.model, args.exciters)
     print(summary_markdown(model))
     print(f"\nexciters ({len(model.exciter_names)}): {', '.join(model.exciter_names)}")

@@ -32,7 +32,8 @@ order; extra columns are ignored; a unit may follow a name as ``tip.x [mm]``
 or ``time (ms)`` and must then agree across the length columns and with
 ``unit``), then one row per sample. Time is in seconds (or the unit its
 column declares), strictly increasing, at any rate; the first row is t = 0
-of the task. Empty cells and ``nan`` are missing samples.
+of the task. Every row has as many fields as the header; empty cells and
+``nan`` are missing samples.
 
 Resampling: per marker coordinate, the samples that are present are fitted
 by scipy's not-a-knot :class:`~scipy.interpolate.CubicSpline` (``smoothing
@@ -189,6 +190,11 @@ def _fit(times: np.ndarray, y: np.ndarray, smoothing):
 
 
 # -- reading ---------------------------------------------------------------------------------
+def _number(v) -> bool:
+    # TOML's true and false arrive as Python bools, which are ints: ``node = true`` would be node 1
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
 def _unit(text: str, file, where, table=UNITS, what="length") -> float:
     if text not in table:
         raise DataFileError(file, where, f"unknown {what} unit {text!r}; use one of: {', '.join(table)}")
@@ -244,9 +250,15 @@ def read_trajectories(path: str | Path, names: list[str], unit: str = "m", max_g
     idx = [cols["time"]] + [cols[c] for c in need]
     times, data, lines = [], [], []
     for line, r in rows[1:]:
+        if len(r) != len(header):
+            # fields are read by position: a stray or lost separator puts values under the wrong columns,
+            # and a short row would pass for missing samples, which are empty cells (',,') instead
+            n = len(r)
+            raise DataFileError(path, f"line {line}", f"{n} field{'s' * (n != 1)}, but the header (line {hline}) "
+                                                      f"has {len(header)}; write a missing sample as an empty cell")
         vals = []
         for k, j in enumerate(idx):
-            cell = r[j].strip() if j < len(r) else ""
+            cell = r[j].strip()
             col = "time" if k == 0 else need[k - 1]
             if cell == "" or cell.lower() == "nan":
                 if k == 0:
@@ -312,6 +324,16 @@ def task_model_spec(path: str | Path) -> str | None:
     return spec
 
 
+def task_exciters(path: str | Path) -> str | None:
+    """The exciter set a task file asks for, if any (its name is checked against the model by
+    ``problems.files.model_and_task``, which knows the model's sets)."""
+    path = Path(path)
+    exciters = task_file_info(path).get("exciters")
+    if exciters is not None and not isinstance(exciters, str):
+        raise DataFileError(path, "exciters", f"must be the name of an exciter set, got {exciters!r}")
+    return exciters
+
+
 def _marker(path: Path, model: Model, m, i: int, scale: float) -> tuple[Marker, str, float]:
     key = f"marker[{i}]"
     if not isinstance(m, dict):
@@ -329,19 +351,22 @@ def _marker(path: Path, model: Model, m, i: int, scale: float) -> tuple[Marker, 
     try:
         if "position" in m:
             p = m["position"]
-            if not (isinstance(p, list) and len(p) == 3 and all(isinstance(v, (int, float)) for v in p)):
+            if not (isinstance(p, list) and len(p) == 3 and all(_number(v) for v in p)):
                 raise DataFileError(path, f"{key}.position", f"marker {name}: must be 3 numbers, got {p!r}")
             mk = locate(mesh, np.asarray(p, dtype=float) * scale, name)
         elif "element" in m:
             e, xi = m["element"], m.get("xi")
             if not isinstance(e, int) or isinstance(e, bool):
                 raise DataFileError(path, f"{key}.element", f"marker {name}: must be an element index, got {e!r}")
-            if not (isinstance(xi, list) and len(xi) == 3):
-                raise DataFileError(path, f"{key}.xi", f"marker {name}: needs 3 natural coordinates, got {xi!r}")
+            if not (isinstance(xi, list) and len(xi) == 3 and all(_number(v) for v in xi)):
+                raise DataFileError(path, f"{key}.xi", f"marker {name}: needs 3 natural coordinates (numbers in "
+                                                       f"[−1, 1]), got {xi!r}")
             mk = Marker(name, e, tuple(xi)).check(mesh)
         else:
             n = m["node"]
-            if not isinstance(n, int) or not 0 <= n < mesh.n_nodes:
+            if not isinstance(n, int) or isinstance(n, bool):
+                raise DataFileError(path, f"{key}.node", f"marker {name}: must be a node index, got {n!r}")
+            if not 0 <= n < mesh.n_nodes:
                 raise DataFileError(path, f"{key}.node", f"marker {name}: node {n!r} is not in the mesh "
                                                          f"(nodes 0…{mesh.n_nodes - 1})")
             where = np.argwhere(mesh.elements == n)
@@ -382,6 +407,10 @@ def read_task(path: str | Path, model: Model) -> MarkerTask:
     if not (smoothing == "auto" or (isinstance(smoothing, (int, float)) and not isinstance(smoothing, bool)
                                     and math.isfinite(smoothing) and smoothing >= 0)):
         raise DataFileError(path, "smoothing", f"must be a number ≥ 0 or 'auto', got {smoothing!r}")
+    relative = d.get("relative", False)
+    if not isinstance(relative, bool):
+        raise DataFileError(path, "relative", f"must be true or false, got {relative!r}")
+    exciters = task_exciters(path)
     markers = d.get("marker")
     if not isinstance(markers, list) or not markers:
         raise DataFileError(path, "marker", "missing [[marker]] tables: a task needs at least one marker")
@@ -389,6 +418,9 @@ def read_task(path: str | Path, model: Model) -> MarkerTask:
     names = [p[0].name for p in parsed]
     if len(set(names)) != len(names):
         raise DataFileError(path, "marker", f"two markers are named {next(n for n in names if names.count(n) > 1)!r}")
+    if not any(p[2] > 0 for p in parsed):
+        raise DataFileError(path, "marker", "every marker has weight 0: nothing would be tracked; give at least one "
+                                            "a weight > 0")
     t, X = read_trajectories(path.parent / str(d["trajectories"]), names, unit, float(max_gap))
     mesh = model.mesh
     support = np.array([mesh.elements[p[0].element] for p in parsed])
@@ -397,7 +429,7 @@ def read_task(path: str | Path, model: Model) -> MarkerTask:
     first = np.array([X[np.flatnonzero(~np.isnan(X[:, i, 0]))[0], i] for i in range(len(names))])
     size = np.ptp(mesh.nodes[mesh.nodes_in_elements()], axis=0).max()
     far = np.linalg.norm(first - rest, axis=1)
-    if d.get("relative", False):
+    if relative:
         X = X - first[None] + rest[None]
     elif (far > size).any():
         i = int(np.argmax(far))
@@ -405,9 +437,8 @@ def read_task(path: str | Path, model: Model) -> MarkerTask:
                                           f"{rest[i].tolist()} m, farther than the body's size {size:.3g} m: is the "
                                           f"unit ({unit!r}) right? (or set relative = true)")
     duration = d.get("duration", float(t[-1]))
-    if isinstance(duration, bool) or not isinstance(duration, (int, float)) or not duration > 0:
-        raise DataFileError(path, "duration", f"must be a positive number of seconds, got {duration!r}")
-    exciters = d.get("exciters")
+    if not (_number(duration) and math.isfinite(duration) and duration > 0):
+        raise DataFileError(path, "duration", f"must be a finite positive number of seconds, got {duration!r}")
     name = d.get("name", path.stem)
     if not isinstance(name, str) or not name:
         raise DataFileError(path, "name", f"must be a non-empty string, got {name!r}")

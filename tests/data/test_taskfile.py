@@ -10,11 +10,12 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 from hydrostat.control.controller import ControllerSettings
 from hydrostat.data.errors import DataFileError
-from hydrostat.data.modelfile import _toml
+from hydrostat.data.modelfile import _toml, write_model
 from hydrostat.data.taskfile import read_task, read_trajectories
 from hydrostat.fe.step import Simulator
 from hydrostat.output.run import track
 from problems import get_model
+from problems.files import exciter_set_names, model_and_task
 from problems.tasks import controller_defaults, get_task
 
 
@@ -215,3 +216,96 @@ def test_csv_fuzz_raises_only_file_errors(tmp_path_factory, rows, header):
     else:
         assert np.isfinite(t).all() and (np.diff(t) > 0).all() and X.shape == (len(t), 1, 3)
         assert math.isclose(t[0], 0.0)
+
+
+def one_marker_task(tmp_path: Path, beam, marker: dict | None = None, **top) -> Path:
+    """task.toml + ema.csv of one marker at a tip node; ``marker`` replaces how the marker is placed."""
+    n = beam.node_sets["tip"][0]
+    _, file = node_task_files(tmp_path, beam, nodes=[n])
+    place = {"position": beam.mesh.nodes[n].tolist()} if marker is None else marker
+    return write_task(file, "ema.csv", [{"name": f"n{n}", **place}], **top)
+
+
+def test_relative_must_be_a_boolean(tmp_path, beam):
+    with pytest.raises(DataFileError, match=r"task\.toml, relative: must be true or false, got 'false'"):
+        read_task(one_marker_task(tmp_path, beam, relative="false"), beam)
+    file = one_marker_task(tmp_path, beam, relative=True)
+    csv = tmp_path / "ema.csv"
+    rows = [r.split(",") for r in csv.read_text().splitlines()]
+    csv.write_text("\n".join([",".join(rows[0])] + [",".join([r[0]] + [repr(float(v) + 0.5) for v in r[1:]])
+                                                    for r in rows[1:]]))
+    rest = beam.mesh.nodes[beam.node_sets["tip"][0]]
+    assert np.allclose(read_task(file, beam).samples[0, 0], rest)  # moved to start at the rest position
+
+
+def test_rows_need_the_headers_field_count(tmp_path, beam):
+    file = one_marker_task(tmp_path, beam)
+    csv = tmp_path / "ema.csv"
+    lines = csv.read_text().splitlines()
+    t = lines[4].split(",")[0]
+    csv.write_text("\n".join(lines[:4] + [f"{t},0.5,0.06,0,0"] + lines[5:]))
+    with pytest.raises(DataFileError, match=r"ema\.csv, line 5: 5 fields, but the header \(line 1\) has 4"):
+        read_task(file, beam)
+    csv.write_text("\n".join(lines[:4] + [t] + lines[5:]))
+    with pytest.raises(DataFileError, match=r"ema\.csv, line 5: 1 field, but the header \(line 1\) has 4"):
+        read_task(file, beam)
+    csv.write_text("\n".join(lines[:4] + [f"{t},,,"] + lines[5:]))  # empty cells: a missing sample
+    task = read_task(file, beam)
+    assert np.isnan(task.samples[3]).all() and np.isfinite(task.position(float(t))).all()
+
+
+def test_every_weight_zero_is_refused(tmp_path, beam):
+    tip = beam.node_sets["tip"][:2]
+    _, file = node_task_files(tmp_path, beam, nodes=tip)
+    good = file.read_text()
+    file.write_text(good.replace(f'name = "n{tip[0]}"', f'name = "n{tip[0]}"\nweight = 0'))
+    assert list(read_task(file, beam).weights) == [0.0, 1.0]  # one marker only watched: fine
+    file.write_text(good.replace('name = "n', 'weight = 0.0\nname = "n'))
+    with pytest.raises(DataFileError, match=r"task\.toml, marker: every marker has weight 0: nothing would be tracked"):
+        read_task(file, beam)
+
+
+@pytest.mark.parametrize("marker, match", [
+    ({"node": True}, r"marker\[0\]\.node: marker n\d+: must be a node index, got True"),
+    ({"position": [True, 0.0, 0.0]}, r"marker\[0\]\.position: marker n\d+: must be 3 numbers, got \[True, "),
+    ({"element": 0, "xi": [True, 0.0, 0.0]}, r"marker\[0\]\.xi: marker n\d+: needs 3 natural coordinates"),
+])
+def test_booleans_are_not_numbers(tmp_path, beam, marker, match):
+    with pytest.raises(DataFileError, match=r"task\.toml, " + match):
+        read_task(one_marker_task(tmp_path, beam, marker), beam)
+
+
+@pytest.mark.parametrize("duration", [math.inf, -math.inf, math.nan])
+def test_duration_must_be_finite(tmp_path, beam, duration):
+    with pytest.raises(DataFileError, match=r"task\.toml, duration: must be a finite positive number of seconds"):
+        read_task(one_marker_task(tmp_path, beam, duration=duration), beam)
+
+
+@pytest.mark.parametrize("xi", [["a", 0.0, 0.0], [[1], 0, 0], [0.0, 0.0], [0.0, 0.0, 0.0, 0.0], "000"])
+def test_xi_must_be_three_numbers(tmp_path, beam, xi):
+    with pytest.raises(DataFileError, match=r"task\.toml, marker\[0\]\.xi: marker n\d+: needs 3 natural "
+                                            r"coordinates \(numbers in \[−1, 1\]\), got"):
+        read_task(one_marker_task(tmp_path, beam, {"element": 0, "xi": xi}), beam)
+
+
+def test_unknown_exciter_set_names_the_task_file_and_the_sets(tmp_path, beam):
+    def fails(file, model, match):
+        with pytest.raises(DataFileError, match=match):
+            model_and_task(file, model)
+
+    bogus = one_marker_task(tmp_path, beam, exciters="bogus")
+    # refused before the model is built: the tongue's builder would name neither the file nor the key
+    fails(bogus, "tongue", r"task\.toml, exciters: no exciter set 'bogus' on model tongue; it has: bilateral, "
+                           r"unilateral")
+    fails(bogus, "beam", r"task\.toml, exciters: no exciter set 'bogus' on model beam; it has a single exciter set, "
+                         r"which has no name: remove the key")
+    plain = write_model(beam, tmp_path / "plain.toml")
+    assert exciter_set_names(str(plain)) == ()
+    fails(bogus, str(plain), r"task\.toml, exciters: .* it has a single exciter set, which has no name")
+    own = write_model(beam, tmp_path / "own.toml", exciter_sets={"own": (beam.name, beam.muscles.exciters)})
+    assert exciter_set_names(str(own)) == ("own",)
+    fails(bogus, str(own), r"task\.toml, exciters: no exciter set 'bogus' on model .*own\.toml; it has: own$")
+    model, task = model_and_task(one_marker_task(tmp_path, beam, exciters="own"), str(own))
+    assert task.exciters == "own" and model.exciter_names == beam.exciter_names
+    fails(one_marker_task(tmp_path, beam, exciters=1), "tongue", r"task\.toml, exciters: must be the name of an "
+                                                                 r"exciter set, got 1")
