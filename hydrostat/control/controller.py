@@ -161,6 +161,9 @@ class TrackingController:
         self.reference_velocity = reference_velocity
         """ṗ*(t) (k,) in the rows of ``targets``, or None: velocity targets by differences (module doc)."""
         disc = sim.disc
+        if disc.m == 0:
+            raise HydrostatError(f"model {sim.model.name} has no exciters: a controller has no activation to choose "
+                                 "(simulate the passive model instead: hydrostat simulate --activate)")
         self.J = targets.free_matrix(disc)  # target map on the free dofs
         # point_weights (target point id → weight, e.g. a marker task's) shape the default terms only
         self.terms = list(terms) if terms is not None else [MotionTarget(settings.w_m, node_weights=point_weights),

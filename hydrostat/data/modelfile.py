@@ -2,6 +2,7 @@ r'''Model description files (TOML): a mesh file plus what makes it a muscular hy
 
 A complete example (every key but ``mesh`` is optional; units SI)::
 
+    format = "hydrostat-model 1"     # what write_model writes; another version is refused
     name = "arm"
     mesh = "arm.msh"                 # any hexahedral mesh meshio reads, relative to this file
     drop_orphan_nodes = false        # true: drop mesh nodes in no element (see below)
@@ -10,7 +11,7 @@ A complete example (every key but ``mesh`` is optional; units SI)::
     gravity = [0.0, 0.0, 0.0]        # m/s²
 
     [material]
-    law = "mooney-rivlin"            # or "neo-hookean"
+    law = "mooney-rivlin"            # or "neo-hookean" (c10 only)
     c10 = 1037.0                     # Pa; c01, c11, c20, c02 likewise (default: the tongue's)
     c20 = 486.0
 
@@ -23,11 +24,11 @@ A complete example (every key but ``mesh`` is optional; units SI)::
     alpha = 40.0                     # 1/s
     beta = 0.03                      # s
 
-    [passive_fibres]                 # f_P = P1 (exp(P2 (r−1)) − 1), off with P1 = 0
+    [passive_fibres]                 # f_P = P1 (exp(P2 (r−1)) − 1), P1 ≥ 0, P2 > 0; off with P1 = 0
     P1 = 0.0
     P2 = 6.6
 
-    [node_sets]                      # named sets: an index list, a mesh set, or a selector
+    [node_sets]                      # named non-empty sets: an index list, a mesh set, or a selector
     tip = [120, 121, 122]
     base = { set = "BASE" }          # a node set of the mesh file (Abaqus *NSET, Gmsh physical surface)
     front = { where = "x > 0.059" }
@@ -71,10 +72,14 @@ A complete example (every key but ``mesh`` is optional; units SI)::
 Several exciter sets (e.g. a tongue's bilateral and unilateral sets) go in
 ``[[exciter_set]]`` tables with ``name``, optional ``model_name`` (the
 model's name with that set) and their own ``[[exciter_set.exciter]]``;
-``default_exciters`` names the one used when none is asked for.
+``default_exciters`` names the one used when none is asked for. Set and
+exciter names are unique, and a declared set or ``[[exciter]]`` list is not
+empty (every set is read, whichever is asked for).
 
 Node indices in the file (``[node_sets]`` lists, ``[fixed].nodes``,
-``fascicles``) are the mesh file's point indices. A node that belongs to no
+``fascicles``) are the mesh file's point indices; an index list other than
+a fascicle's chain (which may close a ring) names each node or element once,
+as do an exciter's groups and fascicles. A node that belongs to no
 element (Gmsh writes its geometry points, e.g. arc centres, as such nodes)
 would have no mass: unless it is fixed (an attachment point outside the
 body, as the tongue's styloid), the file is refused, naming the option
@@ -112,6 +117,7 @@ from .fibres import fascicles_from_directions, field_directions
 from .meshfile import MeshFile, read_mesh, write_mesh
 
 MATERIALS = {"mooney-rivlin": MooneyRivlin, "neo-hookean": NeoHookean}
+LAW_COEFFICIENTS = {"mooney-rivlin": ("c10", "c01", "c11", "c20", "c02"), "neo-hookean": ("c10",)}
 _TOP = {"name", "mesh", "drop_orphan_nodes", "density", "mass", "gravity", "material", "incompressibility", "damping", "passive_fibres",
         "node_sets", "fixed", "muscle", "exciter", "exciter_set", "default_exciters", "format"}
 _MUSCLE = {"name", "max_force", "elements", "element_set", "tag", "value", "fascicles", "fibres"}
@@ -207,19 +213,31 @@ def _vec3(doc: _Doc, value, key: str) -> np.ndarray:
     return np.array([_num(doc, v, f"{key}[{i}]") for i, v in enumerate(value)])
 
 
-def _indices(doc: _Doc, value, key: str, n: int, what: str) -> np.ndarray:
+def _indices(doc: _Doc, value, key: str, n: int, what: str, unique: bool = True) -> np.ndarray:
+    """``unique``: a repeat is refused, as it would weigh an element's volume or a target node twice
+    (a fascicle's node chain passes ``False``: a ring closes on its first node)."""
     if not isinstance(value, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in value):
         raise doc.error(key, f"must be a list of integer {what} indices, got {str(value)[:80]}")
     arr = np.asarray(value, dtype=np.int64)
     bad = np.flatnonzero((arr < 0) | (arr >= n))
     if len(bad):
         raise doc.error(f"{key}[{int(bad[0])}]", f"{what} index {int(arr[bad[0]])} is not in the mesh ({what}s 0…{n - 1})")
+    if unique:
+        _no_repeats(doc, arr.tolist(), key, what)
     return arr
 
 
-def _node_indices(doc: _Doc, mf: MeshFile, value, key: str) -> np.ndarray:
+def _no_repeats(doc: _Doc, values: list, key: str, what: str) -> None:
+    first: dict = {}
+    for j, v in enumerate(values):
+        if v in first:
+            raise doc.error(f"{key}[{j}]", f"{what} {v!r} is listed twice (also {key}[{first[v]}]); list each once")
+        first[v] = j
+
+
+def _node_indices(doc: _Doc, mf: MeshFile, value, key: str, unique: bool = True) -> np.ndarray:
     """Node indices of the file's numbering → the model's (after dropped orphans, if any)."""
-    arr = _indices(doc, value, key, mf.n_file_nodes, "node")
+    arr = _indices(doc, value, key, mf.n_file_nodes, "node", unique)
     if mf.node_map is None:
         return arr
     new = mf.node_map[arr]
@@ -261,6 +279,8 @@ def select(doc: _Doc, nodes: np.ndarray, selector, key: str) -> np.ndarray:
 
 def _node_set(doc: _Doc, mf: MeshFile, value, key: str, named: dict) -> np.ndarray:
     if isinstance(value, list):
+        if not value:
+            raise doc.error(key, "an empty node set: list at least one node")
         return _node_indices(doc, mf, value, key)
     if isinstance(value, dict):
         _known(doc, value, {"set", "where"}, key)
@@ -332,7 +352,7 @@ def _fascicles(doc: _Doc, mf: MeshFile, m: dict, key: str, name: str, els) -> li
             raise doc.error(f"{key}.fascicles", "must be a non-empty list of node chains")
         out = []
         for j, f in enumerate(fas):
-            chain = _node_indices(doc, mf, f, f"{key}.fascicles[{j}]")
+            chain = _node_indices(doc, mf, f, f"{key}.fascicles[{j}]", unique=False)
             if len(chain) < 2:
                 raise doc.error(f"{key}.fascicles[{j}]", f"a fascicle needs at least two nodes, got {f!r}")
             out.append(chain)
@@ -378,35 +398,64 @@ def _fascicles(doc: _Doc, mf: MeshFile, m: dict, key: str, name: str, els) -> li
         raise doc.error(fkey, str(exc)) from exc
 
 
-def _exciters(doc: _Doc, items, key: str) -> list[Exciter]:
+def _exciters(doc: _Doc, items, key: str, groups: list[MuscleGroup]) -> list[Exciter]:
     if not isinstance(items, list):
         raise doc.error(key, "must be an array of tables [[...]]")
-    out = []
+    if not items:
+        # without exciters a run has no activation to choose; "one per muscle" is what omitting them gives
+        raise doc.error(key, "declares no exciter; a run needs at least one (a file without [[exciter]] and "
+                             "[[exciter_set]] gets one per muscle group)")
+    n_fasc = {g.name: len(g.fascicles) for g in groups}
+    out, seen = [], {}
     for i, ex in enumerate(items):
         k = f"{key}[{i}]"
         ex = _table(doc, ex, k)
         _known(doc, ex, {"name", "groups", "targets"}, k)
         name = _str(doc, ex.get("name"), f"{k}.name")
+        if name in seen:
+            raise doc.error(f"{k}.name", f"exciter {name!r} is named twice (also {seen[name]}.name); activations "
+                                         "are stored and chosen by exciter name (activations.csv, --activate)")
+        seen[name] = k
         if ("groups" in ex) == ("targets" in ex):
             raise doc.error(k, f"exciter {name}: give either 'groups' or 'targets'")
         if "groups" in ex:
             gs = ex["groups"]
             if not isinstance(gs, list) or not gs:
                 raise doc.error(f"{k}.groups", "must be a non-empty list of group names")
-            targets = tuple((_str(doc, g, f"{k}.groups"), None) for g in gs)
+            for j, g in enumerate(gs):
+                _group_name(doc, g, f"{k}.groups[{j}]", name, n_fasc)
+            _no_repeats(doc, gs, f"{k}.groups", "group")
+            targets = tuple((g, None) for g in gs)
         else:
+            if not isinstance(ex["targets"], list) or not ex["targets"]:
+                raise doc.error(f"{k}.targets", "must be a non-empty list of { group = NAME, fascicles = [...] }")
             tl = []
-            for j, t in enumerate(ex["targets"] if isinstance(ex["targets"], list) else [None]):
+            for j, t in enumerate(ex["targets"]):
                 tk = f"{k}.targets[{j}]"
                 t = _table(doc, t, tk)
                 _known(doc, t, {"group", "fascicles"}, tk)
+                g = _group_name(doc, t.get("group"), f"{tk}.group", name, n_fasc)
                 fas = t.get("fascicles")
-                if fas is not None and not (isinstance(fas, list) and all(isinstance(v, int) for v in fas)):
-                    raise doc.error(f"{tk}.fascicles", "must be a list of fascicle indices")
-                tl.append((_str(doc, t.get("group"), f"{tk}.group"), None if fas is None else tuple(fas)))
+                if fas is not None:
+                    if not (isinstance(fas, list) and fas and
+                            all(isinstance(v, int) and not isinstance(v, bool) for v in fas)):
+                        raise doc.error(f"{tk}.fascicles", f"must be a non-empty list of fascicle indices, got {fas!r}")
+                    for m, v in enumerate(fas):
+                        if not 0 <= v < n_fasc[g]:
+                            raise doc.error(f"{tk}.fascicles[{m}]", f"group {g} has {n_fasc[g]} fascicle(s) "
+                                                                    f"(0…{n_fasc[g] - 1}), not fascicle {v}")
+                    _no_repeats(doc, fas, f"{tk}.fascicles", "fascicle")
+                tl.append((g, None if fas is None else tuple(fas)))
             targets = tuple(tl)
         out.append(Exciter(name, targets))
     return out
+
+
+def _group_name(doc: _Doc, value, key: str, exciter: str, n_fasc: dict) -> str:
+    g = _str(doc, value, key)
+    if g not in n_fasc:
+        raise doc.error(key, f"exciter {exciter} names unknown group {g!r}; groups are: {', '.join(n_fasc) or 'none'}")
+    return g
 
 
 def read_model(path: str | Path, exciters: str | None = None) -> Model:
@@ -419,6 +468,9 @@ def read_model(path: str | Path, exciters: str | None = None) -> Model:
     doc = _Doc(path)
     d = doc.data
     _known(doc, d, _TOP, "")
+    if "format" in d and d["format"] != FORMAT:
+        raise doc.error("format", f"unknown format {d['format']!r}: this version of hydrostat reads {FORMAT!r} "
+                                  "(or a file without 'format')")
     if "mesh" not in d:
         raise doc.error("mesh", "missing key 'mesh': the mesh file (VTU, Gmsh .msh, Abaqus .inp, …)")
     mesh_path = (path.parent / _str(doc, d["mesh"], "mesh")).resolve()
@@ -449,9 +501,16 @@ def read_model(path: str | Path, exciters: str | None = None) -> Model:
     law = mat.get("law", "mooney-rivlin")
     if law not in MATERIALS:
         raise doc.error("material.law", f"unknown material {law!r}; choose one of: {', '.join(MATERIALS)}")
-    coef = ("c10", "c01", "c11", "c20", "c02")
+    coef = LAW_COEFFICIENTS["mooney-rivlin"]
     _known(doc, mat, {"law", *coef}, "material")
-    kw["material"] = MATERIALS[law](**{c: _num(doc, mat[c], f"material.{c}") for c in coef if c in mat})
+    values = {c: _num(doc, mat[c], f"material.{c}") for c in coef if c in mat}
+    # a zero is accepted: it is the neo-Hookean's own value, and write_model used to write all five coefficients
+    extra = [c for c in coef if c not in LAW_COEFFICIENTS[law] and values.get(c, 0.0) != 0.0]
+    if extra:
+        raise doc.error(f"material.{extra[0]}", f"law = {law!r} has only {', '.join(LAW_COEFFICIENTS[law])}; "
+                                                f"{extra[0]} = {values[extra[0]]:g} is a Mooney–Rivlin term: "
+                                                "use law = \"mooney-rivlin\" for it")
+    kw["material"] = MATERIALS[law](**values)
     inc = _table(doc, d.get("incompressibility", {}), "incompressibility")
     _known(doc, inc, {"hard", "bulk_modulus", "formulation"}, "incompressibility")
     hard = inc.get("hard", True)
@@ -468,8 +527,16 @@ def read_model(path: str | Path, exciters: str | None = None) -> Model:
     kw["damping"] = RayleighDamping(**{k: _num(doc, dmp[k], f"damping.{k}", 0.0) for k in ("alpha", "beta") if k in dmp})
     pas = _table(doc, d.get("passive_fibres", {}), "passive_fibres")
     _known(doc, pas, {"P1", "P2"}, "passive_fibres")
-    kw["passive_fibres"] = PassiveExponential(**{k: _num(doc, pas[k], f"passive_fibres.{k}") for k in ("P1", "P2")
-                                                 if k in pas})
+    # one of P1, P2 negative pushes the fibre's ends apart, both negative give a tension that saturates, and
+    # P2 = 0 silently switches a nonzero P1 off (P1 = 0 is the documented off switch)
+    law_text = "f_P = P1 (exp(P2 (r−1)) − 1) is a tension growing with stretch"
+    passive = {k: _num(doc, pas[k], f"passive_fibres.{k}") for k in ("P1", "P2") if k in pas}
+    if passive.get("P1", 0.0) < 0:
+        raise doc.error("passive_fibres.P1", f"must be ≥ 0 ({law_text}; P1 = 0 switches it off), "
+                                             f"got {passive['P1']:g}")
+    if passive.get("P2", 1.0) <= 0:
+        raise doc.error("passive_fibres.P2", f"must be > 0 ({law_text}), got {passive['P2']:g}")
+    kw["passive_fibres"] = PassiveExponential(**passive)
     named: dict[str, np.ndarray] = {}
     for name, value in _table(doc, d.get("node_sets", {}), "node_sets").items():
         named[name] = _node_set(doc, mf, value, f"node_sets.{name}", named)
@@ -518,17 +585,21 @@ def read_model(path: str | Path, exciters: str | None = None) -> Model:
         for i, s in enumerate(sets):
             s = _table(doc, s, f"exciter_set[{i}]")
             _known(doc, s, {"name", "model_name", "exciter"}, f"exciter_set[{i}]")
-            by_name[_str(doc, s.get("name"), f"exciter_set[{i}].name")] = (i, s)
+            name = _str(doc, s.get("name"), f"exciter_set[{i}].name")
+            if name in by_name:
+                raise doc.error(f"exciter_set[{i}].name", f"exciter set {name!r} is named twice (also "
+                                                          f"exciter_set[{by_name[name][0]}].name)")
+            # every set, not only the one asked for, so that a broken set is named whichever is used
+            by_name[name] = (i, s, _exciters(doc, s.get("exciter", []), f"exciter_set[{i}].exciter", groups))
         want = exciters or d.get("default_exciters") or next(iter(by_name), None)
         if want not in by_name:
             raise doc.error("default_exciters" if exciters is None else "exciter_set",
                             f"no exciter set {want!r}; the file has: {', '.join(by_name)}")
-        i, s = by_name[want]
-        ex = _exciters(doc, s.get("exciter", []), f"exciter_set[{i}].exciter")
+        i, s, ex = by_name[want]
         if "model_name" in s:
             kw["name"] = _str(doc, s["model_name"], f"exciter_set[{i}].model_name")
     elif "exciter" in d:
-        ex = _exciters(doc, d["exciter"], "exciter")
+        ex = _exciters(doc, d["exciter"], "exciter", groups)
     try:
         system = MuscleSystem(groups, ex)
         system.segments(mesh)  # zero-length segments and the like, named here rather than at the first step
@@ -540,7 +611,9 @@ def read_model(path: str | Path, exciters: str | None = None) -> Model:
     from ..output.provenance import file_hash
 
     # what a run records of where the model came from: replay and resume refuse changed files
-    model.source = {"spec": str(path), "files": {path.name: file_hash(path), mesh_path.name: file_hash(mesh_path)}}
+    # resolved, so that a replay or a resumed run started from another directory finds the file
+    model.source = {"spec": str(path.resolve()),
+                    "files": {path.name: file_hash(path), mesh_path.name: file_hash(mesh_path)}}
     if mf.node_map is not None:
         model.source["dropped_nodes"] = int(len(mf.dropped))
     return model
@@ -625,7 +698,7 @@ def write_model(model: Model, path: str | Path, mesh_file: str | None = None,
     if exciter_sets:
         out.append(f"default_exciters = {_toml(default_exciters or next(iter(exciter_sets)))}\n")
     out.append(f"\n[material]\nlaw = {_toml(law)}\n")
-    out += [f"{c} = {_toml(getattr(material, c))}\n" for c in ("c10", "c01", "c11", "c20", "c02")]
+    out += [f"{c} = {_toml(getattr(material, c))}\n" for c in LAW_COEFFICIENTS[law]]
     out.append(f"\n[incompressibility]\nhard = {_toml(inc.hard)}\n")
     if inc.bulk_modulus is not None:
         out.append(f"bulk_modulus = {_toml(float(inc.bulk_modulus))}\n")

@@ -50,6 +50,13 @@ class PassiveExponential:
     P2: float = 6.6
     """Exponential rate."""
 
+    def __post_init__(self):
+        from ..validate import nonnegative, positive
+
+        # a negative P1 or P2 would push the fibre's ends apart, and P2 = 0 switch a nonzero P1 off silently
+        nonnegative("PassiveExponential.P1", self.P1, "scale of the passive fibre force (0: off)")
+        positive("PassiveExponential.P2", self.P2, "exponential rate of the passive fibre force")
+
     def __call__(self, r):
         return ca.if_else(r > 1, self.P1 * (ca.exp(self.P2 * (r - 1)) - 1), 0)
 

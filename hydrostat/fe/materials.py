@@ -72,6 +72,16 @@ class NeoHookean(MooneyRivlin):
 
     c20: float = 0.0
 
+    def __post_init__(self):
+        super().__post_init__()
+        from ..validate import ParameterError
+
+        for name in ("c01", "c11", "c20", "c02"):  # else it would be a Mooney–Rivlin solid under another name
+            if getattr(self, name) != 0:
+                raise ParameterError(f"material.{name}", getattr(self, name), "0 for a neo-Hookean solid "
+                                     "(only c10); use MooneyRivlin for higher-order terms",
+                                     "Mooney–Rivlin coefficient, Pa")
+
 
 def cauchy_stress_function(material: MooneyRivlin) -> ca.Function:
     """σ(F) = J⁻¹ (∂W/∂F) Fᵀ of the deviatoric energy, as a CasADi Function.

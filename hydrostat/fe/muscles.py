@@ -89,10 +89,19 @@ class MuscleSystem:
             raise ModelError(f"duplicate muscle group names: {sorted(dup)}")
         if self.exciters is None:
             self.exciters = [Exciter.of_groups(g.name, g.name) for g in self.groups]
+        ex_names = [e.name for e in self.exciters]
+        dup = sorted({n for n in ex_names if ex_names.count(n) > 1})
+        if dup:  # activations are stored and asked for by exciter name
+            raise ModelError(f"duplicate exciter names: {dup}")
+        n_fasc = dict(zip(names, (len(g.fascicles) for g in self.groups)))
         for ex in self.exciters:
             for g, fasc in ex.targets:
                 if g not in names:
                     raise ModelError(f"exciter {ex.name} names unknown group {g!r}; groups are: {', '.join(names)}")
+                bad = [int(j) for j in (fasc or ()) if not 0 <= j < n_fasc[g]]
+                if bad:  # excitation_matrix would drive no segment for it, silently
+                    raise ModelError(f"exciter {ex.name}: group {g} has {n_fasc[g]} fascicle(s) (0…{n_fasc[g] - 1}), "
+                                     f"not fascicle {bad[0]}")
 
     @property
     def exciter_names(self) -> list[str]:

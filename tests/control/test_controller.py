@@ -630,3 +630,14 @@ def test_a_target_on_fixed_nodes_is_refused_by_its_label():
     with pytest.raises(HydrostatError, match=rf"3 target row\(s\) cannot move: {fixed}\.x, {fixed}\.y, {fixed}\.z"):
         TrackingController(sim, Targets.of_nodes([beam_tip_centre(model), fixed]), hold)
     TrackingController(sim, Targets.of_nodes([beam_tip_centre(model)]), lambda t: np.zeros(3))
+
+
+def test_a_model_without_exciters_is_refused_by_the_controller():
+    """(a run of one once went through every step and died at saving its activations)"""
+    import dataclasses
+
+    from hydrostat.fe.muscles import MuscleSystem
+
+    model = dataclasses.replace(beam(), muscles=MuscleSystem([]))
+    with pytest.raises(HydrostatError, match="has no exciters"):
+        TrackingController(Simulator(model), Targets.of_nodes([beam_tip_centre(model)]), lambda t: np.zeros(3))

@@ -287,3 +287,129 @@ def test_drop_orphan_nodes_must_be_a_boolean(tmp_path):
     path = _write(tmp_path, 'drop_orphan_nodes = "yes"\n', mesh="block.msh")
     with pytest.raises(DataFileError, match=r"drop_orphan_nodes \(line 2\): must be true or false"):
         read_model(path)
+
+
+# -- input that used to be accepted silently -----------------------------------------------
+_EXCITER = '[[exciter]]\nname = "E"\ntargets = [{ group = "A", fascicles = %s }]\n'
+_SET = '[[exciter_set]]\nname = "%s"\n[[exciter_set.exciter]]\nname = "%s"\ngroups = ["A"]\n'
+
+
+@pytest.mark.parametrize("edit, match", [
+    pytest.param(lambda s: s + '[material]\nlaw = "neo-hookean"\nc10 = 1037.0\nc20 = 486.0\n',
+                 r"m\.toml, material\.c20 \(line 13\): law = 'neo-hookean' has only c10; c20 = 486 is a "
+                 r"Mooney–Rivlin term", id="neo-hookean-c20"),
+    pytest.param(lambda s: s + '[material]\nlaw = "neo-hookean"\nc01 = 300.0\n',
+                 r"material\.c01 \(line 12\): law = 'neo-hookean' has only c10", id="neo-hookean-c01"),
+    pytest.param(lambda s: s + _EXCITER % "[0, 99]",
+                 r"m\.toml, exciter\[0\]\.targets\[0\]\.fascicles\[1\] \(line 12\): group A has 4 fascicle\(s\) "
+                 r"\(0…3\), not fascicle 99", id="fascicle-out-of-range"),
+    pytest.param(lambda s: s + _EXCITER % "[-1]", r"exciter\[0\]\.targets\[0\]\.fascicles\[0\].*not fascicle -1",
+                 id="fascicle-negative"),
+    pytest.param(lambda s: s + _EXCITER % "[1, 1]",
+                 r"exciter\[0\]\.targets\[0\]\.fascicles\[1\].*fascicle 1 is listed twice", id="fascicle-twice"),
+    pytest.param(lambda s: s + _EXCITER % "[]", r"exciter\[0\]\.targets\[0\]\.fascicles.*non-empty",
+                 id="fascicles-empty"),
+    pytest.param(lambda s: s.replace("elements = [0, 1]", "elements = [0, 1, 0]"),
+                 r"m\.toml, muscle\[0\]\.elements\[2\] \(line 8\): element 0 is listed twice \(also "
+                 r"muscle\[0\]\.elements\[0\]\)", id="element-twice"),
+    pytest.param(lambda s: s.replace('where = ["x < 1e-9"]', 'where = ["x < 1e-9"]\nnodes = [0, 0]'),
+                 r"fixed\.nodes\[1\] \(line 5\): node 0 is listed twice", id="fixed-node-twice"),
+    pytest.param(lambda s: s + _SET % ("S", "FIRST") + _SET % ("S", "SECOND"),
+                 r"m\.toml, exciter_set\[1\]\.name \(line 16\): exciter set 'S' is named twice \(also "
+                 r"exciter_set\[0\]\.name\)", id="exciter-set-twice"),
+    pytest.param(lambda s: s.replace("[fixed]", "[node_sets]\ntip = [12, 12, 25]\n[fixed]"),
+                 r"m\.toml, node_sets\.tip\[1\] \(line 4\): node 12 is listed twice \(also node_sets\.tip\[0\]\)",
+                 id="node-set-node-twice"),
+    pytest.param(lambda s: s.replace("[fixed]", "[node_sets]\ntip = []\n[fixed]"),
+                 r"m\.toml, node_sets\.tip \(line 4\): an empty node set",
+                 id="node-set-empty"),
+    pytest.param(lambda s: s + '[[exciter]]\nname = "E"\ngroups = ["A"]\n[[exciter]]\nname = "E"\ngroups = ["A"]\n',
+                 r"m\.toml, exciter\[1\]\.name \(line 14\): exciter 'E' is named twice \(also exciter\[0\]\.name\)",
+                 id="exciter-twice"),
+    pytest.param(lambda s: s + '[[exciter]]\nname = "E"\ngroups = ["A", "A"]\n',
+                 r"exciter\[0\]\.groups\[1\].*group 'A' is listed twice", id="exciter-group-twice"),
+    pytest.param(lambda s: s + '[[exciter]]\nname = "E"\ntargets = []\n', r"exciter\[0\]\.targets.*non-empty",
+                 id="exciter-targets-empty"),
+    pytest.param(lambda s: s + '[[exciter_set]]\nname = "S"\n',
+                 r"m\.toml, exciter_set\[0\]\.exciter: declares no exciter", id="exciter-set-empty"),
+    pytest.param(lambda s: s + _SET % ("S", "E") + '[[exciter_set]]\nname = "T"\n',
+                 r"exciter_set\[1\]\.exciter: declares no exciter", id="other-exciter-set-empty"),
+    pytest.param(lambda s: "exciter = []\n" + s, r"m\.toml, exciter \(line 1\): declares no exciter",
+                 id="exciter-list-empty"),
+    pytest.param(lambda s: s + '[passive_fibres]\nP1 = -5.0\nP2 = 6.6\n',
+                 r"passive_fibres\.P1 \(line 11\): must be ≥ 0 \(f_P = P1", id="passive-P1-negative"),
+    pytest.param(lambda s: s + '[passive_fibres]\nP1 = 0.05\nP2 = -6.6\n',
+                 r"passive_fibres\.P2 \(line 12\): must be > 0", id="passive-P2-negative"),
+    pytest.param(lambda s: s + '[passive_fibres]\nP1 = 0.05\nP2 = 0.0\n', r"passive_fibres\.P2.*must be > 0",
+                 id="passive-P2-zero"),
+    pytest.param(lambda s: 'format = "hydrostat-model 99"\n' + s,
+                 r"m\.toml, format \(line 1\): unknown format 'hydrostat-model 99': this version of hydrostat "
+                 r"reads 'hydrostat-model 1'", id="format-unknown"),
+])
+def test_input_once_accepted_silently_is_refused_naming_key(tmp_path, edit, match):
+    _block(tmp_path)
+    p = _write(tmp_path, GOOD)
+    assert len(read_model(p).muscles.group("A").fascicles) == 4
+    p.write_text(edit(p.read_text()))
+    with pytest.raises(DataFileError, match=match):
+        read_model(p)
+
+
+def test_accepted_neighbours_of_refused_input(tmp_path):
+    """What the refusals above must leave alone: a neo-Hookean file listing zero higher terms (as write_model
+    wrote them), the off switch P1 = 0, the current format, a ring fascicle closing on its first node."""
+    _block(tmp_path)
+    model = read_model(_write(tmp_path, 'format = "hydrostat-model 1"\n' + GOOD + '''
+[[muscle]]
+name = "RING"
+max_force = 1.0
+fascicles = [[0, 1, 6, 5, 0]]
+[material]
+law = "neo-hookean"
+c10 = 500.0
+c01 = 0.0
+c20 = 0.0
+[passive_fibres]
+P1 = 0.0
+P2 = 6.6
+'''))
+    assert model.material.c10 == 500.0 and model.material.c20 == 0.0 and model.passive_fibres.P1 == 0.0
+    assert model.muscles.group("RING").fascicles[0].tolist() == [0, 1, 6, 5, 0]
+
+
+def test_neo_hookean_is_written_with_c10_only_and_refuses_higher_terms(tmp_path):
+    from dataclasses import replace
+
+    from hydrostat.data.modelfile import write_model
+    from hydrostat.fe.materials import NeoHookean
+    from hydrostat.validate import ParameterError
+
+    with pytest.raises(ParameterError, match=r"material\.c20 = 486\.0 is not allowed.*0 for a neo-Hookean"):
+        NeoHookean(c20=486.0)
+    model = replace(get_model("beam"), material=NeoHookean(c10=800.0))
+    text = write_model(model, tmp_path / "neo.toml").read_text()
+    assert "c10 = 800.0" in text and "c20" not in text and "c01" not in text
+    assert read_model(tmp_path / "neo.toml").material == NeoHookean(c10=800.0)
+
+
+def test_exciters_checked_in_muscle_system():
+    from hydrostat.errors import ModelError
+    from hydrostat.fe.muscles import Exciter, MuscleGroup, MuscleSystem
+
+    g = MuscleGroup("A", [np.array([0, 1]), np.array([2, 3])], 1.0)
+    with pytest.raises(ModelError, match=r"exciter E: group A has 2 fascicle\(s\) \(0…1\), not fascicle 2"):
+        MuscleSystem([g], [Exciter("E", (("A", (0, 2)),))])
+    with pytest.raises(ModelError, match=r"duplicate exciter names: \['E'\]"):
+        MuscleSystem([g], [Exciter.of_groups("E", "A"), Exciter("E", (("A", (0,)),))])
+
+
+def test_relative_model_path_is_recorded_resolved(tmp_path, monkeypatch):
+    """A run records source["spec"]; replay and resume rebuild the model from it in any directory."""
+    _block(tmp_path)
+    _write(tmp_path, GOOD)
+    monkeypatch.chdir(tmp_path)
+    spec = read_model("m.toml").source["spec"]
+    assert spec == str((tmp_path / "m.toml").resolve())
+    monkeypatch.chdir(tmp_path.parent)
+    again = get_model(spec)
+    assert again.source["spec"] == spec and again.source["files"].keys() == {"m.toml", "block.vtu"}

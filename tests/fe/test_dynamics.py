@@ -76,3 +76,13 @@ def test_static_load_converges_to_quasi_static_equilibrium():
     err = np.abs(sim.state.x - ref.x).max() / np.abs(disp).max()
     assert err < 1e-6
     assert np.abs(sim.state.u).max() < 1e-6
+
+
+@pytest.mark.parametrize("P1, P2, name", [(-5.0, 6.6, "P1"), (0.05, -6.6, "P2"), (0.05, 0.0, "P2"),
+                                          (float("nan"), 6.6, "P1")])
+def test_passive_fibre_parameters_that_push_or_switch_off_are_refused(P1, P2, name):
+    from hydrostat.fe.forcelength import PassiveExponential
+    from hydrostat.validate import ParameterError
+
+    with pytest.raises(ParameterError, match=f"PassiveExponential.{name}"):
+        PassiveExponential(P1, P2)
