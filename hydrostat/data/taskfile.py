@@ -396,6 +396,8 @@ def read_task(path: str | Path, model: Model) -> MarkerTask:
         raise DataFileError(path, extra[0], f"unknown key; allowed: {', '.join(sorted(_TOP))}")
     if "trajectories" not in d:
         raise DataFileError(path, "trajectories", "missing key 'trajectories': the CSV of marker positions")
+    if not isinstance(d["trajectories"], str) or not d["trajectories"]:
+        raise DataFileError(path, "trajectories", f"must be the CSV file's name, got {d['trajectories']!r}")
     unit = d.get("unit", "m")
     if not isinstance(unit, str):
         raise DataFileError(path, "unit", f"must be a string, got {unit!r}")

@@ -309,3 +309,11 @@ def test_unknown_exciter_set_names_the_task_file_and_the_sets(tmp_path, beam):
     assert task.exciters == "own" and model.exciter_names == beam.exciter_names
     fails(one_marker_task(tmp_path, beam, exciters=1), "tongue", r"task\.toml, exciters: must be the name of an "
                                                                  r"exciter set, got 1")
+
+
+@pytest.mark.parametrize("value", [5, True, ""])
+def test_trajectories_must_name_a_file(tmp_path, beam, value):
+    file = one_marker_task(tmp_path, beam)
+    file.write_text(file.read_text().replace('trajectories = "ema.csv"', f"trajectories = {_toml(value)}"))
+    with pytest.raises(DataFileError, match=r"task\.toml, trajectories: must be the CSV file's name"):
+        read_task(file, beam)
