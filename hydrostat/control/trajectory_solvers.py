@@ -443,7 +443,7 @@ def solve_lbfgsb(problem: TrajectoryProblem, alpha0: np.ndarray, monitor: Monito
     interrupted = False
     try:
         res = minimize(fun, alpha0, jac=True, method="L-BFGS-B", bounds=list(zip(problem.lower, problem.upper)),
-                       callback=callback, options={"maxiter": int(s.max_iter), "pgtol": s.tol, "ftol": 1e-15,
+                       callback=callback, options={"maxiter": int(s.max_iter), "gtol": s.tol, "ftol": 1e-15,
                                                    "maxcor": 20, "maxls": 30})
         alpha, status, success, nit = res.x, str(res.message), bool(res.success), int(res.nit)
     except KeyboardInterrupt:

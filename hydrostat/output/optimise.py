@@ -10,6 +10,7 @@ far, rewritten atomically every iteration; ``resume=True`` starts from it).
 """
 from __future__ import annotations
 
+import json
 import signal
 import threading
 import time
@@ -25,7 +26,8 @@ from ..control.trajectory_solvers import (Monitor, OptimisationResult, solve_ful
 from ..errors import HydrostatError
 from ..fe.step import Simulator
 from .io import write_json, write_npz
-from .run import RunRecord, _Frames, track
+from .provenance import canonical, provenance
+from .run import RunRecord, _diff, _Frames, track
 
 CHECKPOINT = "optimisation_checkpoint.npz"
 
@@ -72,6 +74,53 @@ def record_of(problem: TrajectoryProblem, alpha: np.ndarray, meta: dict) -> RunR
     return rec
 
 
+#: what a resumed optimisation may change: how the problem is solved, not which problem it is
+SOLVER_SETTINGS = ("method", "optimiser", "max_iter", "tol", "hessian", "decrease_tol", "warm_start")
+
+
+def _problem_identity(problem: TrajectoryProblem, settings: TrajectorySettings, controller: ControllerSettings,
+                      spec: str | None) -> dict:
+    """What makes two optimisations one problem: model and task (content hashes), step, controller
+    weights, terms, knot grid and steps. The checkpoint keeps it, so a resume on another problem with
+    as many variables (another weight, task or model of the same size) is refused, not continued."""
+    sim = problem.sim
+    return canonical({"provenance": provenance(sim.model, problem.task, problem.h, spec),
+                      "step": asdict(sim.settings), "controller": asdict(controller),
+                      "terms": [repr(t) for t in problem.terms], "n_steps": problem.n_steps,
+                      "n_variables": problem.n_variables,
+                      "trajectory": {k: v for k, v in asdict(settings).items() if k not in SOLVER_SETTINGS}})
+
+
+def _load_checkpoint(out: Path, problem: TrajectoryProblem, identity: dict) -> dict:
+    """The checkpoint in ``out``, refused (naming what differs) unless it is this problem's."""
+    from .provenance import refuse_differences, same_model
+
+    path = out / CHECKPOINT
+    try:
+        with np.load(path) as z:
+            previous = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as e:
+        raise HydrostatError(f"cannot resume: {path} is not a readable checkpoint ({e})") from None
+    missing = {"alpha", "iterations", "history", "scale", "objective_start"} - set(previous)
+    if missing:
+        raise HydrostatError(f"cannot resume: {path} lacks {', '.join(sorted(missing))}")
+    if previous["alpha"].shape != (problem.n_variables,):
+        raise HydrostatError(f"cannot resume: the checkpoint in {out} has {previous['alpha'].size} variables, "
+                             f"this problem {problem.n_variables} (different grid, steps or exciters)")
+    if "problem" in previous:  # a checkpoint written before it kept its problem is taken on its size alone
+        stored = json.loads(str(previous["problem"]))
+        refuse_differences(stored.get("provenance"), identity["provenance"], "resume")
+        if same_model(stored.get("provenance") or {}, identity["provenance"]):
+            stored["provenance"]["model_spec"] = identity["provenance"]["model_spec"]  # moved, same content
+        diffs = _diff(stored, identity)
+        if diffs:
+            listing = "; ".join(f"{k}: checkpoint {a!r}, now {b!r}" for k, a, b in diffs[:8])
+            raise HydrostatError(f"cannot resume the optimisation in {out}: the problem differs from its "
+                                 f"checkpoint's: {listing}. Only the solver's settings ({', '.join(SOLVER_SETTINGS)}) "
+                                 "may change; drop --resume (resume=False) or choose another --out to start anew")
+    return previous
+
+
 class _Progress:
     def __init__(self, enabled: bool, total: int, desc: str, initial: int):
         self.bar = None
@@ -106,13 +155,11 @@ def optimise(sim: Simulator, task, terms=None, settings: TrajectorySettings = Tr
     t_start = time.perf_counter()
     problem = TrajectoryProblem(sim, task, terms, settings, controller, steps)
     out = Path(out) if out is not None else None
+    meta = dict(meta or {})
+    identity = _problem_identity(problem, settings, controller, meta.get("model_spec"))
     previous = None
     if resume and out is not None and (out / CHECKPOINT).is_file():
-        with np.load(out / CHECKPOINT) as z:
-            previous = {k: z[k] for k in z.files}
-        if previous["alpha"].shape != (problem.n_variables,):
-            raise HydrostatError(f"cannot resume: the checkpoint in {out} has {previous['alpha'].size} variables, "
-                                 f"this problem {problem.n_variables} (different grid, steps or exciters)")
+        previous = _load_checkpoint(out, problem, identity)
         alpha0, source = previous["alpha"], "checkpoint"
     else:
         alpha0, source = _warm_start(problem, sim, task, controller,
@@ -125,12 +172,14 @@ def optimise(sim: Simulator, task, terms=None, settings: TrajectorySettings = Tr
     bar = _Progress(progress, done_before + settings.max_iter, f"optimise {task.name} on {sim.model.name}",
                     done_before)
 
+    problem_json = np.array(json.dumps(identity, sort_keys=True))
+
     def on_iteration(k, alpha, f, stat):
         bar.update(k, f, stat)
         if out is not None and monitor.best_alpha is not None:
             write_npz(out / CHECKPOINT, alpha=monitor.best_alpha, iterations=np.array(done_before + k + 1),
                       history=np.array(history_before + monitor.history), scale=np.array(scale),
-                      objective_start=np.array(j_start))
+                      objective_start=np.array(j_start), problem=problem_json)
 
     monitor = Monitor(on_iteration)
     old = None
@@ -158,12 +207,12 @@ def optimise(sim: Simulator, task, terms=None, settings: TrajectorySettings = Tr
     info = {"method": {**{k: v for k, v in asdict(settings).items() if k not in ("warm_start", "method")},
                        "method": "trajectory", "transcription": settings.method, "warm_start": source},
             "controller": asdict(controller), "step": asdict(sim.settings),
-            "terms": [repr(t) for t in problem.terms], **(meta or {})}
+            "terms": [repr(t) for t in problem.terms], **meta, "provenance": identity["provenance"]}
     record = record_of(problem, result.alpha, info)
     if out is not None:
         write_npz(out / CHECKPOINT, alpha=result.alpha, iterations=np.array(result.iterations),
                   history=np.array(result.objective_history), scale=np.array(scale),
-                  objective_start=np.array(j_start))
+                  objective_start=np.array(j_start), problem=problem_json)
         record.save(out)
         if frames:
             writer = _Frames(out, sim.model, problem.targets, task, record)  # writes the first state

@@ -106,9 +106,18 @@ def differences(recorded: dict, now: dict, what: str) -> list[str]:
             changed = sorted(k for k in set(fa) | set(fb) if fa.get(k) != fb.get(k))
             if changed:
                 out.append(f"{key.split('_')[0]} data files differ from the run's (SHA-256): {', '.join(changed)}")
-    if recorded.get("model_spec") and now.get("model_spec") and recorded["model_spec"] != now["model_spec"]:
+    # the spec locates the model (a file's path, the data folder); with equal content hashes the model
+    # is the run's wherever it was read from (a moved folder, another machine, a relative path recorded)
+    if (recorded.get("model_spec") and now.get("model_spec") and recorded["model_spec"] != now["model_spec"]
+            and not same_model(recorded, now)):
         out.append(f"model spec differs: the run's {recorded['model_spec']!r}, {what} {now['model_spec']!r}")
     return out
+
+
+def same_model(recorded: dict, now: dict) -> bool:
+    """Whether two provenance dicts record one model: equal content hashes and data-file hashes."""
+    a, b = recorded.get("model_hash"), now.get("model_hash")
+    return a is not None and a == b and (recorded.get("model_files") or {}) == (now.get("model_files") or {})
 
 
 def refuse_differences(recorded: dict | None, now: dict, action: str) -> None:

@@ -616,12 +616,35 @@ def _with_added_settings(stored: dict) -> dict:
     return out
 
 
+def _relocated(record: RunRecord, stored: dict, now: dict) -> dict:
+    """``stored`` with the model's spec as ``now`` gives it, where only the model's location differs.
+
+    The spec says where the model was read from (a model file's path, the ArtiSynth folder); a run whose
+    content hashes match was made on this model, so it resumes although the folder moved, the record
+    comes from another machine, or it recorded a relative path. The record then takes the new spec, so
+    that a replay finds the model, and its log keeps the old one."""
+    from .provenance import same_model
+
+    was, prov = stored.get("provenance") or {}, now.get("provenance") or {}
+    old, new = was.get("model_spec"), prov.get("model_spec")
+    if not (old and new and old != new and same_model(was, prov)):
+        return stored
+    record.log.append(f"resumed with the model read from {new!r} (the run recorded {old!r}; the same content)")
+    out = {**stored, "provenance": {**was, "model_spec": new}}
+    if "model_spec" in stored and "model_spec" in now:
+        out["model_spec"] = now["model_spec"]
+    record.settings = {**record.settings, "provenance": out["provenance"],
+                       **({"model_spec": out["model_spec"]} if "model_spec" in out else {})}
+    return out
+
+
 def _compare_settings(record: RunRecord, now: dict, override: bool) -> None:
     """Refuse to resume with settings that differ from the run's (all keys, generically)."""
     from .provenance import refuse_differences
 
     stored = _with_added_settings({k: v for k, v in record.settings.items() if k != "overrides"})
     refuse_differences(stored.get("provenance"), now.get("provenance", {}), "resume")
+    stored = _relocated(record, stored, now)
     diffs = _diff(stored, now)
     if not diffs:
         return

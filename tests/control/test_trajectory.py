@@ -231,6 +231,39 @@ def test_optimisation_json_and_resume(optimised, small):
     np.testing.assert_allclose(np.asarray(again.activations), np.asarray(record.activations), rtol=0, atol=1e-9)
 
 
+def test_resume_refuses_another_problem_of_the_same_size(optimised, small, tmp_path):
+    """The checkpoint keeps its problem: another weight, another task or another model with as many
+    variables is refused by name (it was continued, and its history mixed two objectives); how the problem
+    is solved (optimiser, iterations, tolerances) may change."""
+    import shutil
+
+    from hydrostat.errors import HydrostatError
+
+    model, task = small
+    out = tmp_path / "run"
+    shutil.copytree(optimised[2], out)
+
+    def resume(controller=SMALL_W, task=task, model=model, **kw):
+        settings = TrajectorySettings(**{"max_iter": 60, "tol": 1e-7, **kw})
+        return optimise(Simulator(model), task, settings=settings, controller=controller, steps=5,
+                        progress=False, out=out, frames=False, resume=True)
+
+    with pytest.raises(HydrostatError, match=r"controller\.w_a: checkpoint 0\.001, now 0\.01.*drop --resume"):
+        resume(controller=ControllerSettings(w_a=1e-2))
+    with pytest.raises(HydrostatError, match=r"task content hash differs"):
+        resume(task=get_task("protrusion", model))
+    stiffer = beam(divisions=(4, 2, 2), longitudinal_force=3.0, transverse_force=2.0, vertical_force=2.0)
+    with pytest.raises(HydrostatError, match=r"model content hash differs"):
+        resume(model=stiffer, task=get_task("upward-bending", stiffer))
+    with pytest.raises(HydrostatError, match=r"trajectory\.step_tol"):
+        resume(step_tol=1e-9)
+    _, res = resume(optimiser="lbfgsb", max_iter=70)  # the same problem, solved on: taken
+    assert res.iterations - optimised[1].iterations <= 2
+    from hydrostat.output.run import RunRecord
+
+    assert RunRecord.load(out).settings["provenance"]["model_hash"] == optimised[0].settings["provenance"]["model_hash"]
+
+
 def test_replay_of_an_optimised_run_follows_the_implicit_map(optimised, small):
     """An optimised record replays on the map it was optimised on: positions to the step tolerance
     (1e-11 relative residual ⇒ ≲ 1e-12 m on a 60 mm beam), not the linearised step's O(h²) drift."""
@@ -264,6 +297,8 @@ def test_other_reduced_optimisers_reach_the_same_point(optimised, small, optimis
     _, res = _optimise(model, task, 5, optimiser=optimiser, max_iter=150 if optimiser == "ipopt" else 300, tol=1e-6)
     assert res.objective <= ref.objective * (1 + 1e-4)
     assert res.objective >= ref.objective * (1 - 1e-9)  # the SQP point is the minimum
+    if optimiser == "lbfgsb":  # its projected gradient is the stationarity measure: tol is its own stop
+        assert res.success and res.stationarity <= res.tol  # 2.7e-6 while it ignored tol (scipy's name: gtol)
 
 
 @pytest.mark.slow

@@ -44,3 +44,32 @@ def test_export_show_and_track_a_task_file(tmp_path, capsys):
     # the named tasks still run on a model file
     assert main(["track", "protrusion", "--model", str(model_file), "--steps", "2", "--out", str(tmp_path / "p"),
                  "--quiet", "--no-frames", "--no-figures"]) == 0
+
+
+def test_a_run_resumes_on_its_model_file_moved_and_refuses_another(tmp_path, capsys):
+    """The spec locates the model; the content hashes decide whether it is the run's. A moved folder (or a
+    record that kept a relative path) resumes and the record takes the new location; a changed file is
+    refused."""
+    from hydrostat.output.run import RunRecord
+
+    first, moved = tmp_path / "first", tmp_path / "moved"
+    first.mkdir()
+    assert main(["export", "beam", str(first / "beam.toml")]) == 0
+    out = tmp_path / "run"
+    run = ["track", "protrusion", "--quiet", "--no-frames", "--no-figures", "--out", str(out)]
+    assert main(run + ["--model", str(first / "beam.toml"), "--steps", "3"]) == 0
+    first.rename(moved)
+    assert main(run + ["--model", str(moved / "beam.toml"), "--steps", "5", "--resume"]) == 0
+    r = RunRecord.load(out)
+    assert r.n_steps == 5
+    assert r.settings["provenance"]["model_spec"] == str((moved / "beam.toml").resolve())
+    assert r.settings["model_spec"] == str((moved / "beam.toml").resolve())
+    assert any("the run recorded" in line and "first" in line for line in r.log)
+    assert main(["replay", str(out), "--quiet"]) == 0  # the replay finds the model where the record says
+    # another model at the run's own path: its content differs, so it is refused whatever the path
+    text = (moved / "beam.toml").read_text()
+    assert "density = 1040.0" in text
+    (moved / "beam.toml").write_text(text.replace("density = 1040.0", "density = 1100.0"))
+    assert main(run + ["--model", str(moved / "beam.toml"), "--steps", "6", "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "cannot resume" in err and "differs" in err
