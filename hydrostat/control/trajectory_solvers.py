@@ -232,10 +232,12 @@ def _ipopt_options(problem: TrajectoryProblem, hessian: str, callback, max_iter:
     return {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
             "ipopt.max_iter": int(max_iter), "ipopt.tol": tol, "ipopt.acceptable_iter": 0,
             "ipopt.hessian_approximation": hessian, "ipopt.bound_relax_factor": 0.0,
+            # (the adaptive barrier chooses its own first value: mu_init, given here before, is read only by
+            # the monotone strategy, which stops 2e-6 short of the optimum in the test problem's 150 iterations)
             "ipopt.nlp_scaling_method": "none", "ipopt.mu_strategy": "adaptive",
             # start at the warm start itself: the default push into the interior (1e-2) moves
             # every idle muscle to a visible activation and undoes the warm start
-            "ipopt.bound_push": 1e-8, "ipopt.bound_frac": 1e-8, "ipopt.mu_init": 1e-6,
+            "ipopt.bound_push": 1e-8, "ipopt.bound_frac": 1e-8,
             "iteration_callback": callback, "iteration_callback_ignore_errors": False}
 
 

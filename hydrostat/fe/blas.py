@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import threading
 
 _LIBRARIES: dict[int, list] = {}
 
@@ -29,6 +30,9 @@ def _openblas() -> list:
     """threadpoolctl's controllers of the OpenBLAS libraries loaded in this process (found once per process)."""
     pid = os.getpid()
     if pid not in _LIBRARIES:
+        import numpy  # noqa: F401  (each loads its OpenBLAS: found before they are, it would never be limited)
+        import scipy.linalg  # noqa: F401
+
         try:
             from threadpoolctl import ThreadpoolController
         except ImportError:  # (an environment installed before it was a dependency)
@@ -40,27 +44,68 @@ def _openblas() -> list:
     return _LIBRARIES[pid]
 
 
-@contextlib.contextmanager
-def _limited(libraries: list, counts: list[int]):
+class _Limit:
+    """The one-thread limit shared by every Python thread of the process: OpenBLAS's count is process-wide,
+    so the first thread to enter sets it to one and the last to leave restores it (a threaded dask worker
+    runs several lagged steps at once; with one save and restore per thread, the first to leave put the
+    count back to two while the others were still inside)."""
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.depth = 0
+        self.saved: list[tuple[object, int]] = []
+
+    def enter(self, libraries: list) -> None:
+        with self.lock:
+            if self.depth == 0:
+                self.saved = [(lib, lib.get_num_threads()) for lib in libraries]
+                _set(lib for lib, n in self.saved if n != 1)
+            self.depth += 1
+
+    def exit(self) -> None:
+        with self.lock:
+            self.depth -= 1
+            if self.depth == 0:
+                for lib, n in self.saved:
+                    if n != 1:
+                        _release(lib, force=True)
+                        lib.set_num_threads(n)
+                        _release(lib)
+                self.saved = []
+
+
+def _set(libraries) -> None:
     for lib in libraries:
+        _release(lib, force=True)
         lib.set_num_threads(1)
+        _release(lib)
+
+
+def _release(lib, force: bool = False) -> None:
+    # threadpoolctl ≥ 3.6 lets only the thread that last set the count set it until that thread releases it
+    # (or ends), and ignores the others' calls: the limit is taken from whichever thread holds it (a user's
+    # threadpool_limits in another thread) and released at once, so that the thread that leaves last,
+    # maybe another, can restore the count
+    release = getattr(lib, "clear_controlling_thread", None)
+    if release is not None:
+        release(force=force)
+
+
+_LIMIT = _Limit()
+
+
+@contextlib.contextmanager
+def _limited(libraries: list):
+    _LIMIT.enter(libraries)
     try:
         yield
     finally:
-        for lib, n in zip(libraries, counts):
-            lib.set_num_threads(n)
-            # threadpoolctl ≥ 3.6 lets only the thread that last set the count set it again until released:
-            # released here, a lagged run in another Python thread (a threaded dask worker) can set it too
-            release = getattr(lib, "clear_controlling_thread", None)
-            if release is not None:
-                release()
+        _LIMIT.exit()
 
 
 def one_blas_thread():
-    """A context in which OpenBLAS runs on one thread (``contextlib.nullcontext()`` where it already does,
-    or is absent)."""
+    """A context in which OpenBLAS runs on one thread (``contextlib.nullcontext()`` where it is absent)."""
     libraries = _openblas()
-    counts = [lib.get_num_threads() for lib in libraries]
-    if all(n == 1 for n in counts):
+    if not libraries:
         return contextlib.nullcontext()
-    return _limited(libraries, counts)
+    return _limited(libraries)

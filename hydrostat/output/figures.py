@@ -524,7 +524,7 @@ def animate(model: Model, record: RunRecord, path: str | Path, fps: int = 20, ev
             posture.show(frames[-1])
             posture.fig.draw_without_rendering()
             with rc_context({"figure.autolayout": False, "figure.constrained_layout.use": False}):
-                posture.fig.set_layout_engine(None)  # not "none": a placeholder engine still lays out per frame
+                posture.fig.set_layout_engine(None)  # no engine: grab_frame draws without laying out again
             for i in it:
                 posture.show(i)
                 writer.grab_frame()
