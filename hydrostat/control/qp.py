@@ -15,9 +15,12 @@ evaluated once per step and handed to the QP solver (CasADi's conic), which also
 gives the objective's scale without evaluating the expressions again; the
 reported value is the terms' own expression at the solution. Ipopt takes the problem
 as written, also a non-quadratic one. Each step passes only new values and the
-previous solution as a warm start, which qpOASES (from its own last active set),
-OSQP and Ipopt (from the primal–dual point, :data:`_WARM_OPTIONS`) use; ProxQP and
-HiGHS, through CasADi, start cold whatever they are given. Solvers are chosen by name; when one fails,
+previous solution as a warm start, which qpOASES (from its own last active set) and
+OSQP use, Ipopt only for its primal start (without ``warm_start_init_point`` it drops
+the multipliers: with them it took 8 instead of 16 iterations a step on the built-in
+tongue, but its answers then depend on the path to ~1e-5, its accuracy along the
+weakly regularised directions, and a one-stage horizon no longer reproduces the local
+controller to 1e-8), and ProxQP and HiGHS, through CasADi, not at all. Solvers are chosen by name; when one fails,
 the next in the fallback list is tried and the event is recorded.
 """
 from __future__ import annotations
@@ -56,16 +59,6 @@ _OPTIONS = {
                         "primal_feasibility_tolerance": 1e-10, "qp_regularization_value": 0.0}},
     "ipopt": {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": 1e-12,
               "ipopt.acceptable_tol": 1e-10},
-}
-
-#: Ipopt's options once it has a previous solution: without ``warm_start_init_point`` it drops the
-#: multipliers it is given (and its barrier restarts at 0.1), so a warm start was x0 alone. With them it
-#: starts at the previous step's primal–dual point with a small barrier: 16 → 8 iterations a step on the
-#: built-in tongue's protrusion (the activations within Ipopt's own tolerance of the cold start's). If a warm
-#: start fails, the same step is solved again cold (:meth:`SolverChain._solve_chain`).
-_WARM_OPTIONS = {
-    "ipopt": {"ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-9,
-              "ipopt.warm_start_mult_bound_push": 1e-9, "ipopt.mu_init": 1e-9},
 }
 
 
@@ -336,45 +329,27 @@ class SolverChain:
         self._warm: dict[str, dict] = {}
         self.log: list[str] = []
 
-    def _function(self, name: str, warm: bool = False) -> ca.Function:
-        """The solver ``name`` (its warm-start variant, where it has one, with ``warm``)."""
-        key = f"{name}:warm" if warm and name in _WARM_OPTIONS else name
-        if key not in self._solvers:
-            opts = {**_OPTIONS[name], **(_WARM_OPTIONS.get(name, {}) if key != name else {})}
+    def _function(self, name: str) -> ca.Function:
+        if name not in self._solvers:
             with _silenced_stdout():
-                self._solvers[key] = self._build(name, dict(opts, error_on_fail=False))
-        return self._solvers[key]
-
-    def _call(self, name: str, data, warm: dict | None, warm_options: bool):
-        """(solution, status) of one solver call from ``warm`` (with the solver's warm-start options, where it
-        has them, if ``warm_options``), raising RuntimeError where it did not succeed."""
-        fn = self._function(name, warm_options)
-        args = {**self._arguments(name, *data), **(warm or {})}
-        first = name not in self._warm
-        with warnings.catch_warnings(), (_silenced_stdout() if first else contextlib.nullcontext()):
-            warnings.simplefilter("ignore")
-            sol = fn(**args)
-        stats = fn.stats()
-        status = str(stats.get("return_status", stats.get("success")))
-        if not stats.get("success", False) or not np.isfinite(np.asarray(sol["x"], dtype=float)).all():
-            raise RuntimeError(f"status {status}")
-        return sol, status
+                self._solvers[name] = self._build(name, dict(_OPTIONS[name], error_on_fail=False))
+        return self._solvers[name]
 
     def _solve_chain(self, step, *data):
         """(solver name, solution dict, status, failures) of the first solver that succeeds."""
         failures = []
         for name in self.order:
-            warm = self._warm.get(name)
             try:
-                try:
-                    sol, status = self._call(name, data, warm, warm is not None)
-                except RuntimeError as e:
-                    if warm is None or name not in _WARM_OPTIONS:
-                        raise
-                    # a primal–dual warm start far from this step's solution (a jump in the target) can
-                    # fail where a cold start does not: the step is solved again cold before falling back
-                    self.log.append(f"step {step}: solver {name} failed from its warm start ({e}); cold start")
-                    sol, status = self._call(name, data, {"x0": warm["x0"]}, False)
+                fn = self._function(name)
+                first = name not in self._warm
+                args = {**self._arguments(name, *data), **self._warm.get(name, {})}
+                with warnings.catch_warnings(), (_silenced_stdout() if first else contextlib.nullcontext()):
+                    warnings.simplefilter("ignore")
+                    sol = fn(**args)
+                stats = fn.stats()
+                status = str(stats.get("return_status", stats.get("success")))
+                if not stats.get("success", False) or not np.isfinite(np.asarray(sol["x"], dtype=float)).all():
+                    raise RuntimeError(f"status {status}")
             except RuntimeError as e:
                 msg = f"step {step}: solver {name} failed ({e})" if step is not None else f"solver {name} failed ({e})"
                 failures.append(msg)

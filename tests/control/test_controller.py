@@ -217,36 +217,6 @@ def test_warm_starts_reach_each_kind_of_solver_in_its_own_terms(qp_data):
         and "lam_a0" in chained._warm["qpoases"]
 
 
-def test_ipopt_starts_from_the_previous_primal_dual_point_and_cold_where_that_fails(qp_data):
-    """Ipopt drops the multipliers it is given unless told to warm-start from them: with the previous
-    step's primal–dual point it needs at most half the iterations of its cold start on a nearby step, to the
-    same minimiser (2e-5, its tolerance along the weakly regularised directions, as above); a warm start that
-    fails is retried cold in the same step, before any fallback, and the log says so."""
-    sim, targets, H_m, v_bar = qp_data
-    terms = [MotionTarget(1.0), L2(1e-4)]
-    pb = ActivationProblem(terms, sim.model.exciter_names, np.ones(sim.m), targets, 0.01)
-    solver = ActivationSolver(pb, "ipopt", ())
-    iterations, answers = [], []
-    for step, scale in enumerate((1.0, 1.02)):
-        out = solver.solve(H_m, scale * v_bar, np.zeros(sim.m), step=step)
-        fn = solver._solvers["ipopt:warm" if step else "ipopt"]
-        iterations.append(fn.stats()["iter_count"])
-        answers.append(out.a)
-        ref = _solve(qp_data, terms) if step == 0 else ActivationSolver(pb, "qpoases", ()).solve(
-            H_m, scale * v_bar, np.zeros(sim.m))
-        np.testing.assert_allclose(out.a, ref.a, rtol=0, atol=2e-5)
-    cold = ActivationSolver(pb, "ipopt", ())
-    cold.solve(H_m, 1.02 * v_bar, np.zeros(sim.m))
-    assert 2 * iterations[1] <= cold._solvers["ipopt"].stats()["iter_count"], iterations  # measured 2 against 9
-    opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.max_iter": 1,
-            "error_on_fail": False}
-    solver._solvers["ipopt:warm"] = ca.nlpsol("broken", "ipopt", pb.nlp, opts)
-    out = solver.solve(H_m, v_bar, np.zeros(sim.m), step=2)
-    assert out.solver == "ipopt" and not out.failures
-    assert any("failed from its warm start" in line and "cold start" in line for line in solver.log)
-    np.testing.assert_allclose(out.a, answers[0], rtol=0, atol=2e-5)
-
-
 def test_qp_matches_the_kkt_conditions(qp_data):
     """Projected-gradient optimality of the box QP, independent of any solver:
     ∇f = 0 on free activations, ≥ 0 at the lower bound, ≤ 0 at the upper."""
