@@ -472,7 +472,7 @@ def test_optimise_records_the_whole_model_spec(data_dir, tmp_path, monkeypatch):
     monkeypatch.setattr(optimise_module, "optimise", stop)
     spec = f"artisynth:{data_dir}"
     assert main(["optimise", "protrusion", "--model", spec, "--steps", "2", "--quiet", "--out", str(tmp_path / "o")]) == 2
-    assert seen["model_spec"].startswith(spec)
+    assert seen["model_spec"].startswith(f"artisynth:{data_dir.resolve()}")  # (recorded resolved: a link followed)
 
 
 def test_show_refuses_an_exciter_set_on_a_model_with_one(capsys):
