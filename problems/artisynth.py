@@ -875,7 +875,8 @@ def load_artisynth(path: str | Path | None = None,
                       if exciters == "unilateral" else []))
     from hydrostat.output.provenance import file_hash
 
-    source = {"spec": f"artisynth:{root}", "data_dir": str(root), "files": {f: file_hash(root / f) for f in files}}
+    source = {"spec": f"artisynth:{root}", "data_dir": str(root), "files": {f: file_hash(root / f) for f in files},
+              "exciters": exciters}
     model = Model(m.mesh, fixed_nodes=fixed, muscles=MuscleSystem(groups, ex),
                   name=f"artisynth_tongue_{exciters}", node_sets=sets, source=source)
     if refine:

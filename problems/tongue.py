@@ -702,4 +702,6 @@ def tongue(length: float = 0.070, width: float = 0.058, height: float = 0.052,
     fixed = np.unique(np.concatenate([jaw, hyoid, styloid_nodes]))
     sets = {"tip": _tip(mesh, grid), "jaw": jaw, "hyoid": hyoid, "styloid": styloid_nodes}
     muscles = MuscleSystem(_groups(grid, styloid), ex)
-    return Model(mesh, fixed_nodes=fixed, muscles=muscles, name=f"tongue_{exciters}", node_sets=sets, **model_options)
+    model = Model(mesh, fixed_nodes=fixed, muscles=muscles, name=f"tongue_{exciters}", node_sets=sets, **model_options)
+    model.source = {**model.source, "exciters": exciters}  # (a task file asking for a set is checked against it)
+    return model

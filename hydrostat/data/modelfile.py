@@ -616,6 +616,8 @@ def read_model(path: str | Path, exciters: str | None = None) -> Model:
                     "files": {path.name: file_hash(path), mesh_path.name: file_hash(mesh_path)}}
     if mf.node_map is not None:
         model.source["dropped_nodes"] = int(len(mf.dropped))
+    if "exciter_set" in d:
+        model.source["exciters"] = want  # (a task file asking for a set is checked against it)
     return model
 
 

@@ -413,6 +413,12 @@ def read_task(path: str | Path, model: Model) -> MarkerTask:
     if not isinstance(relative, bool):
         raise DataFileError(path, "relative", f"must be true or false, got {relative!r}")
     exciters = task_exciters(path)
+    built = getattr(model, "source", {}).get("exciters")
+    if exciters is not None and built is not None and exciters != built:
+        raise DataFileError(path, "exciters", f"the task asks for exciter set {exciters!r}, model {model.name} "
+                                              f"was built with {built!r}: build it with problems."
+                                              f"get_model_with_exciters(spec, {exciters!r}), or take model and task "
+                                              "together from problems.files.model_and_task(path)")
     markers = d.get("marker")
     if not isinstance(markers, list) or not markers:
         raise DataFileError(path, "marker", "missing [[marker]] tables: a task needs at least one marker")

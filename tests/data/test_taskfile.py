@@ -317,3 +317,26 @@ def test_trajectories_must_name_a_file(tmp_path, beam, value):
     file.write_text(file.read_text().replace('trajectories = "ema.csv"', f"trajectories = {_toml(value)}"))
     with pytest.raises(DataFileError, match=r"task\.toml, trajectories: must be the CSV file's name"):
         read_task(file, beam)
+
+
+def test_a_task_asking_for_another_exciter_set_than_the_model_was_built_with_is_refused(tmp_path, beam):
+    """read_task / get_task with a model in hand: the model records the set it was built with, and a task
+    file asking for another one is refused by key and says how to build the model (it was ignored, and the
+    run used the model's set)."""
+    two = write_model(beam, tmp_path / "two.toml", exciter_sets={"own": (beam.name, beam.muscles.exciters),
+                                                                 "other": (beam.name, beam.muscles.exciters)})
+    own = get_model(str(two), exciters="own")
+    assert own.source["exciters"] == "own"
+    assert get_model(str(two)).source["exciters"] == "own"  # (the file's first set, its default)
+    with pytest.raises(DataFileError, match=r"task\.toml, exciters: the task asks for exciter set 'other', model "
+                                            r".* was built with 'own': build it with problems\.get_model_with_"
+                                            r"exciters\(spec, 'other'\)"):
+        get_task(str(one_marker_task(tmp_path, beam, exciters="other")), own)
+    assert read_task(one_marker_task(tmp_path, beam, exciters="own"), own).exciters == "own"
+    tongue = get_model("tongue")
+    assert tongue.source["exciters"] == "bilateral"
+    with pytest.raises(DataFileError, match=r"exciters: the task asks for exciter set 'unilateral', model "
+                                            r"tongue_bilateral was built with 'bilateral'"):
+        read_task(one_marker_task(tmp_path, beam, exciters="unilateral"), tongue)
+    model, task = model_and_task(one_marker_task(tmp_path, beam, exciters="other"), str(two))
+    assert model.source["exciters"] == "other" and task.exciters == "other"
