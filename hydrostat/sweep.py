@@ -39,7 +39,7 @@ from typing import Callable, Iterable
 
 from . import validate
 from .errors import HydrostatError
-from .output.io import _plain, write_json
+from .output.io import _plain, strict_json, write_json
 
 WORKER_ENV = {"MKL_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "HYDROSTAT_THREADS": "1"}
 
@@ -89,11 +89,19 @@ def case_key(function, config: dict) -> str:
 
 
 def run_case(function, config: dict) -> dict:
-    """Run one case, catching its errors: {"status", "result" | "error", "seconds"} (runs on a worker)."""
+    """Run one case, catching its errors: {"status", "result" | "error", "seconds"} (runs on a worker).
+
+    The case runs with :data:`WORKER_ENV`'s variables set where the worker's environment lacks them (a
+    cluster started by the user, whose workers hydrostat did not configure, still runs its kernels on one
+    thread a case)."""
+    for key, value in WORKER_ENV.items():
+        os.environ.setdefault(key, value)
     t0 = time.perf_counter()
     try:
         result = resolve(function)(dict(config))
-        json.dumps(result, default=_plain)  # a result that cannot be written is the case's failure
+        # a result that cannot be written (a NaN, an object JSON has no form for) is the case's failure: the
+        # record is written as the others are, not the sweep stopped at it
+        strict_json(result, "result")
         return {"status": "ok", "result": result, "seconds": time.perf_counter() - t0}
     except Exception as e:  # noqa: BLE001 - a failed case is recorded, the sweep goes on
         return {"status": "failed", "error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc(),
@@ -145,6 +153,14 @@ def run_sweep(function, cases: list[dict], out: str | Path, scheduler: str | Non
     out = Path(out)
     version = version or code_version()
     name = function_name(function)
+    if workers is not None:
+        if scheduler is not None or client is not None:
+            where = "scheduler='serial'" if scheduler == "serial" else "an existing cluster"
+            raise validate.ParameterError("workers", workers, "not given", f"local worker processes: with {where} "
+                                          "the cluster's own workers run the cases; drop --workers")
+        validate.integer("workers", workers, "local worker processes", minimum=1)
+    # a config as its record keeps it (tuples → lists, numpy → plain): compared with a stored record as stored
+    cases = [json.loads(json.dumps(c, default=_plain)) for c in cases]
     keys = [case_key(name, c) for c in cases]
     if len(set(keys)) != len(keys):
         dup = next(c for k, c in zip(keys, cases) if keys.count(k) > 1)
@@ -162,7 +178,12 @@ def run_sweep(function, cases: list[dict], out: str | Path, scheduler: str | Non
 
     def finish(i: int, outcome: dict) -> None:
         rec = {"key": keys[i], "function": name, "config": cases[i], "code_version": version, **outcome}
-        write_json(paths[i], rec)
+        try:
+            write_json(paths[i], rec)
+        except HydrostatError as e:  # (a record that cannot be written: the case fails, the others go on)
+            rec = {**{k: v for k, v in rec.items() if k != "result"}, "status": "failed",
+                   "error": f"its record could not be written: {e}", "seconds": None}
+            write_json(paths[i], rec)
         records[i] = rec
 
     bar = _progress(len(cases), len(cases) - len(todo), label, progress)
@@ -204,7 +225,7 @@ def _run_distributed(function, cases, todo, finish, bar, scheduler, workers, cli
             try:
                 outcome = f.result()
             except Exception as e:  # noqa: BLE001 - e.g. KilledWorker: the case's worker kept dying
-                outcome = {"status": "lost", "error": f"{type(e).__name__}: {e}", "seconds": float("nan")}
+                outcome = {"status": "lost", "error": f"{type(e).__name__}: {e}", "seconds": None}
             finish(i, outcome)
             bar.update(1)
     finally:

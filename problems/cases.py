@@ -48,16 +48,81 @@ def build_terms(specs, exciter_names):
     return out
 
 
+def data_digest(spec: str) -> str | None:
+    """SHA-256 of the data files model ``spec`` is read from, whichever exciter set is built: every file of
+    an ArtiSynth folder (``artisynth`` alone: ``$HYDROSTAT_ARTISYNTH_DIR``), a model file and the mesh it
+    names; None for a built-in model (the code version covers it) or data that cannot be found (building
+    the model then says what is missing)."""
+    import hashlib
+    import tomllib
+    from pathlib import Path
+
+    from hydrostat.output.provenance import file_hash
+
+    from . import split_spec
+
+    base = split_spec(spec)[0]
+    if base.partition(":")[0] == "artisynth":
+        folder = base.partition(":")[2] or os.environ.get("HYDROSTAT_ARTISYNTH_DIR", "")
+        root = Path(folder) if folder else None
+        files = sorted(p for p in root.rglob("*") if p.is_file()) if root is not None and root.is_dir() else []
+    elif base.endswith(".toml") and Path(base).is_file():
+        root = Path(base).parent
+        try:
+            mesh = tomllib.loads(Path(base).read_text(encoding="utf-8")).get("mesh")
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+            mesh = None
+        files = [Path(base)] + ([root / mesh] if isinstance(mesh, str) and (root / mesh).is_file() else [])
+    else:
+        return None
+    if not files:
+        return None
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f"{f.relative_to(root) if f.is_relative_to(root) else f.name}:{file_hash(f)}\n".encode())
+    return h.hexdigest()[:20]
+
+
+def pin_data(cases: list[dict]) -> list[dict]:
+    """``cases`` with each one's ``data``: the :func:`data_digest` of its model's files, computed here (the
+    sweep's client), so that the case's cache key changes with the data and a worker that reads other
+    data (another ``$HYDROSTAT_ARTISYNTH_DIR``) refuses the case instead of computing it on them."""
+    digests: dict[str, str | None] = {}
+    out = []
+    for c in cases:
+        spec = c.get("model", "tongue")
+        if spec not in digests:
+            digests[spec] = data_digest(spec)
+        out.append({**c, "data": digests[spec]} if digests[spec] is not None else dict(c))
+    return out
+
+
+def case_spec(config: dict, default: str = "tongue") -> str:
+    """The model spec of a case (``artisynth`` alone: the folder ``$HYDROSTAT_ARTISYNTH_DIR`` names), its
+    data checked against the case's ``data`` (:func:`pin_data`) where it has one."""
+    from hydrostat.errors import HydrostatError
+
+    from . import model_spec
+
+    spec = config.get("model", default)
+    if spec == "artisynth":
+        spec = model_spec("artisynth", os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
+    if config.get("data") is not None:
+        found = data_digest(spec)
+        if found != config["data"]:
+            raise HydrostatError(f"model {spec}: its data files (digest {found}) are not the ones the sweep was "
+                                 f"set up with ({config['data']}): this worker reads another data folder "
+                                 "(HYDROSTAT_ARTISYNTH_DIR) or the files changed since")
+    return spec
+
+
 def model_and_task(config: dict):
     """(model, task) of a case: ``model`` spec, ``task`` name, optional ``exciters`` ('bilateral' or
     'unilateral'; default: the set the task asks for)."""
-    from . import get_model_with_exciters, model_spec
+    from . import get_model_with_exciters
     from .tasks import TASK_EXCITERS, get_task
 
-    spec = config["model"]
-    data = os.environ.get("HYDROSTAT_ARTISYNTH_DIR")
-    if spec == "artisynth":
-        spec = model_spec("artisynth", data)
+    spec = case_spec(config)
     model = get_model_with_exciters(spec, config.get("exciters") or TASK_EXCITERS.get(config["task"]))
     task = get_task(config["task"], model, data_dir=spec.partition(":")[2] or None if spec.startswith("artisynth")
                     else None)
@@ -167,11 +232,10 @@ def hemiparesis_case(config: dict) -> dict:
     """
     from hydrostat.fe.step import Simulator
 
-    from . import get_model_with_exciters, model_spec
+    from . import get_model_with_exciters
 
     base = tracking_case({**config, "activations": True, "task": config.get("task", "protrusion")})
-    spec = model_spec("artisynth", os.environ.get("HYDROSTAT_ARTISYNTH_DIR")) if config["model"] == "artisynth" \
-        else config["model"]
+    spec = case_spec(config)
     uni = get_model_with_exciters(spec, "unilateral")
     names = list(uni.exciter_names)
     A = np.asarray(base["activations"])
@@ -212,10 +276,9 @@ def stiffness_case(config: dict) -> dict:
     from hydrostat.fe.step import Simulator
     from hydrostat.fe.stiffness import max_stiffness, stiffness
 
-    from . import get_model_with_exciters, model_spec
+    from . import get_model_with_exciters
 
-    spec = config.get("model", "tongue")
-    model = get_model_with_exciters(model_spec(spec, os.environ.get("HYDROSTAT_ARTISYNTH_DIR")), "bilateral")
+    model = get_model_with_exciters(case_spec(config), "bilateral")
     sim = Simulator(model)
     tip = model.node_sets["tip"]
     d = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}[config["axis"]]

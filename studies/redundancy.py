@@ -33,6 +33,7 @@ from scipy.stats import spearmanr  # noqa: E402
 
 from hydrostat.output.io import write_atomic, write_json  # noqa: E402
 from hydrostat.sweep import failures, run_sweep  # noqa: E402
+from problems.cases import pin_data  # noqa: E402
 
 BILATERAL = ("GGP", "GGM", "GGA", "STY", "GH", "MH", "HG", "VERT", "TRANS", "IL", "SL")
 W_A = 0.3
@@ -58,7 +59,8 @@ def criteria_terms(name: str, mean_force: float):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="built-in tongue, protrusion, 15 steps")
-    p.add_argument("--model", default=None, help="tongue or artisynth (default: artisynth, tongue with --quick)")
+    p.add_argument("--model", default=None, choices=("tongue", "artisynth"),
+                   help="tongue or artisynth (default: artisynth, tongue with --quick)")
     p.add_argument("--scheduler", default=None, help="address of an existing dask scheduler (default: local cluster)")
     p.add_argument("--workers", type=int, default=None, help="local workers (default: one per core)")
     p.add_argument("--serial", action="store_true", help="run in this process, no dask")
@@ -102,14 +104,20 @@ def main(argv=None):
     sched = "serial" if args.serial else args.scheduler
     out = Path(args.out or ROOT / "results" / "redundancy" / (model + ("-quick" if args.quick else "")))
     kw = dict(scheduler=sched, workers=args.workers)
+    # each case carries its model data's digest: the cache key changes with the data, a worker reading others refuses
+    cases, rcases, hemi, scases = (pin_data(c) for c in (cases, rcases, hemi, scases))
     recs = run_sweep("problems.cases:tracking_case", cases, out, label="redundancy", **kw) if cases else []
     rrecs = run_sweep("problems.cases:ranges_case", rcases, out, label="ranges", **kw) if rcases else []
     hrecs = run_sweep("problems.cases:hemiparesis_case", hemi, out, label="hemiparesis", **kw) if hemi else []
     srecs = run_sweep("problems.cases:stiffness_case", scases, out, label="stiffness", **kw) if scases else []
-    for r in failures(recs + rrecs + hrecs + srecs):
+    failed = failures(recs + rrecs + hrecs + srecs)
+    for r in failed:
         print(f"case failed ({r['status']}): {r['config']} — {r['error']}", file=sys.stderr)
     report(out, model, tasks, args.quick, recs, rrecs, hrecs, srecs, only)
-    return 0
+    if failed:
+        print(f"{len(failed)} of {len(recs + rrecs + hrecs + srecs)} cases failed (their records in {out / 'cases'}; "
+              "a rerun computes only them)", file=sys.stderr)
+    return 1 if failed else 0
 
 
 def _unilateral_names(model: str) -> list[str]:

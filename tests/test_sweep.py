@@ -67,7 +67,60 @@ def _slow_case(config):
     time.sleep(config["sleep"])
     if config.get("fail"):
         raise ValueError("this case fails on purpose")
-    return {"x": config["i"] ** 2}
+    if config.get("die"):
+        os._exit(1)  # the worker process dies inside the case
+    calls.append(config["i"])
+    return {"x": config["i"] ** 2, "y": float("nan") if config.get("nan") else 0.0}
+
+
+calls: list[int] = []
+
+
+def test_a_case_whose_result_cannot_be_written_fails_alone(tmp_path):
+    """A NaN in a result (JSON has none) is that case's failure, recorded with where it is; the cases after
+    it still run (the record's write refused it and stopped the sweep)."""
+    cases = [{"i": i, "sleep": 0.0, "nan": i == 0} for i in range(3)]
+    recs = run_sweep(_slow_case, cases, tmp_path, scheduler="serial", progress=False)
+    assert [r["status"] for r in recs] == ["failed", "ok", "ok"]
+    assert "result.y = nan" in recs[0]["error"]
+    assert len(list((tmp_path / "cases").glob("*.json"))) == 3
+
+
+def test_a_lost_case_is_recorded_and_the_others_finish(tmp_path):
+    """A case whose worker keeps dying is recorded as lost (its time unknown: null, not a NaN that the
+    record's write refused, which stopped the sweep with nothing after it written)."""
+    import dask
+    from dask.distributed import Client
+
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
+        cluster = local_cluster(1)
+        with Client(cluster) as c:
+            cases = [{"i": 0, "sleep": 0.0, "die": True}] + [{"i": i, "sleep": 0.0} for i in (1, 2)]
+            recs = run_sweep("tests.test_sweep:_slow_case", cases, tmp_path, client=c, progress=False)
+        cluster.close()
+    # (dask also counts a case queued on the dying worker as failed: it may be lost beside the first)
+    assert recs[0]["status"] == "lost" and "ok" in [r["status"] for r in recs[1:]]
+    assert all(r["status"] in ("ok", "lost") for r in recs)
+    assert len(list((tmp_path / "cases").glob("*.json"))) == 3
+    stored = json.loads((tmp_path / "cases" / f"{recs[0]['key']}.json").read_text())
+    assert stored["status"] == "lost" and stored["seconds"] is None
+
+
+def test_a_config_with_a_tuple_is_cached_as_stored(tmp_path):
+    """A config compares with its record after the record's own JSON round trip (a tuple is a list there):
+    before, it never matched and was computed again at every run."""
+    calls.clear()
+    cases = [{"i": 3, "sleep": 0.0, "pair": (1, 2)}]
+    for _ in range(3):
+        recs = run_sweep(_slow_case, cases, tmp_path, scheduler="serial", progress=False, version="v")
+    assert calls == [3] and recs[0]["config"]["pair"] == [1, 2]
+
+
+@pytest.mark.parametrize("kw", [{"scheduler": "serial", "workers": 2}, {"workers": 0}, {"workers": -5},
+                                {"workers": 1.5}, {"scheduler": "tcp://127.0.0.1:9", "workers": 2}])
+def test_workers_is_refused_where_it_means_nothing_or_is_not_a_count(tmp_path, kw):
+    with pytest.raises(HydrostatError, match="workers"):
+        run_sweep(_slow_case, [{"i": 1, "sleep": 0.0}], tmp_path, progress=False, **kw)
 
 
 def test_a_failed_case_is_recorded_and_the_others_finish(tmp_path):
@@ -97,7 +150,7 @@ def test_killing_a_worker_mid_sweep_still_completes_with_nothing_half_written(tm
     recs = run_sweep("tests.test_sweep:_slow_case", cases, tmp_path, client=client, progress=False)
     for r in recs:  # every case either finished (resubmitted by dask) or is reported as lost
         assert r["status"] in ("ok", "lost")
-        assert r["status"] == "lost" or r["result"] == {"x": r["config"]["i"] ** 2}
+        assert r["status"] == "lost" or r["result"] == {"x": r["config"]["i"] ** 2, "y": 0.0}
     files = list((tmp_path / "cases").glob("*.json"))
     assert len(files) == 4 and all(json.loads(f.read_text())["key"] for f in files)
     assert _no_temporaries(tmp_path) == []
@@ -130,3 +183,29 @@ def test_unreachable_scheduler_says_to_drop_the_option():
 def test_unknown_muscle_in_a_lesion_list_names_it():
     with pytest.raises(HydrostatError, match="'XYZ'"):
         build_terms([["Paralysis", {"names": ["GGP", "XYZ"]}]], ["GGP", "GGM"])
+
+
+def test_a_case_is_pinned_to_its_model_data(tmp_path, monkeypatch):
+    """An ArtiSynth case carries its data folder's digest: another folder (or edited files) gives another
+    cache key, and a worker reading other data refuses the case by name instead of computing it there."""
+    import shutil
+
+    from problems.cases import case_spec, data_digest, pin_data
+
+    src = os.environ.get("HYDROSTAT_ARTISYNTH_DIR")
+    if not src:
+        pytest.skip("HYDROSTAT_ARTISYNTH_DIR not set: ArtiSynth tongue data absent")
+    a, b = tmp_path / "a", tmp_path / "b"
+    shutil.copytree(src, a)
+    shutil.copytree(src, b)
+    edited = next(p for p in sorted(b.rglob("*")) if p.is_file())
+    edited.write_bytes(edited.read_bytes() + b"\n")
+    monkeypatch.setenv("HYDROSTAT_ARTISYNTH_DIR", str(a))
+    [pinned] = pin_data([{"model": "artisynth", "task": "protrusion"}])
+    assert pinned["data"] == data_digest(f"artisynth:{a}") != data_digest(f"artisynth:{b}")
+    assert case_key("m:f", pinned) != case_key("m:f", {**pinned, "data": data_digest(f"artisynth:{b}")})
+    assert case_spec(pinned) == f"artisynth:{a}"
+    monkeypatch.setenv("HYDROSTAT_ARTISYNTH_DIR", str(b))
+    with pytest.raises(HydrostatError, match=r"its data files .* are not the ones the sweep was set up with"):
+        case_spec(pinned)
+    assert pin_data([{"model": "tongue"}]) == [{"model": "tongue"}]  # a built-in model: the code version covers it
