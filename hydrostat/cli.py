@@ -439,7 +439,14 @@ def cmd_sweep(args) -> int:
     spec = importlib.util.spec_from_file_location(f"studies_{args.name}", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    return int(mod.main(args.options) or 0)
+    study = getattr(mod, "main", None)
+    # its own main(argv) (a study that imports hydrostat.cli.main has that under the name, not its own)
+    if not callable(study) or getattr(study, "__module__", None) != spec.name:
+        raise HydrostatError(f"study {args.name!r} ({path.name}) has no main(argv) of its own to run; run it as "
+                             f"python {path}")
+    rc = study(list(args.options))
+    # a study's main returns its exit status, or its results (a list or dict) when it ran to the end
+    return rc if isinstance(rc, int) and not isinstance(rc, bool) else 0
 
 
 def cmd_optimise(args) -> int:

@@ -125,3 +125,55 @@ def _describe(minimum, maximum, strict_minimum) -> str:
     if maximum is not None:
         return f"a finite number ≤ {maximum:g}"
     return "a finite number"
+
+
+# -- command-line options of scripts (the studies): the same checks as argparse types -------------------------
+def option_integer(minimum: int | None = None, maximum: int | None = None, meaning: str = ""):
+    """An argparse ``type`` for an integer option within [minimum, maximum] (:func:`integer`): argparse then
+    names the option and exits with status 2, as it does for a value it cannot parse."""
+    def parse(text: str) -> int:
+        import argparse
+
+        try:
+            return integer("value", int(text), meaning, minimum=minimum, maximum=maximum)
+        except (ValueError, ParameterError) as e:
+            raise argparse.ArgumentTypeError(_option_message(text, e)) from None
+    parse.__name__ = "integer"
+    return parse
+
+
+def option_real(minimum: float | None = None, maximum: float | None = None, strict_minimum: bool = False,
+                meaning: str = ""):
+    """An argparse ``type`` for a finite real option within [minimum, maximum] (:func:`real`)."""
+    def parse(text: str) -> float:
+        import argparse
+
+        try:
+            return real("value", text, meaning, minimum=minimum, maximum=maximum, strict_minimum=strict_minimum)
+        except ParameterError as e:
+            raise argparse.ArgumentTypeError(_option_message(text, e)) from None
+    parse.__name__ = "number"
+    return parse
+
+
+def _option_message(text: str, error: Exception) -> str:
+    allowed = getattr(error, "allowed", None) or "an integer"
+    return f"{text!r}: must be {allowed}"
+
+
+def distinct_option():
+    """An argparse ``action`` for a list option (nargs '+' or '*') that refuses a value given twice (a task
+    or a horizon listed twice ran twice and was reported twice) and an empty list."""
+    import argparse
+
+    class Distinct(argparse.Action):
+        def __call__(self, parser, namespace, values, option_string=None):
+            values = list(values)
+            if not values:
+                parser.error(f"argument {option_string}: give at least one value")
+            twice = [v for i, v in enumerate(values) if v in values[:i]]
+            if twice:
+                parser.error(f"argument {option_string}: {twice[0]!r} is given twice")
+            setattr(namespace, self.dest, values)
+
+    return Distinct

@@ -114,7 +114,9 @@ def study_parser(doc: str, tasks):
     parser.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
     parser.add_argument("--model", default=None, choices=("artisynth", "tongue", "beam"),
                         help="artisynth (default when its data are given), tongue or beam")
-    parser.add_argument("--tasks", nargs="+", default=list(tasks), choices=tasks)
+    from hydrostat.validate import distinct_option
+
+    parser.add_argument("--tasks", nargs="+", default=list(tasks), choices=tasks, action=distinct_option())
     return parser
 
 

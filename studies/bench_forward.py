@@ -106,14 +106,14 @@ def growth(small: dict, large: dict) -> dict:
             **growth_exponents(small, large, ("total", "assembly", "factor", "solve"))}
 
 
-def main():
+def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--repeats", type=int, default=3, help="runs of each mesh, going round the meshes")
     p.add_argument("--linear-solver", default="auto")
     p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
     p.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results" / "bench_forward.json"))
-    args = p.parse_args()
+    args = p.parse_args(argv)
     if args.repeats < 1:
         p.error(f"--repeats must be at least 1, got {args.repeats}")
     load_start = os.getloadavg()

@@ -157,14 +157,14 @@ def formulations(name, artisynth, N, repeats=5) -> dict:
     return out
 
 
-def main():
+def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
     p.add_argument("--models", nargs="*", default=["artisynth", "tongue"])
     p.add_argument("--steps", type=int, default=30)
     p.add_argument("--N", nargs="*", type=int, default=[1, 2, 5, 10, 20])
     p.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results" / "bench_horizon.json"))
-    args = p.parse_args()
+    args = p.parse_args(argv)
     rows, forms = [], []
     for name in args.models:
         if name == "artisynth" and not args.artisynth:

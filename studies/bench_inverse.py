@@ -225,7 +225,7 @@ def markdown_table(data: dict) -> str:
     return "\n".join(lines)
 
 
-def main():
+def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
     p.add_argument("--models", nargs="*", default=["artisynth", "artisynth-refined", "tongue"])
@@ -238,7 +238,7 @@ def main():
     p.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results" / "bench_inverse.json"))
     p.add_argument("--table", action="store_true",
                    help="run nothing: print the README's performance table from the JSON at --out")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     if args.table:
         import json
 

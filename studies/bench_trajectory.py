@@ -85,7 +85,7 @@ def convergence_figure(cases: list[dict]):
     return fig
 
 
-def main():
+def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
     p.add_argument("--models", nargs="*", default=["artisynth", "tongue"])
@@ -97,7 +97,7 @@ def main():
     p.add_argument("--runs", default="out/bench_trajectory")
     p.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results" / "bench_trajectory.json"))
     p.add_argument("--plot-only", action="store_true", help="redraw the figure from the JSON in --out")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     out = Path(args.out)
     if args.plot_only:
         import json

@@ -80,9 +80,16 @@ def run(sim, task, terms, feedback_time, controller=TrackingController):
     return np.array(X), np.array(A), np.array(err)
 
 
-def main():
+def main(argv=None) -> int:
+    import argparse
+
     from problems import get_model_with_exciters, model_spec
     from problems.tasks import get_task
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", type=Path, default=ROOT / "results" / "redundancy" / "artisynth" / "ggp.json",
+                   help="the JSON to write (default: results/redundancy/artisynth/ggp.json)")
+    args = p.parse_args(argv)
 
     data = os.environ.get("HYDROSTAT_ARTISYNTH_DIR")
     if not data:
@@ -162,8 +169,7 @@ def main():
                   "shortening_share_at_peak": float(w @ (rs[peak_step] < 1))}
     out["force_length"] = {"runs": "the L2 0.3, tau 0.05 s run", "plateau": f"f_L >= {PLATEAU}",
                            "peak_time_s": peak_step * h, "weights": "F_max of the segments", "exciters": rng}
-    path = ROOT / "results" / "redundancy" / "artisynth" / "ggp.json"
-    write_json(path, out)
+    write_json(args.out, out)
     for n in names:
         x = rng[n]
         fx = out["fixed_nodes"][n]

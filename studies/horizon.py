@@ -55,6 +55,7 @@ from hydrostat.output.figures import peak_activation_table
 from hydrostat.output.io import write_atomic, write_json
 from hydrostat.output.plot import group_colour
 from hydrostat.output.run import RunRecord, track
+from hydrostat.validate import distinct_option, option_integer
 
 TASKS = ("protrusion", "upward-bending", "left-lateral-bending")
 HORIZONS = (1, 2, 5, 10, 20)
@@ -77,12 +78,16 @@ def _setup(name, task_name, artisynth):
     return model, task, ControllerSettings(**controller_defaults(model))
 
 
-def _finished(run: Path, steps: int) -> RunRecord | None:
+def _finished(run: Path, steps: int, made_with: dict) -> RunRecord | None:
+    """The cached run in ``run`` if it has exactly ``steps`` steps and its case.json says it was made with
+    ``made_with`` (the study's settings that a run's own record does not keep, e.g. the optimisation's
+    iteration limit); else None, and it is computed (continued: the run's own resume takes what fits)."""
     try:
         rec = RunRecord.load(run)
+        info = json.loads((run / "case.json").read_text())
     except Exception:  # an absent or unreadable cache entry is recomputed
         return None
-    return rec if rec.n_steps >= steps and (run / "case.json").is_file() else None
+    return rec if rec.n_steps == steps and info.get("made_with") == made_with else None
 
 
 def run_case(name, task_name, method, N, artisynth, runs: Path, steps=None):
@@ -96,8 +101,13 @@ def run_case(name, task_name, method, N, artisynth, runs: Path, steps=None):
     plant = "implicit" if method == "trajectory" else INTEGRATOR
     run = runs / (name if plant == "linearised" or method == "trajectory" else f"{name}-implicit") / task_name / label
     sim = Simulator(model, StepSettings(integrator=plant))
-    n_steps = steps or int(np.ceil(task.duration / sim.settings.h - 1e-9))
-    rec = _finished(run, n_steps)
+    whole = int(np.ceil(task.duration / sim.settings.h - 1e-9))
+    n_steps = steps or whole
+    if n_steps != whole:  # (a shorter run, --quick, has its own folder: a whole run's record is not it)
+        run = run.with_name(f"{run.name}_{n_steps}steps")
+    made_with = {"steps": n_steps} if method != "trajectory" else {
+        "steps": n_steps, "max_iter": TRAJECTORY_ITERATIONS, "warm_start": warm, "grid": TRAJECTORY_GRID}
+    rec = _finished(run, n_steps, made_with)
     if rec is not None:
         return rec, json.loads((run / "case.json").read_text())
     t0 = time.perf_counter()
@@ -129,6 +139,7 @@ def run_case(name, task_name, method, N, artisynth, runs: Path, steps=None):
             info["optimisation"] = {k: v for k, v in result.as_dict().items()
                                     if isinstance(v, (int, float, str, bool)) or v is None}
     info["seconds"] = time.perf_counter() - t0
+    info["made_with"] = made_with
     write_json(run / "case.json", info)
     return rec, info
 
@@ -315,7 +326,7 @@ def _best_start(rows, name, task_name, args, runs: Path, steps, local, one) -> s
     best = min(hz, key=lambda r: r["objective"])
     for cached in sorted((runs / name / task_name).glob("trajectory_from_N*")):
         start = cached.name.removeprefix("trajectory_from_N")
-        if _finished(cached, 1) is None or not start.isdigit():
+        if not (start.isdigit() and (cached / "case.json").is_file()):  # (run_case checks that it fits)
             continue
         globals()["TRAJECTORY_WARM_START"] = start
         rec, info = run_case(name, task_name, "trajectory", None, args.artisynth, runs, steps)
@@ -325,12 +336,14 @@ def _best_start(rows, name, task_name, args, runs: Path, steps, local, one) -> s
     return str(best["N"])
 
 
-def main():
+def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
-    p.add_argument("--models", nargs="*", default=["artisynth", "tongue"])
-    p.add_argument("--tasks", nargs="*", default=list(TASKS))
-    p.add_argument("--N", nargs="*", type=int, default=list(HORIZONS))
+    p.add_argument("--models", nargs="+", default=["artisynth", "tongue"], choices=("artisynth", "tongue"),
+                   action=distinct_option())
+    p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS, action=distinct_option())
+    p.add_argument("--N", nargs="+", type=option_integer(minimum=1), default=None, action=distinct_option(),
+                   help=f"horizon lengths (default {' '.join(map(str, HORIZONS))}; --quick: 1 5)")
     p.add_argument("--no-trajectory", action="store_true", help="leave out whole-movement optimisation")
     p.add_argument("--trajectory-cases", nargs="*", default=None, metavar="MODEL/TASK",
                    help="whole-movement optimisation only for these cases, e.g. artisynth/protrusion (default all)")
@@ -338,7 +351,7 @@ def main():
                    help="start the whole-movement optimisation from the local run (default), the horizon N run, "
                         "or the horizon run with the lowest objective J on this task (best: the optimum can then "
                         "only be at or below every horizon's J on the same map)")
-    p.add_argument("--trajectory-iterations", type=int, default=TRAJECTORY_ITERATIONS,
+    p.add_argument("--trajectory-iterations", type=option_integer(minimum=1), default=TRAJECTORY_ITERATIONS,
                    help=f"SQP iteration limit of the whole-movement optimisation (default {TRAJECTORY_ITERATIONS})")
     p.add_argument("--integrator", choices=("linearised", "implicit"), default="linearised",
                    help="the plant of the local and horizon runs (whole-movement optimisation is always on the "
@@ -346,14 +359,21 @@ def main():
     p.add_argument("--quick", action="store_true", help="30 steps, N ∈ {1, 5}: a smoke run in minutes")
     p.add_argument("--runs", default="out/horizon")
     p.add_argument("--results", default=str(RESULTS))
-    args = p.parse_args()
+    args = p.parse_args(argv)
+    if args.quick and args.N is not None:
+        p.error("--quick runs N = 1 and 5 over 30 steps: drop --N, or drop --quick to choose the horizons")
+    for case in args.trajectory_cases or ():
+        model_name, _, task_name = case.partition("/")
+        if model_name not in args.models or task_name not in args.tasks:
+            p.error(f"--trajectory-cases: {case!r} is not one of this run's cases MODEL/TASK (models "
+                    f"{', '.join(args.models)}; tasks {', '.join(args.tasks)})")
     start = args.trajectory_warm_start
     if start not in ("local", "best") and not (start.isdigit() and int(start) >= 1):
         p.error(f"--trajectory-warm-start: {start!r} is not local, best or a horizon length N ≥ 1")
     globals()["TRAJECTORY_ITERATIONS"] = args.trajectory_iterations  # read by run_case
     globals()["TRAJECTORY_WARM_START"] = args.trajectory_warm_start
     globals()["INTEGRATOR"] = args.integrator
-    steps, Ns = (30, [1, 5]) if args.quick else (None, args.N)
+    steps, Ns = (30, [1, 5]) if args.quick else (None, args.N or list(HORIZONS))
     runs, results = Path(args.runs), Path(args.results)
     rows, failed = [], []
     for name in args.models:
@@ -398,7 +418,10 @@ def main():
                 _save(activation_figure(task_rows, task_records, model_name, task_name),
                       results / f"activations_{name}_{task_name}.png")
         rows += model_rows
-        if model_rows:
+        # the numbers first: a figure that cannot be drawn (no horizon case finished) loses none of them
+        write_json(results / "summary.json", {"cases": _undefined_as_null(rows), "failed": failed})
+        write_atomic(results / "tables.md", tables(rows).encode())
+        if model_rows and any(r["method"] == "horizon" for r in model_rows):
             _save(error_effort_figure(model_rows, model_name), results / f"error_effort_{name}.png")
             _save(compute_figure(model_rows, model_name), results / f"compute_{name}.png")
             shown = _shown_horizon(model_rows)
@@ -406,9 +429,12 @@ def main():
             text, fig = peak_activation_table([(f"{r['task']} / {_label(r)}", r["peak_activation"]) for r in chosen])
             write_atomic(results / f"fig2_{name}.md", text.encode())
             _save(fig, results / f"fig2_{name}.png")
+        elif model_rows:
+            print(f"{name}: no horizon case finished, so no figures (the table and summary.json are written)")
     write_json(results / "summary.json", {"cases": _undefined_as_null(rows), "failed": failed})
     write_atomic(results / "tables.md", tables(rows).encode())
     print(f"wrote {results}")
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ Usage: python studies/paper.py [--artisynth PATH] [--models artisynth tongue] [-
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import warnings
@@ -24,6 +25,7 @@ from pathlib import Path
 
 from hydrostat.output.figures import peak_activation_table, save_run_figures
 from hydrostat.output.io import write_atomic, write_json
+from hydrostat.validate import distinct_option
 from hydrostat.output.run import track
 from hydrostat.fe.step import Simulator
 
@@ -64,16 +66,19 @@ def run_model(name: str, artisynth: str | None, runs: Path, results: Path, anima
     return records
 
 
-def main():
+def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
-    p.add_argument("--models", nargs="*", default=["artisynth", "tongue"])
+    p.add_argument("--models", nargs="+", default=["artisynth", "tongue"], choices=("artisynth", "tongue"),
+                   action=distinct_option())
     p.add_argument("--runs", default="out/paper", help="where the full run directories go")
     p.add_argument("--results", default=str(Path(__file__).resolve().parents[1] / "results" / "paper"))
     p.add_argument("--no-animation", action="store_true")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     results = Path(args.results)
-    summary = {}
+    # the models run now replace their own entries; the others' stay (a run of one model kept only it)
+    old = results / "summary.json"
+    summary = json.loads(old.read_text()) if old.is_file() else {}
     for name in args.models:
         if name == "artisynth" and not args.artisynth:
             print("skipping the ArtiSynth tongue: pass --artisynth PATH or set HYDROSTAT_ARTISYNTH_DIR")
@@ -82,7 +87,7 @@ def main():
         summary[name] = {r.task: {"rms_tip_error_m": r.rms_tip_error, "peak_target_displacement_m":
                                   r.peak_displacement, "peak_activation": r.peak_activation(),
                                   "timings_ms": r.median_timings()} for r in recs}
-    write_json(results / "summary.json", summary)
+        write_json(results / "summary.json", summary)
 
 
 if __name__ == "__main__":

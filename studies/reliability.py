@@ -27,7 +27,8 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from hydrostat.cli import main  # noqa: E402
+from hydrostat.cli import main as cli_main  # noqa: E402
+from hydrostat.output.io import write_atomic  # noqa: E402
 from hydrostat.errors import HydrostatError  # noqa: E402
 
 BAD = ["nan", "inf", "-inf", "-1", "-1e-300", "1e300", "abc", ""]
@@ -38,7 +39,7 @@ def cli(argv) -> tuple[int, str]:
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
-            rc = main(argv)
+            rc = cli_main(argv)
         except SystemExit as e:  # argparse usage errors
             rc = int(e.code or 0)
         except Exception as e:  # noqa: BLE001 - a traceback is what this study counts
@@ -176,11 +177,24 @@ def write(rows, path: Path) -> None:
     bad = sum(c.get("traceback", 0) + c.get("ACCEPTED BAD", 0) for _, _, c in rows)
     lines += ["", f"Failures of the checks (tracebacks or bad values accepted): **{bad}**.", ""]
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines))
+    write_atomic(path, "\n".join(lines).encode())
+
+
+def main(argv=None) -> int:
+    """Run the hostile cases and write the table (``--out``, default results/reliability.md): 1 when a check
+    failed (a traceback or a bad value accepted)."""
+    import argparse
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", type=Path, default=ROOT / "results" / "reliability.md",
+                   help="the Markdown table to write (default: results/reliability.md)")
+    args = p.parse_args(argv)
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    rows = main_study()
+    write(rows, args.out)
+    print(args.out.read_text())
+    return 1 if sum(c.get("traceback", 0) + c.get("ACCEPTED BAD", 0) for _, _, c in rows) else 0
 
 
 if __name__ == "__main__":
-    os.environ.setdefault("MPLBACKEND", "Agg")
-    rows = main_study()
-    write(rows, ROOT / "results" / "reliability.md")
-    print((ROOT / "results" / "reliability.md").read_text())
+    raise SystemExit(main())

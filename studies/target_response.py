@@ -65,11 +65,19 @@ def _run(model, disc, task, points: int, method: str, steps: int, step_matrix: s
 
 
 def run_task(model_name: str, task_name: str, artisynth: str | None, point_counts, steps: int, reps: int,
-             step_matrix: str) -> dict:
+             step_matrix: str, cap: bool = True) -> dict:
+    """``cap``: point counts above the task's target nodes become that count (the defaults, made for the
+    ArtiSynth tongue's 14); without it they are refused (counts a user asked for)."""
     from tqdm import tqdm
+
+    from hydrostat.validate import ParameterError
 
     model, task = model_and_named_task(model_name, task_name, artisynth)
     n_nodes = len(task.nodes)
+    over = [p for p in point_counts if p > n_nodes]
+    if over and not cap:
+        raise ParameterError("--points", over[0], f"an integer ≤ {n_nodes}", f"number of target points: task "
+                             f"{task_name} on {model.name} has {n_nodes} target nodes")
     point_counts = sorted({min(p, n_nodes) for p in point_counts})
     steps = min(steps, int(round(task.duration / StepSettings().h)))
     disc = Discretisation(model)
@@ -130,24 +138,25 @@ def figure(results: list[dict], path: Path) -> None:
 
 
 def main(argv=None) -> list[dict]:
+    from hydrostat import validate as v
+
     p = study_parser(__doc__, TASKS)
-    p.add_argument("--points", nargs="+", type=int, default=[1, 2, 3, 5, 14],
-                   help="numbers of target points (the task's first tip nodes), each ≥ 1")
-    p.add_argument("--steps", type=int, default=40, help="controlled steps per run (≥ 3)")
-    p.add_argument("--reps", type=int, default=3, help="interleaved runs per case (≥ 1)")
+    p.add_argument("--points", nargs="+", type=v.option_integer(minimum=1), default=None, action=v.distinct_option(),
+                   help="numbers of target points (the task's first tip nodes), each ≥ 1 and at most the task's "
+                        "target nodes (default: 1 2 3 5 14, capped at the task's)")
+    p.add_argument("--steps", type=v.option_integer(minimum=3), default=40, help="controlled steps per run (≥ 3)")
+    p.add_argument("--reps", type=v.option_integer(minimum=1), default=3, help="interleaved runs per case (≥ 1)")
     p.add_argument("--step-matrix", default="lagged", choices=("current", "lagged"))
     p.add_argument("--out", type=Path, default=OUT)
     args = p.parse_args(argv)
-    from hydrostat import validate as v
-
-    steps = v.integer("--steps", args.steps, "controlled steps per run", minimum=3)
-    reps = v.integer("--reps", args.reps, "interleaved runs per case", minimum=1)
-    points = [v.integer("--points", x, "number of target points", minimum=1) for x in args.points]
+    steps, reps = args.steps, args.reps
+    points = args.points or [1, 2, 3, 5, 14]
     model = chosen_model(p, args)
     load_start = os.getloadavg()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        results = [run_task(model, t, args.artisynth, points, steps, reps, args.step_matrix) for t in args.tasks]
+        results = [run_task(model, t, args.artisynth, points, steps, reps, args.step_matrix, cap=args.points is None)
+                   for t in args.tasks]
     args.out.mkdir(parents=True, exist_ok=True)
     figure(results, args.out / "target_response.png")
     write_json(args.out / "target_response.json", {"tasks": results, "machine": machine(load_start)})

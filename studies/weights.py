@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
+from hydrostat import validate
 from hydrostat.control.controller import ControllerSettings
 from hydrostat.errors import SimulationError
 from hydrostat.output.figures import MUSCLE_ORDER
@@ -31,7 +32,8 @@ from hydrostat.fe.step import Simulator
 TASKS = ("protrusion", "upward-bending", "left-lateral-bending")
 
 
-def sweep(model_name: str, weights, artisynth: str | None) -> list[dict]:
+def sweep(model_name: str, weights, artisynth: str | None, on_row=None) -> list[dict]:
+    """The runs, a row per task and weight; ``on_row(rows)`` after each (the study writes what has finished)."""
     from problems import get_model_with_exciters, model_spec
     from problems.tasks import TASK_EXCITERS, get_task
 
@@ -53,6 +55,8 @@ def sweep(model_name: str, weights, artisynth: str | None) -> list[dict]:
                            relative_error=rec.rms_tip_error / rec.peak_displacement,
                            peak_activation=rec.peak_activation())
             rows.append(row)
+            if on_row is not None:
+                on_row(rows)
             status = (f"RMS {100 * row['relative_error']:.1f} % of peak" if row["finished"]
                       else f"failed at step {row['failed_at_step']}")
             print(f"{task_name:22s} w_a = {w:<8g} {status}", flush=True)
@@ -112,18 +116,20 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def main():
+def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", default="artisynth", choices=("artisynth", "tongue"))
     p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
-    p.add_argument("--weights", type=float, nargs="*", default=[0.001, 0.01, 0.1, 0.3, 1.0, 3.0])
+    p.add_argument("--weights", type=validate.option_real(minimum=0.0), nargs="+", action=validate.distinct_option(),
+                   default=[0.001, 0.01, 0.1, 0.3, 1.0, 3.0], help="regulariser weights w_a (each ≥ 0, once)")
     p.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results" / "weights"))
-    args = p.parse_args()
+    args = p.parse_args(argv)
     if args.model == "artisynth" and not args.artisynth:
         raise SystemExit("the ArtiSynth tongue needs --artisynth PATH or HYDROSTAT_ARTISYNTH_DIR")
-    rows = sweep(args.model, args.weights, args.artisynth)
     out = Path(args.out)
-    write_json(out / f"{args.model}.json", rows)
+    # every finished run is kept: the JSON is rewritten (atomically) after each, the table and figure at the end
+    rows = sweep(args.model, args.weights, args.artisynth, on_row=lambda rows: write_json(out / f"{args.model}.json",
+                                                                                         rows))
     write_atomic(out / f"{args.model}.md", (f"# Regulariser sweep, {args.model} tongue\n\n"
                                             + markdown(rows) + "\n").encode())
     out.mkdir(parents=True, exist_ok=True)

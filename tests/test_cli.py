@@ -195,3 +195,21 @@ def test_live_runs_a_scripted_drag_without_a_window_and_refuses_what_it_cannot_d
     assert main(["live", "--model", "beam", "--frames", "1", "--save", str(tmp_path / "x.gif")]) == 2
     assert ".png, .pdf or .svg" in capsys.readouterr().err
     assert main(["live", "--model", "beam", "--frames", "0"]) == 2
+
+
+def test_sweep_runs_a_studys_own_main_with_its_options(tmp_path, monkeypatch, capsys):
+    """``hydrostat sweep NAME …`` calls the study's own main(argv): its exit status, or 0 for a study that
+    returns its results; a study without a main of its own (one that imports hydrostat.cli's) is refused,
+    not run as another command."""
+    from hydrostat.cli import main as cli
+
+    studies = tmp_path / "studies"
+    studies.mkdir()
+    (studies / "returns_rows.py").write_text("def main(argv=None):\n    return [{'argv': argv}]\n")
+    (studies / "exits_three.py").write_text("def main(argv=None):\n    return 3 if argv == ['--x'] else 0\n")
+    (studies / "borrowed.py").write_text("from hydrostat.cli import main\n")
+    monkeypatch.chdir(tmp_path)
+    assert cli(["sweep", "returns_rows", "--quick"]) == 0
+    assert cli(["sweep", "exits_three", "--x"]) == 3
+    assert cli(["sweep", "borrowed", "show", "beam"]) == 2
+    assert "has no main(argv) of its own" in capsys.readouterr().err

@@ -75,3 +75,27 @@ def test_environment_integer_names_the_variable(monkeypatch):
         monkeypatch.setenv("HYDROSTAT_PROBE", bad)
         with pytest.raises(v.ParameterError, match=r"\$HYDROSTAT_PROBE"):
             v.environment_integer("HYDROSTAT_PROBE", minimum=1)
+
+
+def test_option_types_refuse_meaningless_values_by_option_name(capsys):
+    """The studies' options: argparse names the option and exits with 2 for a value out of range, not an
+    integer, not finite, given twice, or an empty list."""
+    import argparse
+
+    from hydrostat.validate import distinct_option, option_integer, option_real
+
+    p = argparse.ArgumentParser(prog="study")
+    p.add_argument("--steps", type=option_integer(minimum=1))
+    p.add_argument("--weights", type=option_real(minimum=0.0), nargs="+", action=distinct_option())
+    p.add_argument("--tol", type=option_real(minimum=0.0, strict_minimum=True))
+    args = p.parse_args(["--steps", "3", "--weights", "0", "0.5", "--tol", "1e-6"])
+    assert (args.steps, args.weights, args.tol) == (3, [0.0, 0.5], 1e-6)
+    for argv, message in ((["--steps", "0"], "argument --steps: '0': must be an integer ≥ 1"),
+                          (["--steps", "2.5"], "argument --steps: '2.5': must be an integer"),
+                          (["--weights", "nan"], "argument --weights: 'nan': must be a finite number ≥ 0"),
+                          (["--weights", "-1"], "argument --weights: '-1': must be a finite number ≥ 0"),
+                          (["--weights", "1", "1.0"], "argument --weights: 1.0 is given twice"),
+                          (["--tol", "0"], "argument --tol: '0': must be a finite number > 0")):
+        with pytest.raises(SystemExit) as e:
+            p.parse_args(argv)
+        assert e.value.code == 2 and message in capsys.readouterr().err

@@ -15,3 +15,36 @@ def test_unknown_trajectory_warm_start_is_refused_by_name(start, tmp_path):
     assert res.returncode == 2
     assert "--trajectory-warm-start" in res.stderr and repr(start) in res.stderr
     assert not (tmp_path / "results").exists()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--N", "0"], "argument --N: '0': must be an integer ≥ 1"),
+    (["--N"], "argument --N: expected at least one argument"),
+    (["--N", "5", "5"], "argument --N: 5 is given twice"),
+    (["--quick", "--N", "2"], "--quick runs N = 1 and 5 over 30 steps: drop --N"),
+    (["--tasks", "protrusionn"], "argument --tasks: invalid choice: 'protrusionn'"),
+    (["--models", "tongue", "--trajectory-cases", "tongue/protusion"],
+     "--trajectory-cases: 'tongue/protusion' is not one of this run's cases"),
+    (["--trajectory-iterations", "0"], "argument --trajectory-iterations: '0': must be an integer ≥ 1")])
+def test_meaningless_options_are_refused_before_any_case_runs(argv, message, tmp_path):
+    res = subprocess.run([sys.executable, str(SCRIPT), *argv, "--runs", str(tmp_path), "--results",
+                          str(tmp_path / "results")], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and message in res.stderr, res.stderr
+    assert not (tmp_path / "results").exists()
+
+
+def test_a_quick_run_is_cached_apart_from_a_whole_one(tmp_path):
+    """A 30-step run has its own folder and is reused only as that: a whole run's record in the cache was
+    scored beside 30-step ones (J 1.76 against 0.048); case.json says what the run was made with."""
+    import importlib.util
+    import json
+
+    spec = importlib.util.spec_from_file_location("horizon_study", SCRIPT)
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    rec, info = study.run_case("tongue", "protrusion", "local", None, None, tmp_path, steps=3)
+    run = tmp_path / "tongue" / "protrusion" / "local_3steps"
+    assert rec.n_steps == 3 and json.loads((run / "case.json").read_text())["made_with"] == {"steps": 3}
+    assert study._finished(run, 3, {"steps": 3}) is not None
+    assert study._finished(run, 4, {"steps": 4}) is None  # another length is not this run
+    assert not (tmp_path / "tongue" / "protrusion" / "local").exists()

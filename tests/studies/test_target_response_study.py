@@ -1,5 +1,6 @@
 """studies/target_response.py on the beam: it writes what its README reads, and compares two runs that differ."""
 import json
+import re
 
 import pytest
 
@@ -37,8 +38,22 @@ def test_the_methods_are_compared_on_runs_that_move_and_agree(beam_run):
         assert 0 <= d["activation_max"] < 1e-6 * d["activation_peak"]
 
 
-def test_bad_counts_are_refused_by_name():
+@pytest.mark.parametrize("argv, message", [
+    (["--points", "0"], r"argument --points: '0': must be an integer ≥ 1"),
+    (["--points", "2", "2"], r"argument --points: 2 is given twice"),
+    (["--steps", "2"], r"argument --steps: '2': must be an integer ≥ 3"),
+    (["--reps", "x"], r"argument --reps: 'x': must be an integer"),
+    (["--tasks", "protrusion", "protrusion"], r"argument --tasks: 'protrusion' is given twice")])
+def test_bad_counts_are_refused_by_name(argv, message, capsys):
+    with pytest.raises(SystemExit) as e:
+        load_study("target_response").main(["--model", "beam"] + argv)
+    assert e.value.code == 2 and re.search(message, capsys.readouterr().err)
+
+
+def test_more_points_than_the_task_has_are_refused_when_asked_for():
+    """A count a user gives above the task's target nodes is refused (it was capped silently); the
+    defaults, made for the ArtiSynth tongue's 14 tip nodes, are capped on a smaller task."""
     from hydrostat.validate import ParameterError
 
-    with pytest.raises(ParameterError, match="--points"):
-        load_study("target_response").main(["--model", "beam", "--points", "0"])
+    with pytest.raises(ParameterError, match=r"--points = 999 .* task protrusion on beam has \d+ target nodes"):
+        load_study("target_response").run_task("beam", "protrusion", None, [1, 999], 3, 1, "current", cap=False)
