@@ -28,6 +28,7 @@ import numpy as np
 
 from hydrostat.output.io import write_json
 from hydrostat.output.provenance import machine
+from hydrostat.validate import option_integer
 from hydrostat.fe.step import Simulator, StepSettings
 from hydrostat.control.timing import factorisation_ms, growth_exponents
 from problems.beam import beam
@@ -108,14 +109,13 @@ def growth(small: dict, large: dict) -> dict:
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--steps", type=int, default=20)
-    p.add_argument("--repeats", type=int, default=3, help="runs of each mesh, going round the meshes")
+    p.add_argument("--steps", type=option_integer(minimum=1), default=20)
+    p.add_argument("--repeats", type=option_integer(minimum=1), default=3,
+                   help="runs of each mesh, going round the meshes")
     p.add_argument("--linear-solver", default="auto")
     p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
     p.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results" / "bench_forward.json"))
     args = p.parse_args(argv)
-    if args.repeats < 1:
-        p.error(f"--repeats must be at least 1, got {args.repeats}")
     load_start = os.getloadavg()
     cases = [("beam", lambda: beam_case((12, 8, 8))), ("beam-refined", lambda: beam_case((24, 16, 16)))]
     if args.artisynth:

@@ -41,6 +41,7 @@ from hydrostat.control.qp import QP_SOLVERS, _OPTIONS, _silenced_stdout
 from hydrostat.fe.step import Simulator
 from hydrostat.output.io import write_json
 from hydrostat.output.provenance import machine
+from hydrostat.validate import distinct_option, option_integer
 
 
 def _setup(name, artisynth):
@@ -160,9 +161,11 @@ def formulations(name, artisynth, N, repeats=5) -> dict:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
-    p.add_argument("--models", nargs="*", default=["artisynth", "tongue"])
-    p.add_argument("--steps", type=int, default=30)
-    p.add_argument("--N", nargs="*", type=int, default=[1, 2, 5, 10, 20])
+    p.add_argument("--models", nargs="+", default=["artisynth", "tongue"], choices=("artisynth", "tongue"),
+                   action=distinct_option())
+    p.add_argument("--steps", type=option_integer(minimum=1), default=30)
+    p.add_argument("--N", nargs="+", type=option_integer(minimum=1), default=[1, 2, 5, 10, 20],
+                   action=distinct_option(), help="horizons to time (steps, each ≥ 1)")
     p.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results" / "bench_horizon.json"))
     args = p.parse_args(argv)
     rows, forms = [], []

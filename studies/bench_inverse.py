@@ -65,6 +65,7 @@ import numpy as np
 
 from hydrostat.output.io import write_json
 from hydrostat.output.provenance import machine
+from hydrostat.validate import distinct_option, option_integer
 from hydrostat.output.run import replay, track
 from hydrostat.fe.linsolve import PardisoCholesky, make_solver
 from hydrostat.fe.step import Simulator, StepSettings
@@ -228,12 +229,15 @@ def markdown_table(data: dict) -> str:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
-    p.add_argument("--models", nargs="*", default=["artisynth", "artisynth-refined", "tongue"])
-    p.add_argument("--refined-steps", type=int, default=30, help="steps of the refined tongue's runs")
+    p.add_argument("--models", nargs="+", default=["artisynth", "artisynth-refined", "tongue"],
+                   choices=("artisynth", "artisynth-refined", "tongue"), action=distinct_option())
+    p.add_argument("--refined-steps", type=option_integer(minimum=1), default=30,
+                   help="steps of the refined tongue's runs")
     p.add_argument("--step-matrices", nargs="+", default=["current", "lagged"], choices=["current", "lagged"],
+                   action=distinct_option(),
                    help="StepSettings.step_matrix of the runs (lagged: the previous step's matrix, "
                         "factorised on a second thread; results/lagged_step/)")
-    p.add_argument("--repeats", type=int, default=3,
+    p.add_argument("--repeats", type=option_integer(minimum=1), default=3,
                    help="runs of each case, going round the models and step matrices; a row holds the medians over them")
     p.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results" / "bench_inverse.json"))
     p.add_argument("--table", action="store_true",
@@ -244,8 +248,6 @@ def main(argv=None):
 
         print(markdown_table(json.loads(Path(args.out).read_text())))
         return
-    if args.repeats < 1:
-        p.error(f"--repeats must be at least 1, got {args.repeats}")
     load_start = os.getloadavg()
     rows = []
     if not args.artisynth and any(name.startswith("artisynth") for name in args.models):

@@ -32,6 +32,7 @@ import numpy as np
 
 from hydrostat.fe import jit, kernels
 from hydrostat.fe.assembly import Discretisation, _Kernel
+from hydrostat.validate import option_integer
 from problems import get_model
 from problems.artisynth import ENV_VAR
 
@@ -136,7 +137,7 @@ def callgrind_counts(model, x, tmp: Path, cflags_extra=("-mno-avx512f",)) -> dic
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--calls", type=int, default=30)
+    p.add_argument("--calls", type=option_integer(minimum=1), default=30, help="kernel calls timed per variant")
     p.add_argument("--callgrind", action="store_true")
     args = p.parse_args(argv)
     names = ["tongue"] + ([f"artisynth:{os.environ[ENV_VAR]}"] if os.environ.get(ENV_VAR) else [])

@@ -26,6 +26,7 @@ from hydrostat.control.trajectory import TrajectorySettings
 from hydrostat.fe.step import Simulator
 from hydrostat.output.io import write_json
 from hydrostat.output.optimise import optimise
+from hydrostat.validate import distinct_option, option_integer, option_real
 
 
 def run(name, artisynth, grid, max_iter, tol, out: Path | None, decrease_tol: float = 0.0) -> dict:
@@ -88,11 +89,12 @@ def convergence_figure(cases: list[dict]):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
-    p.add_argument("--models", nargs="*", default=["artisynth", "tongue"])
-    p.add_argument("--grid", type=float, default=0.05)
-    p.add_argument("--max-iter", type=int, default=30)
-    p.add_argument("--tol", type=float, default=1e-4)
-    p.add_argument("--decrease-tol", type=float, default=1e-4,
+    p.add_argument("--models", nargs="+", default=["artisynth", "tongue"], choices=("artisynth", "tongue"),
+                   action=distinct_option())
+    p.add_argument("--grid", type=option_real(minimum=0.0, strict_minimum=True), default=0.05)
+    p.add_argument("--max-iter", type=option_integer(minimum=1), default=30)
+    p.add_argument("--tol", type=option_real(minimum=0.0, strict_minimum=True), default=1e-4)
+    p.add_argument("--decrease-tol", type=option_real(minimum=0.0), default=1e-4,
                    help="stop when the SQP's QP model predicts a decrease ≤ this × J (0: projected gradient only)")
     p.add_argument("--runs", default="out/bench_trajectory")
     p.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results" / "bench_trajectory.json"))

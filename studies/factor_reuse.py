@@ -55,6 +55,7 @@ import scipy.sparse as sp
 from hydrostat.errors import HydrostatError
 from hydrostat.fe.linsolve import make_solver
 from hydrostat.output.provenance import machine
+from hydrostat.validate import distinct_option, option_integer, option_real
 
 TASKS = ("protrusion", "upward-bending", "left-lateral-bending")
 AGES = (1, 2, 5, 10)
@@ -776,15 +777,17 @@ def _running_median(values, width: int = 5) -> np.ndarray:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
-    p.add_argument("--models", nargs="*", default=["artisynth", "tongue"],
-                   help="artisynth, tongue, or artisynth-refined (the ArtiSynth tongue with every hex split into 8)")
-    p.add_argument("--tasks", nargs="*", default=list(TASKS))
-    p.add_argument("--ages", nargs="*", type=int, default=list(AGES))
-    p.add_argument("--steps", type=int, default=None, help="steps per task (default: the whole task)")
-    p.add_argument("--detail-every", type=int, default=10,
+    p.add_argument("--models", nargs="+", default=["artisynth", "tongue"], action=distinct_option(),
+                   choices=("artisynth", "tongue", "artisynth-refined"), help="artisynth, tongue, or artisynth-refined (the ArtiSynth tongue with every hex split into 8)")
+    p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS, action=distinct_option())
+    p.add_argument("--ages", nargs="+", type=option_integer(minimum=1), default=list(AGES), action=distinct_option(),
+                   help="steps a factorisation is kept before it is renewed (each ≥ 1)")
+    p.add_argument("--steps", type=option_integer(minimum=1), default=None,
+                   help="steps per task (default: the whole task)")
+    p.add_argument("--detail-every", type=option_integer(minimum=1), default=10,
                    help="every so many steps: H or G stale alone, CG on the regularised P")
     p.add_argument("--no-timing", action="store_true", help="skip the interleaved wall-time measurement")
-    p.add_argument("--response-tolerance", type=float, default=None,
+    p.add_argument("--response-tolerance", type=option_real(minimum=0.0, strict_minimum=True), default=None,
                    help="time the m + 1 columns as the controller takes them: fresh unrefined against FGMRES "
                         "to this backward error (default: both refined to 1e-14)")
     p.add_argument("--out", default=str(RESULTS))

@@ -245,19 +245,28 @@ def main(argv=None) -> dict:
 
     parser = study_parser(__doc__, (DRAG_TASK,))
     parser.add_argument("--radius", type=float, default=5.0, help="the circle's radius, mm")
-    parser.add_argument("--period", type=float, default=2.0, help="seconds once round the circle")
+    parser.add_argument("--period", type=float, default=None, help="seconds once round the circle (default 2)")
     parser.add_argument("--wa", type=float, default=None,
                         help="weight of the L2 regulariser (default: the one-point default, "
                         "problems.tasks.one_point_controller_defaults)")
-    parser.add_argument("--velocity-window", type=float, default=100.0,
+    parser.add_argument("--velocity-window", type=float, default=None,
                         help="ms of simulated time the target velocity is estimated over (the runs with it; at "
-                        "least two steps, 20 ms)")
+                        "least two steps, 20 ms; default 100)")
     parser.add_argument("--out", type=Path, default=OUT)
     parser.add_argument("--speed-table", action="store_true",
                         help="instead: scheduled drags of circles of period 0.1–2 s with no, a 100 ms and a 50 ms "
                         "velocity window, moved at every step and as a 60 Hz mouse on a 0.1 mm grid; writes "
                         "speed_table.json and prints the table")
     args = parser.parse_args(argv)
+    if args.speed_table:
+        # the table sets its own periods, windows and regulariser: an option it would ignore is refused
+        given = [o for o, value in (("--period", args.period), ("--velocity-window", args.velocity_window),
+                                    ("--wa", args.wa)) if value is not None]
+        if given:
+            parser.error(f"--speed-table sets its own periods, velocity windows and regulariser: drop {given[0]} "
+                         "(only --radius and the model apply to it)")
+    args.period = 2.0 if args.period is None else args.period
+    args.velocity_window = 100.0 if args.velocity_window is None else args.velocity_window
     window = real("--velocity-window", args.velocity_window, "ms of simulated time, at least two steps",
                   minimum=2e3 * StepSettings().h, maximum=10_000.0) * 1e-3
     w_a = None if args.wa is None else real("--wa", args.wa, "weight of the L2 regulariser", minimum=0.0,

@@ -4,9 +4,10 @@ Writes ``results/models/<model>.md`` (counts: nodes, hexes, DOF, constraints,
 fixed nodes, per muscle group fascicles, segments and F_max) and
 ``results/models/<model>.png`` (front, back and mid-sagittal views) for the
 beam, the built-in tongue and the ArtiSynth tongue, so that a reader can check
-at a glance that a model is what it should be. A model that is not available
-(the built-in tongue in a version without it, the ArtiSynth data without a
-path) is skipped with a message.
+at a glance that a model is what it should be. The ArtiSynth tongue without a
+data path is skipped with a message; a model that fails to load (a data path
+that is wrong or broken) is reported on stderr, the others are still drawn,
+and the exit status is 1.
 
 Usage: python studies/models.py [--artisynth PATH] [--out results/models]
 (PATH defaults to $HYDROSTAT_ARTISYNTH_DIR.)
@@ -43,17 +44,19 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=str(Path(__file__).resolve().parent.parent / "results" / "models"))
     args = p.parse_args(argv)
     out = Path(args.out)
+    failed = []
     for stem, make in models(args.artisynth):
         try:
             model = make()
         except ModelError as e:
-            print(f"skip {stem}: {e}")
+            print(f"error: {stem}: {e}", file=sys.stderr)
+            failed.append(stem)
             continue
         md = summary_markdown(model)
         write_atomic(out / f"{stem}.md", md.encode())
         save_model_figure(model, out / f"{stem}.png")
         print(f"wrote {out / stem}.md and .png ({model.mesh.n_elements} hexes, {model.n_dof} DOF)")
-    return 0
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

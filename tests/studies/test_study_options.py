@@ -1,0 +1,52 @@
+"""Every benchmark's and study's command line refuses, before any work, a value that would run nothing, run a
+case twice or be ignored; argparse names the option and exits with status 2."""
+import re
+
+import pytest
+
+from conftest import load_study
+
+REFUSED = [
+    ("factor_reuse", ["--ages", "0"], r"--ages.*'0': must be an integer ≥ 1"),
+    ("factor_reuse", ["--ages", "1", "1"], r"--ages: 1 is given twice"),
+    ("factor_reuse", ["--steps", "0"], r"--steps.*must be an integer ≥ 1"),
+    ("factor_reuse", ["--detail-every", "0"], r"--detail-every.*must be an integer ≥ 1"),
+    ("factor_reuse", ["--response-tolerance", "0"], r"--response-tolerance.*'0'"),
+    ("factor_reuse", ["--tasks", "swallow"], r"invalid choice: 'swallow'"),
+    ("factor_reuse", ["--models", "brain"], r"invalid choice: 'brain'"),
+    ("bench_forward", ["--steps", "0"], r"--steps.*must be an integer ≥ 1"),
+    ("bench_forward", ["--repeats", "-1"], r"--repeats.*must be an integer ≥ 1"),
+    ("bench_inverse", ["--repeats", "0"], r"--repeats.*must be an integer ≥ 1"),
+    ("bench_inverse", ["--refined-steps", "x"], r"--refined-steps.*'x'"),
+    ("bench_inverse", ["--models", "tongue", "tongue"], r"'tongue' is given twice"),
+    ("bench_inverse", ["--models", "beam"], r"invalid choice: 'beam'"),
+    ("bench_horizon", ["--steps", "0"], r"--steps.*must be an integer ≥ 1"),
+    ("bench_horizon", ["--N", "5", "5"], r"--N: 5 is given twice"),
+    ("bench_horizon", ["--N", "0"], r"--N.*must be an integer ≥ 1"),
+    ("bench_trajectory", ["--grid", "0"], r"--grid.*'0'"),
+    ("bench_trajectory", ["--grid", "nan"], r"--grid.*'nan'"),
+    ("bench_trajectory", ["--max-iter", "0"], r"--max-iter.*must be an integer ≥ 1"),
+    ("bench_trajectory", ["--tol=-1e-4"], r"--tol.*'-1e-4'"),
+    ("bench_trajectory", ["--decrease-tol", "-1"], r"--decrease-tol.*'-1'"),
+    ("bench_kernel", ["--calls", "0"], r"--calls.*must be an integer ≥ 1"),
+    ("live_drag", ["--model", "tongue", "--speed-table", "--period", "1"], r"--speed-table.*drop --period"),
+    ("live_drag", ["--model", "tongue", "--speed-table", "--wa", "1e-3"], r"--speed-table.*drop --wa"),
+    ("live_drag", ["--model", "tongue", "--speed-table", "--velocity-window", "50"],
+     r"--speed-table.*drop --velocity-window"),
+]
+
+
+@pytest.mark.parametrize("script, argv, message", REFUSED, ids=[f"{s}{' '.join(a)}" for s, a, _ in REFUSED])
+def test_a_bad_option_is_refused_by_name_before_any_work(script, argv, message, capsys):
+    with pytest.raises(SystemExit) as e:
+        load_study(script).main(argv)
+    assert e.value.code == 2
+    assert re.search(message, capsys.readouterr().err)
+
+
+def test_models_sheet_reports_a_broken_data_path_and_still_draws_the_others(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    status = load_study("models").main(["--artisynth", str(tmp_path / "absent"), "--out", str(tmp_path / "out")])
+    assert status == 1
+    assert "error: artisynth:" in capsys.readouterr().err
+    assert {p.name for p in (tmp_path / "out").iterdir()} == {"beam.md", "beam.png", "tongue.md", "tongue.png"}
