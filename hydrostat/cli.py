@@ -224,8 +224,6 @@ def cmd_track(args) -> int:
 
     from problems.tasks import controller_defaults
 
-    from . import validate as v
-
     chosen = {"w_m": _opt_real("--wm", args.wm, "weight of the motion-target term (0 would track nothing)",
                                minimum=0.0, strict_minimum=True, maximum=1e12),
               "w_a": _opt_real("--wa", args.wa, "weight of the L2 activation regulariser", minimum=0.0, maximum=1e12)}

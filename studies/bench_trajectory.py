@@ -24,7 +24,7 @@ from pathlib import Path
 from hydrostat.control.controller import ControllerSettings
 from hydrostat.control.trajectory import TrajectorySettings
 from hydrostat.fe.step import Simulator
-from hydrostat.output.io import write_json
+from hydrostat.output.io import save_figure, write_json
 from hydrostat.output.optimise import optimise
 from hydrostat.validate import distinct_option, option_integer, option_real
 
@@ -104,7 +104,7 @@ def main(argv=None):
     if args.plot_only:
         import json
 
-        convergence_figure(json.loads(out.read_text())["cases"]).savefig(out.with_suffix(".png"), dpi=100)
+        save_figure(convergence_figure(json.loads(out.read_text())["cases"]), out.with_suffix(".png"), dpi=100)
         return
     load_start = os.getloadavg()
     rows = []
@@ -122,7 +122,7 @@ def main(argv=None):
                                  "load_average_1_5_15_min": {"start": load_start, "end": os.getloadavg()},
                                  "note": "shared machine; wall times include the local warm-start run"}})
     if rows:
-        convergence_figure(rows).savefig(out.with_suffix(".png"), dpi=100)
+        save_figure(convergence_figure(rows), out.with_suffix(".png"), dpi=100)
 
 
 if __name__ == "__main__":

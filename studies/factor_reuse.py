@@ -54,6 +54,7 @@ import scipy.sparse as sp
 
 from hydrostat.errors import HydrostatError
 from hydrostat.fe.linsolve import make_solver
+from hydrostat.output.io import save_figure
 from hydrostat.output.provenance import machine
 from hydrostat.validate import distinct_option, option_integer, option_real
 
@@ -332,7 +333,7 @@ def step_measurements(ls, a: np.ndarray, history: FactorHistory, ages, detail: b
     b1 = ls.rhs0 + ls.rhs_activation @ a
     Xf = fresh.solve(B)
     f12 = 1 + fresh.refinements
-    x1 = fresh.solve(b1)
+    fresh.solve(b1)  # counted only: how many refinements one column takes
     f1 = 1 + fresh.refinements
     # the floor of the comparison: the fresh answer refined once more (both at backward error ≤ 1e-14)
     Xf2 = Xf + fresh.solve(B - A @ Xf, refine=False)
@@ -764,7 +765,7 @@ def figure(cases: list[dict], path: Path) -> None:
         Line2D([], [], color="grey", ls=":", label="one column")]
     fig.legend(handles=handles, loc="outside lower center", ncol=min(len(handles), 4 if len(tasks) > 1 else 3),
                fontsize=8)
-    fig.savefig(path)
+    save_figure(fig, path, dpi="figure")
 
 
 def _running_median(values, width: int = 5) -> np.ndarray:

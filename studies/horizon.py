@@ -52,7 +52,7 @@ from hydrostat.errors import HydrostatError
 from hydrostat.fe.step import Simulator, StepSettings
 from hydrostat.output import compare
 from hydrostat.output.figures import peak_activation_table
-from hydrostat.output.io import write_atomic, write_json
+from hydrostat.output.io import save_figure, write_atomic, write_json
 from hydrostat.output.plot import group_colour
 from hydrostat.output.run import RunRecord, track
 from hydrostat.validate import distinct_option, option_integer
@@ -291,11 +291,7 @@ def _undefined_as_null(obj):
 
 
 def _save(fig: Figure, path: Path):
-    import io
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    write_atomic(path, buf.getvalue())
+    save_figure(fig, path, dpi=110)
 
 
 def tables(rows) -> str:

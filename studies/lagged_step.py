@@ -37,7 +37,7 @@ from hydrostat.control.controller import TrackingController
 from hydrostat.control.timing import PHASES
 from hydrostat.fe.assembly import Discretisation
 from hydrostat.fe.step import Simulator, State, StepSettings
-from hydrostat.output.io import write_json
+from hydrostat.output.io import save_figure, write_json
 from hydrostat.output.provenance import machine
 from problems import chosen_model, study_parser
 
@@ -124,7 +124,7 @@ def run_task(model_name: str, task_name: str, artisynth: str | None, steps: int,
     lag_points, own_points = _norms(p_lag - p_cur), _norms(p_cur - p_ref)
     return {
         "model": model.name, "task": task_name, "steps": steps, "hexes": int(disc.n_elements), "dof": int(disc.n),
-        "activations": int(disc.m), "reps": reps, "phases_ms": phases,
+        "exciters": int(disc.m), "reps": reps, "phases_ms": phases,
         "speed_up": phases["current"]["total"] / phases["lagged"]["total"],
         "lagged_steps": lag["lagged_steps"],
         "controlled": {
@@ -167,7 +167,8 @@ def figure(results: list[dict], path: Path) -> None:
         ax.semilogy(t, s["lag"], label="lagged − current, open loop", color="C0")
         ax.semilogy(t, s["controlled"], label="lagged − current, controlled", color="C0", ls="--")
         ax.semilogy(t, s["tracking"], label="tracking error (current)", color="0.6", ls=":")
-        ax.set_title(f"{r['task']} ({r['activations']} exciters)")
+        # the exciter count was written under "activations" and overwritten by the activation norms before
+        ax.set_title(r["task"] + (f" ({r['exciters']} exciters)" if "exciters" in r else ""))
         ax.set_xlabel("t (s)")
         ax.set_ylabel("max over target points (m)")
         if j == 0:
@@ -186,8 +187,7 @@ def figure(results: list[dict], path: Path) -> None:
             ax.legend(fontsize=7, loc="upper right", ncol=3)
     fig.suptitle(f"Lagged step matrix on {results[0]['model']} ({results[0]['hexes']} hexes)")
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    save_figure(fig, path, dpi=90)
 
 
 def main(argv=None) -> list[dict]:

@@ -45,7 +45,7 @@ import numpy as np
 
 from hydrostat.control.live import PacedRun, pacing_summary
 from hydrostat.fe.step import StepSettings
-from hydrostat.output.io import write_json
+from hydrostat.output.io import save_figure, write_json
 from hydrostat.output.provenance import machine
 from problems import chosen_model, study_parser
 from problems.tasks import DRAG_TASK, drag_controller, drag_path, drag_setup, one_point_controller_defaults
@@ -232,8 +232,7 @@ def figure(result: dict, path: Path, rest: np.ndarray, h: float) -> None:
                  f"{result['activations']} activations, {result['response']} response, lagged step matrix)", fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    save_figure(fig, path, dpi=90)
 
 
 def main(argv=None) -> dict:

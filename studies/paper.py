@@ -24,7 +24,7 @@ import warnings
 from pathlib import Path
 
 from hydrostat.output.figures import peak_activation_table, save_run_figures
-from hydrostat.output.io import write_atomic, write_json
+from hydrostat.output.io import save_figure, write_atomic, write_json
 from hydrostat.validate import distinct_option
 from hydrostat.output.run import track
 from hydrostat.fe.step import Simulator
@@ -62,7 +62,7 @@ def run_model(name: str, artisynth: str | None, runs: Path, results: Path, anima
     text, fig = peak_activation_table(records)
     title = {"artisynth": "the ArtiSynth tongue", "tongue": "the built-in tongue"}.get(name, name)
     write_atomic(results / f"fig2_{name}.md", (f"# Peak activations (%), {title}\n\n" + text + "\n").encode())
-    fig.savefig(results / f"fig2_{name}.png", dpi=150)
+    save_figure(fig, results / f"fig2_{name}.png", dpi=150)
     return records
 
 

@@ -31,7 +31,7 @@ if str(ROOT) not in sys.path:  # the workers import problems.cases from the proj
 import numpy as np  # noqa: E402
 from scipy.stats import spearmanr  # noqa: E402
 
-from hydrostat.output.io import write_atomic, write_json  # noqa: E402
+from hydrostat.output.io import save_figure, write_atomic, write_json  # noqa: E402
 from hydrostat.sweep import failures, run_sweep  # noqa: E402
 from problems.cases import pin_data  # noqa: E402
 
@@ -78,11 +78,17 @@ def main(argv=None):
     mean_force = 22.0  # N, mean bilateral group force of SPEC §1 (11 groups, 310.5 N / 11 ≈ 28); effort scale only
     cases, rcases, scases, hemi = [], [], [], []
     unilateral = _unilateral_names(model) if "lesions" in only else []
+    def criteria_case(t, c):
+        return {**base, "task": t, "study": "criteria", "criterion": c,
+                "solver": "ipopt" if c == "cubic" else "qpoases", "terms": criteria_terms(c, mean_force)}
+
     for t in tasks:
         if "criteria" in only:
-            for c in CRITERIA:
-                cases.append({**base, "task": t, "study": "criteria", "criterion": c,
-                              "solver": "ipopt" if c == "cubic" else "qpoases", "terms": criteria_terms(c, mean_force)})
+            cases += [criteria_case(t, c) for c in CRITERIA]
+        elif "lesions" in only:
+            # the lesions' intact reference: the same case as the criteria study's L2 one (its cached record
+            # when that study ran before), never whatever criteria.json the folder holds
+            cases.append(criteria_case(t, "L2"))
         if "ranges" in only:
             rcases.append({**base, "task": t, "study": "ranges", "terms": criteria_terms("L2", mean_force),
                            "every": 5, "epsilons": [0.01, 0.05]})
@@ -146,7 +152,7 @@ def report(out: Path, model: str, tasks, quick: bool, recs, rrecs, hrecs, srecs,
         write_json(out / "criteria.json", {**meta, "cases": crit, "spearman_peak_activation": _spearman(crit, tasks),
                                            "minmax": {"weight": MINMAX_W, "regularisation": MINMAX_EPS}})
     if "lesions" in only:
-        crit = (_load(out / "criteria.json") or {}).get("cases", [])
+        crit = [{**_row(r), "criterion": r["config"]["criterion"]} for r in ok if r["config"]["study"] == "criteria"]
         les = [{**_row(r), "removed": r["config"]["removed"]} for r in ok if r["config"]["study"] == "lesions"]
         intact = {c["task"]: c["rms_tip_error_m"] for c in crit if c["criterion"] == "L2"}
         uni = {x["task"]: x["rms_tip_error_m"] for x in les if x["removed"] == "none (unilateral)"}
@@ -302,8 +308,7 @@ def figures(out: Path, dpi: int = 90):
     import matplotlib.pyplot as plt
 
     def save(fig, name):
-        fig.savefig(out / name, dpi=dpi, bbox_inches="tight")
-        plt.close(fig)
+        save_figure(fig, out / name, dpi=dpi, bbox_inches="tight")
 
     crit = _load(out / "criteria.json")
     if crit and crit["cases"]:

@@ -25,8 +25,6 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import numpy as np  # noqa: E402
-
 from hydrostat.cli import main as cli_main  # noqa: E402
 from hydrostat.output.io import write_atomic  # noqa: E402
 from hydrostat.errors import HydrostatError  # noqa: E402

@@ -33,7 +33,7 @@ from hydrostat.control.targets import Targets
 from hydrostat.control.timing import PHASES
 from hydrostat.fe.assembly import Discretisation
 from hydrostat.fe.step import Simulator, StepSettings
-from hydrostat.output.io import write_json
+from hydrostat.output.io import save_figure, write_json
 from hydrostat.output.provenance import machine
 from problems import chosen_model, model_and_named_task, study_parser
 
@@ -133,8 +133,7 @@ def figure(results: list[dict], path: Path) -> None:
     fig.suptitle(f"Target response: direct (m + 1 columns) against adjoint (k + 1, then the step) on "
                  f"{results[0]['model']} ({results[0]['hexes']} hexes)", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    save_figure(fig, path, dpi=90)
 
 
 def main(argv=None) -> list[dict]:

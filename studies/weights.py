@@ -25,7 +25,7 @@ from hydrostat import validate
 from hydrostat.control.controller import ControllerSettings
 from hydrostat.errors import SimulationError
 from hydrostat.output.figures import MUSCLE_ORDER
-from hydrostat.output.io import write_atomic, write_json
+from hydrostat.output.io import save_figure, write_atomic, write_json
 from hydrostat.output.run import track
 from hydrostat.fe.step import Simulator
 
@@ -133,7 +133,7 @@ def main(argv=None):
     write_atomic(out / f"{args.model}.md", (f"# Regulariser sweep, {args.model} tongue\n\n"
                                             + markdown(rows) + "\n").encode())
     out.mkdir(parents=True, exist_ok=True)
-    figure(rows, args.model).savefig(out / f"{args.model}.png", dpi=130)
+    save_figure(figure(rows, args.model), out / f"{args.model}.png", dpi=130)
     print(f"wrote {out}")
 
 

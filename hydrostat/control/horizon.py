@@ -54,7 +54,7 @@ import scipy.sparse as sp
 from .. import validate
 from ..errors import HydrostatError
 from ..fe.step import Simulator
-from .controller import ControllerSettings, ControlStep, TrackingController
+from .controller import ControllerSettings, TrackingController
 from .prediction import HorizonResponse, horizon_response
 from .qp import QPResult, SolverChain
 from .stages import StageTerms

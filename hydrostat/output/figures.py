@@ -24,7 +24,6 @@ works without a display, with the Agg backend and in threads
 """
 from __future__ import annotations
 
-import io
 import os
 import tempfile
 import textwrap
@@ -42,7 +41,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
 from ..errors import HydrostatError
-from .io import publish, write_atomic
+from .io import publish, save_figure
 from ..fe.model import Model
 from .plot import GOAL_STYLE, MESH_EDGE, MESH_FACE, group_colour
 from .summary import base_group_name
@@ -637,13 +636,6 @@ def peak_activation_table(records: Sequence[Any], exciter_order: Sequence[str] =
 
 
 # -- 6. all figures of a run ------------------------------------------------------------------------------
-def _save(fig: Figure, path: Path, dpi: int) -> Path:
-    buf = io.BytesIO()
-    fig.savefig(buf, format=path.suffix.lstrip(".") or "png", dpi=dpi)
-    write_atomic(path, buf.getvalue())
-    return path
-
-
 def save_run_figures(model: Model, record: RunRecord, out_dir: str | Path, animation: bool = True,
                      dpi: int = 150, progress: bool = True, animation_every: int = 1,
                      animation_dpi: int = 80) -> dict[str, Path]:
@@ -657,13 +649,13 @@ def save_run_figures(model: Model, record: RunRecord, out_dir: str | Path, anima
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = {"tip_tracking": _save(tip_tracking_figure(record), out / "tip_tracking.png", dpi)}
+    paths = {"tip_tracking": save_figure(tip_tracking_figure(record), out / "tip_tracking.png", dpi)}
     if record.n_steps:
-        paths["activations"] = _save(activations_figure(record), out / "activations.png", dpi)
+        paths["activations"] = save_figure(activations_figure(record), out / "activations.png", dpi)
     p = np.asarray(record.targets)
     peak = int(np.argmax(np.abs(p - p[0]).sum(axis=1))) if len(p) else -1
-    paths["posture"] = _save(posture_figure(model, record, step=peak), out / "posture.png", dpi)
-    paths["posture_final"] = _save(posture_figure(model, record), out / "posture_final.png", dpi)
+    paths["posture"] = save_figure(posture_figure(model, record, step=peak), out / "posture.png", dpi)
+    paths["posture_final"] = save_figure(posture_figure(model, record), out / "posture_final.png", dpi)
     if animation and record.n_steps:
         paths["movement"] = animate(model, record, out / "movement.gif", progress=progress,
                                     every=animation_every, fps=max(1, round(20 / animation_every)),

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import tempfile
 from pathlib import Path
 
@@ -28,6 +29,22 @@ def write_atomic(path: Path, data: bytes) -> None:
     with os.fdopen(fd, "wb") as f:
         f.write(data)
     publish(tmp, path)
+
+
+def save_figure(fig, path: Path, dpi: int = 100, close: bool = True, **savefig) -> Path:
+    """Render a matplotlib figure to ``path`` (format from its suffix; png without one) atomically: an
+    interrupted run leaves the previous figure, never a truncated one. ``close``: release the figure
+    (pyplot keeps every open figure alive)."""
+    import io
+
+    path = Path(path)
+    buf = io.BytesIO()
+    fig.savefig(buf, format=path.suffix.lstrip(".") or "png", dpi=dpi, **savefig)
+    write_atomic(path, buf.getvalue())
+    plt = sys.modules.get("matplotlib.pyplot")  # a figure made without pyplot has nothing to release
+    if close and plt is not None:
+        plt.close(fig)
+    return path
 
 
 def write_json(path: Path, obj) -> None:

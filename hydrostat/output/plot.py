@@ -15,7 +15,6 @@ drawing works without a display or a GUI backend (and in threads).
 """
 from __future__ import annotations
 
-import io
 import zlib
 from pathlib import Path
 
@@ -24,7 +23,6 @@ from matplotlib.collections import LineCollection, PolyCollection
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from .io import write_atomic
 from ..fe.model import Model
 from .summary import base_group_name
 
@@ -157,9 +155,6 @@ def model_figure(model: Model, x: np.ndarray | None = None, targets: np.ndarray 
 def save_model_figure(model: Model, path: str | Path, x: np.ndarray | None = None,
                       targets: np.ndarray | None = None, dpi: int = 150) -> Path:
     """Render :func:`model_figure` to ``path`` (format from its suffix, e.g. .png), atomically."""
-    path = Path(path)
-    buf = io.BytesIO()
-    fmt = path.suffix.lstrip(".") or "png"
-    model_figure(model, x, targets).savefig(buf, format=fmt, dpi=dpi)
-    write_atomic(path, buf.getvalue())
-    return path
+    from .io import save_figure
+
+    return save_figure(model_figure(model, x, targets), path, dpi=dpi)

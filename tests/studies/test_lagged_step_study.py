@@ -42,6 +42,7 @@ def test_the_lag_is_far_below_the_steps_own_error_and_not_zero(beam_run):
 def test_the_activation_comparison_is_of_different_runs(beam_run):
     """Both activation differences are of different runs (neither is zero) and within the bounds."""
     _, r = beam_run
+    assert r["exciters"] == len(_study()._model_and_task("beam", "protrusion", None)[0].exciter_names)
     a = r["activations"]
     assert 0 < a["lagged_vs_current"]["rms"] <= a["lagged_vs_current"]["max"] <= 1
     assert 0 < a["current_h_vs_half_h"]["rms"] <= a["current_h_vs_half_h"]["max"] <= 1
