@@ -274,6 +274,10 @@ def main(argv=None):
                       f"total/factorisation {r['total_over_factorisation']:.2f}" + (
                           f"  p95 {r['total_ms_p95']:.1f} ms  late {100 * r['late_step_share']:.0f} %"
                           if r["total_ms_p95"] is not None else ""), flush=True)
+        if m == 11:  # an interrupted benchmark keeps the 11-activation rows
+            write_json(Path(args.out), {"cases": [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows],
+                                        "growth": [], "paper": PAPER, "complete": False,
+                                        "machine": machine(load_start)})
     print(f"paper ({PAPER['cpu']}, {PAPER['dof']} DOF): forward {PAPER['forward_ms']:.0f} ms, controller "
           f"{PAPER['controller_ms']['11']:.0f} ms (11) / {PAPER['controller_ms']['22']:.0f} ms (22): "
           f"controller/forward 3.7 / 6.2, real time ×{(104 + 386) / 10:.0f} / ×{(104 + 643) / 10:.0f}")
@@ -290,7 +294,7 @@ def main(argv=None):
                   f"{min(g['total_exponent_runs']):.2f}–{max(g['total_exponent_runs']):.2f})")
     write_json(Path(args.out), {
         "cases": [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows], "growth": growth, "paper": PAPER,
-        "machine": machine(load_start),
+        "complete": True, "machine": machine(load_start),
     })
 
 

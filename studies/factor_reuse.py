@@ -803,6 +803,15 @@ def main(argv=None):
         return
     load_start = os.getloadavg()
     cases = []
+
+    def save(complete: bool):  # after every case: an interrupted study keeps the cases it finished
+        write_results(out / "factor_reuse.json", {
+            "tolerance": TOL, "ages": args.ages, "complete": complete,
+            "cases": compact([{**c, "steps": to_table(c["steps"])} for c in cases]),
+            "command": " ".join(["python studies/factor_reuse.py", *(argv if argv is not None else sys.argv[1:])]),
+            "machine": machine(load_start, threads={k: os.environ.get(k) for k in ("HYDROSTAT_THREADS",
+                                                                                    "MKL_NUM_THREADS")})})
+
     for name in args.models:
         if name.partition("-")[0] == "artisynth" and not args.artisynth:
             print("skipping the ArtiSynth tongue: pass --artisynth PATH or set HYDROSTAT_ARTISYNTH_DIR")
@@ -820,13 +829,8 @@ def main(argv=None):
                 t = s["timing_ms"]
                 print("  ms per step: fresh {:.1f}; reuse ".format(t["fresh"]["total"]) +
                       ", ".join(f"age {a} {v['total']:.1f}" for a, v in t["reuse"].items()), flush=True)
-    out.mkdir(parents=True, exist_ok=True)
-    write_results(out / "factor_reuse.json", {
-        "tolerance": TOL, "ages": args.ages,
-        "cases": compact([{**c, "steps": to_table(c["steps"])} for c in cases]),
-        "command": " ".join(["python studies/factor_reuse.py", *(argv if argv is not None else sys.argv[1:])]),
-        "machine": machine(load_start, threads={k: os.environ.get(k) for k in ("HYDROSTAT_THREADS",
-                                                                                "MKL_NUM_THREADS")})})
+            save(complete=False)
+    save(complete=True)
     figure(cases, out / "factor_reuse.png")
 
 

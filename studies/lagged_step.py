@@ -209,14 +209,19 @@ def main(argv=None) -> list[dict]:
     v.integer("--reps", args.reps, "interleaved controlled runs per mode", minimum=1)
     model = chosen_model(p, args)
     load_start = os.getloadavg()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        results = [run_task(model, t, args.artisynth, args.steps, args.reps) for t in args.tasks]
-    args.out.mkdir(parents=True, exist_ok=True)
+    results = []
+
+    def save(complete: bool):  # after every task: an interrupted study keeps the tasks it finished
+        write_json(args.out / "lagged_step.json", {
+            "cases": [{**r, "series": {k: np.asarray(v).tolist() for k, v in r["series"].items()}} for r in results],
+            "complete": complete, "machine": machine(load_start)})
+
+    for i, t in enumerate(args.tasks):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            results.append(run_task(model, t, args.artisynth, args.steps, args.reps))
+        save(complete=i == len(args.tasks) - 1)
     figure(results, args.out / "lagged_step.png")
-    write_json(args.out / "lagged_step.json", {
-        "cases": [{**r, "series": {k: np.asarray(v).tolist() for k, v in r["series"].items()}} for r in results],
-        "machine": machine(load_start)})
     for r in results:
         ph = r["phases_ms"]
         o = r["open_loop"]

@@ -152,13 +152,16 @@ def main(argv=None) -> list[dict]:
     points = args.points or [1, 2, 3, 5, 14]
     model = chosen_model(p, args)
     load_start = os.getloadavg()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        results = [run_task(model, t, args.artisynth, points, steps, reps, args.step_matrix, cap=args.points is None)
-                   for t in args.tasks]
-    args.out.mkdir(parents=True, exist_ok=True)
+    results = []
+    for i, t in enumerate(args.tasks):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            results.append(run_task(model, t, args.artisynth, points, steps, reps, args.step_matrix,
+                                    cap=args.points is None))
+        # after every task: an interrupted study keeps the tasks it finished
+        write_json(args.out / "target_response.json", {"tasks": results, "complete": i == len(args.tasks) - 1,
+                                                       "machine": machine(load_start)})
     figure(results, args.out / "target_response.png")
-    write_json(args.out / "target_response.json", {"tasks": results, "machine": machine(load_start)})
     for r in results:
         for c in r["cases"]:
             d, a = c["phases_ms"]["direct"], c["phases_ms"]["adjoint"]

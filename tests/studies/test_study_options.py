@@ -50,3 +50,22 @@ def test_models_sheet_reports_a_broken_data_path_and_still_draws_the_others(tmp_
     assert status == 1
     assert "error: artisynth:" in capsys.readouterr().err
     assert {p.name for p in (tmp_path / "out").iterdir()} == {"beam.md", "beam.png", "tongue.md", "tongue.png"}
+
+
+@pytest.mark.parametrize("script, file, key", [("lagged_step", "lagged_step.json", "cases"),
+                                               ("target_response", "target_response.json", "tasks")])
+def test_an_interrupted_study_keeps_the_tasks_it_finished(script, file, key, tmp_path, monkeypatch):
+    import json
+
+    study = load_study(script)
+
+    def run_task(model, task, *args, **kw):
+        if task != "protrusion":
+            raise KeyboardInterrupt  # the user stops the study during its second task
+        return {"task": task, "series": {"t": [0.0, 0.01]}}
+
+    monkeypatch.setattr(study, "run_task", run_task)
+    with pytest.raises(KeyboardInterrupt):
+        study.main(["--model", "tongue", "--tasks", "protrusion", study.TASKS[-1], "--out", str(tmp_path)])
+    data = json.loads((tmp_path / file).read_text())
+    assert [r["task"] for r in data[key]] == ["protrusion"] and data["complete"] is False
