@@ -16,8 +16,12 @@ record per case, in input order::
 - Cache: each case's record is ``<out>/cases/<key>.json`` with key =
   a hash of the full configuration and the function's name. A rerun reuses
   a record only if it finished ("ok") under the same code version (a hash
-  of the library's and the problems' source); a record from other code is
-  recomputed, and so are failed and lost cases.
+  of the library's and the problems' files: source and shipped task data);
+  a record from other code is recomputed, and so are failed and lost cases.
+  Before any case runs on a cluster, every worker is asked for its code
+  version and whether the case function imports there: a worker running
+  other code is refused by address (its results would be filed as this
+  code's).
 - Robustness: the client writes each record atomically as its case
   finishes (temporary file + rename), so a killed worker or an interrupted
   sweep never leaves a half-written record. An exception inside a case is
@@ -47,7 +51,8 @@ _VERSION: dict[tuple, str] = {}
 
 
 def code_version(packages: Iterable[str] = ("hydrostat", "problems")) -> str:
-    """Hash of the source files (*.py) of ``packages`` and hydrostat's version: changes with any code change."""
+    """Hash of the files of ``packages`` (sources and package data such as problems/examples' task files; not
+    bytecode) and hydrostat's version: changes with any change of the code or of the data it ships."""
     packages = tuple(packages)
     if packages not in _VERSION:
         from . import __version__
@@ -59,7 +64,9 @@ def code_version(packages: Iterable[str] = ("hydrostat", "problems")) -> str:
             except ImportError:
                 continue
             root = Path(mod.__file__).parent
-            for f in sorted(root.rglob("*.py")):
+            for f in sorted(root.rglob("*")):
+                if not f.is_file() or "__pycache__" in f.parts or f.suffix in (".pyc", ".pyo"):
+                    continue
                 h.update(str(f.relative_to(root)).encode())
                 h.update(f.read_bytes())
         _VERSION[packages] = h.hexdigest()[:16]
@@ -106,6 +113,36 @@ def run_case(function, config: dict) -> dict:
     except Exception as e:  # noqa: BLE001 - a failed case is recorded, the sweep goes on
         return {"status": "failed", "error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc(),
                 "seconds": time.perf_counter() - t0}
+
+
+def worker_identity(function) -> dict:
+    """What a worker runs a case with (runs on each worker before any case): its hydrostat's
+    :func:`code_version` and, when ``function`` does not import there, why."""
+    try:
+        resolve(function)
+        error = None
+    except Exception as e:  # noqa: BLE001 - reported to the client, which refuses the cluster
+        error = f"{type(e).__name__}: {e}"
+    return {"code_version": code_version(), "error": error}
+
+
+def check_workers(client, function) -> None:
+    """Refuse a cluster whose workers cannot run ``function`` or run other code than this process: their
+    records would be kept under this code's version, and a later sweep would take them as its own."""
+    try:
+        answers = client.run(worker_identity, function)
+    except Exception as e:  # noqa: BLE001 - e.g. a worker without hydrostat cannot even unpickle the check
+        raise HydrostatError(f"the dask workers cannot run hydrostat's sweep ({type(e).__name__}: {e}); install "
+                             "this hydrostat (with its problems package) where the workers run") from None
+    mine = code_version()
+    for address, answer in sorted(answers.items()):
+        if answer["error"]:
+            raise HydrostatError(f"the dask worker at {address} cannot import the case function "
+                                 f"{function_name(function)!r}: {answer['error']}")
+        if answer["code_version"] != mine:
+            raise HydrostatError(
+                f"the dask worker at {address} runs other hydrostat code (version {answer['code_version']}, this "
+                f"process {mine}): its records would be filed as this code's; install the same version there")
 
 
 def load_record(path: Path) -> dict | None:
@@ -216,6 +253,7 @@ def _run_distributed(function, cases, todo, finish, bar, scheduler, workers, cli
             client = connect(scheduler)
         own.insert(0, client)
     try:
+        check_workers(client, function)
         futures = {}
         for i in todo:
             f = client.submit(run_case, function, cases[i], key=f"case-{i}-{time.time_ns()}", pure=False)

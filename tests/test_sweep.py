@@ -46,6 +46,29 @@ def test_four_beam_cases_on_two_workers_equal_the_serial_run(tmp_path, client):
     assert all(n == 1 for n in client.nthreads().values())
 
 
+def _pretend_other_code(version):
+    import hydrostat.sweep
+
+    hydrostat.sweep._VERSION.clear()
+    if version is not None:
+        hydrostat.sweep._VERSION[("hydrostat", "problems")] = version
+
+
+def test_a_cluster_running_other_code_or_lacking_the_case_function_is_refused(tmp_path, client):
+    """Records are filed under this process's code version: a worker that runs other code, or cannot import
+    the case function, is refused by name before any case runs (its results would pass as this code's)."""
+    with pytest.raises(HydrostatError, match="cannot import the case function 'no_such_module:case'"):
+        run_sweep("no_such_module:case", [{"i": 0}], tmp_path, client=client, progress=False)
+    client.run(_pretend_other_code, "0123456789abcdef")
+    try:
+        with pytest.raises(HydrostatError, match=r"worker at tcp://.*runs other hydrostat code \(version 0123"):
+            run_sweep("tests.test_sweep:_slow_case", [{"i": 0, "sleep": 0.0}], tmp_path, client=client,
+                      progress=False)
+    finally:
+        client.run(_pretend_other_code, None)
+    assert not (tmp_path / "cases").exists()  # nothing ran, nothing was filed
+
+
 def _assert_close(got, want, where):
     """Numbers to rounding (m, N/m: far below any physics), labels exactly, lists and dicts item by item
     (pytest.approx refuses strings inside containers in recent pytest)."""
@@ -209,3 +232,24 @@ def test_a_case_is_pinned_to_its_model_data(tmp_path, monkeypatch):
     with pytest.raises(HydrostatError, match=r"its data files .* are not the ones the sweep was set up with"):
         case_spec(pinned)
     assert pin_data([{"model": "tongue"}]) == [{"model": "tongue"}]  # a built-in model: the code version covers it
+
+
+def test_code_version_follows_the_package_data_too(tmp_path, monkeypatch):
+    """A task file shipped in a package (problems/examples) is part of what a cached case was computed from."""
+    import hydrostat.sweep as sweep
+
+    pkg = tmp_path / "sweep_pkg"
+    (pkg / "__pycache__").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "task.csv").write_text("t,x\n0,0\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+
+    def version():
+        sweep._VERSION.pop(("sweep_pkg",), None)
+        return sweep.code_version(("sweep_pkg",))
+
+    first = version()
+    (pkg / "__pycache__" / "x.cpython.pyc").write_bytes(b"bytecode")
+    assert version() == first  # bytecode is not code
+    (pkg / "task.csv").write_text("t,x\n0,1\n")
+    assert version() != first
