@@ -48,6 +48,7 @@ from .output.io import _plain, strict_json, write_json
 WORKER_ENV = {"MKL_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "HYDROSTAT_THREADS": "1"}
 
 _VERSION: dict[tuple, str] = {}
+_VERSIONED = (".py", ".csv", ".toml", ".json")
 
 
 def code_version(packages: Iterable[str] = ("hydrostat", "problems")) -> str:
@@ -65,7 +66,8 @@ def code_version(packages: Iterable[str] = ("hydrostat", "problems")) -> str:
                 continue
             root = Path(mod.__file__).parent
             for f in sorted(root.rglob("*")):
-                if not f.is_file() or "__pycache__" in f.parts or f.suffix in (".pyc", ".pyo"):
+                # what an installed package holds (its source and package data), not an editor's or a build's
+                if f.suffix not in _VERSIONED or "__pycache__" in f.parts or not f.is_file():
                     continue
                 h.update(str(f.relative_to(root)).encode())
                 h.update(f.read_bytes())

@@ -250,6 +250,7 @@ def test_code_version_follows_the_package_data_too(tmp_path, monkeypatch):
 
     first = version()
     (pkg / "__pycache__" / "x.cpython.pyc").write_bytes(b"bytecode")
-    assert version() == first  # bytecode is not code
+    (pkg / ".task.csv.swp").write_bytes(b"an editor's")
+    assert version() == first  # bytecode and an editor's files are not what a case ran
     (pkg / "task.csv").write_text("t,x\n0,1\n")
     assert version() != first
