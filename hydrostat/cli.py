@@ -556,7 +556,9 @@ def cmd_live(args) -> int:
             reference.move_point(0, path(sim.state.t))
             view.tick()
         if save is not None:
-            view.fig.savefig(save, dpi=100)
+            from .output.io import save_figure
+
+            save_figure(view.fig, save, dpi=100, close=False)
             print(f"wrote {save}")
     sim.wait_for_factorisation()
     if view.step_ms:

@@ -52,7 +52,7 @@ from hydrostat.errors import HydrostatError
 from hydrostat.fe.step import Simulator, StepSettings
 from hydrostat.output import compare
 from hydrostat.output.figures import peak_activation_table
-from hydrostat.output.io import save_figure, write_atomic, write_json
+from hydrostat.output.io import read_json, save_figure, write_atomic, write_json
 from hydrostat.output.plot import group_colour
 from hydrostat.output.run import RunRecord, track
 from hydrostat.validate import distinct_option, option_integer
@@ -216,12 +216,13 @@ def activation_figure(rows, records, model_name, task_name) -> Figure:
     axes[0].legend(fontsize=7, loc="upper right")
     fig.supxlabel("time (s)", fontsize=9)
     fig.supylabel("activation (%)", fontsize=9)
-    fig.suptitle(f"{task_name} on {model_name}: local (solid), horizon N = {shown} (dashed), whole movement "
-                 "(dotted)", fontsize=10)
+    whole = ", whole movement (dotted)" if any(r["method"] == "trajectory" for r in chosen) else ""
+    fig.suptitle(f"{task_name} on {model_name}: local (solid), horizon N = {shown} (dashed){whole}", fontsize=10)
     return fig
 
 
 def error_effort_figure(rows, model_name) -> Figure:
+    whole = any(r["method"] == "trajectory" for r in rows)
     fig = Figure(figsize=(10, 3.4), layout="constrained")
     axes = fig.subplots(1, 3)
     keys = (("rms_tip_error_m", 1e3, "RMS tip error (mm)"), ("effort", 1.0, "effort Σ h‖a‖² (s)"),
@@ -240,12 +241,14 @@ def error_effort_figure(rows, model_name) -> Figure:
                 if r["method"] == "trajectory":
                     ax.plot([40], [scale * r[key]], "*", ms=12, color=colour)
         ax.set_xscale("log")
-        ax.set_xticks([1, 2, 5, 10, 20, 40], ["1", "2", "5", "10", "20", "whole"])
+        ticks = [1, 2, 5, 10, 20] + ([40] if whole else [])
+        ax.set_xticks(ticks, [str(t) for t in ticks[:5]] + (["whole"] if whole else []))
         ax.set_xlabel("horizon N (steps)")
         ax.set_title(label, fontsize=10)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
-    fig.suptitle(f"{model_name}: horizons (lines), local controller (dotted), whole movement (stars)", fontsize=10)
+    fig.suptitle(f"{model_name}: horizons (lines), local controller (dotted)"
+                 + (", whole movement (stars)" if whole else ""), fontsize=10)
     return fig
 
 
@@ -275,8 +278,41 @@ def compute_figure(rows, model_name) -> Figure:
     ax.text(1, 10.5, "real time", fontsize=8)
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
-    ax.set_title(f"{model_name}: controller cost (dotted: local)", fontsize=10)
+    name, _, detail = model_name.partition(" (")
+    ax.set_title(f"controller cost (dotted: local), {name}" + (f"\n({detail}" if detail else ""), fontsize=9)
     return fig
+
+
+def model_title(name: str) -> str:
+    """A model's name in the figures that hold all three tasks (whose exciter sets differ: the lateral bending's
+    is unilateral)."""
+    what = {"artisynth": "the ArtiSynth tongue", "tongue": "the built-in tongue"}.get(name, name)
+    return f"{what} (bilateral exciters; unilateral in lateral bending)"
+
+
+def model_figures(results: Path, name: str, model_rows: list[dict]) -> None:
+    """error_effort_<name>.png, compute_<name>.png and fig2_<name>.{md,png} from the model's summary rows."""
+    if not model_rows:
+        return
+    if not any(r["method"] == "horizon" for r in model_rows):
+        print(f"{name}: no horizon case finished, so no figures (the table and summary.json are written)")
+        return
+    title = model_title(name)
+    _save(error_effort_figure(model_rows, title), results / f"error_effort_{name}.png")
+    _save(compute_figure(model_rows, title), results / f"compute_{name}.png")
+    shown = _shown_horizon(model_rows)
+    chosen = [r for r in model_rows if r["method"] != "horizon" or r["N"] == shown]
+    text, fig = peak_activation_table([(f"{r['task']} / {_label(r)}", r["peak_activation"]) for r in chosen],
+                                      model=title)
+    write_atomic(results / f"fig2_{name}.md", text.encode())
+    _save(fig, results / f"fig2_{name}.png")
+
+
+def redraw(results: Path) -> None:
+    """The figures that need no run records (all but the activation curves) from ``results``/summary.json."""
+    rows = read_json(results / "summary.json")["cases"]
+    for name in dict.fromkeys(r["model"] for r in rows):
+        model_figures(results, name, [r for r in rows if r["model"] == name])
 
 
 def _undefined_as_null(obj):
@@ -355,7 +391,13 @@ def main(argv=None):
     p.add_argument("--quick", action="store_true", help="30 steps, N ∈ {1, 5}: a smoke run in minutes")
     p.add_argument("--runs", default="out/horizon")
     p.add_argument("--results", default=str(RESULTS))
+    p.add_argument("--redraw", action="store_true",
+                   help="run nothing: redraw the error/effort, compute and peak-activation figures from "
+                        "--results' summary.json (the activation curves need the runs)")
     args = p.parse_args(argv)
+    if args.redraw:
+        redraw(Path(args.results))
+        return 0
     if args.quick and args.N is not None:
         p.error("--quick runs N = 1 and 5 over 30 steps: drop --N, or drop --quick to choose the horizons")
     for case in args.trajectory_cases or ():
@@ -417,16 +459,7 @@ def main(argv=None):
         # the numbers first: a figure that cannot be drawn (no horizon case finished) loses none of them
         write_json(results / "summary.json", {"cases": _undefined_as_null(rows), "failed": failed})
         write_atomic(results / "tables.md", tables(rows).encode())
-        if model_rows and any(r["method"] == "horizon" for r in model_rows):
-            _save(error_effort_figure(model_rows, model_name), results / f"error_effort_{name}.png")
-            _save(compute_figure(model_rows, model_name), results / f"compute_{name}.png")
-            shown = _shown_horizon(model_rows)
-            chosen = [r for r in model_rows if r["method"] != "horizon" or r["N"] == shown]
-            text, fig = peak_activation_table([(f"{r['task']} / {_label(r)}", r["peak_activation"]) for r in chosen])
-            write_atomic(results / f"fig2_{name}.md", text.encode())
-            _save(fig, results / f"fig2_{name}.png")
-        elif model_rows:
-            print(f"{name}: no horizon case finished, so no figures (the table and summary.json are written)")
+        model_figures(results, name, model_rows)
     write_json(results / "summary.json", {"cases": _undefined_as_null(rows), "failed": failed})
     write_atomic(results / "tables.md", tables(rows).encode())
     print(f"wrote {results}")

@@ -168,7 +168,8 @@ def figure(results: list[dict], path: Path) -> None:
         ax.semilogy(t, s["controlled"], label="lagged − current, controlled", color="C0", ls="--")
         ax.semilogy(t, s["tracking"], label="tracking error (current)", color="0.6", ls=":")
         # the exciter count was written under "activations" and overwritten by the activation norms before
-        ax.set_title(r["task"] + (f" ({r['exciters']} exciters)" if "exciters" in r else ""))
+        ax.set_title(f"{r['task']}\n{r['model']}" + (f", {r['exciters']} exciters" if "exciters" in r else ""),
+                     fontsize=10)
         ax.set_xlabel("t (s)")
         ax.set_ylabel("max over target points (m)")
         if j == 0:
@@ -185,7 +186,7 @@ def figure(results: list[dict], path: Path) -> None:
         ax.set_ylim(0, 1.5 * max(r["phases_ms"][m]["total"] for m in ("current", "lagged")))
         if j == 0:
             ax.legend(fontsize=7, loc="upper right", ncol=3)
-    fig.suptitle(f"Lagged step matrix on {results[0]['model']} ({results[0]['hexes']} hexes)")
+    fig.suptitle(f"Lagged step matrix ({results[0]['hexes']} hexes)")
     fig.tight_layout()
     save_figure(fig, path, dpi=90)
 

@@ -220,11 +220,12 @@ def figure(result: dict, path: Path, rest: np.ndarray, h: float) -> None:
                 label=f"{key.replace('_', ' + ')}: p95 {r['compute_ms_p95']:.1f} ms")
     r = result["paced"]
     ax.axhline(h * 1e3, color="k", lw=1, ls="--", label=f"time step h = {h * 1e3:.0f} ms (real time)")
-    top = max(np.percentile(result[k]["_compute_ms"][1:], 99) for k in ("paced", "paced_velocity"))
-    ax.set_ylim(0, max(2.5 * h * 1e3, 1.1 * top))
+    # every step after the first (its kernels' first call) in view: a clipped spike hid the slowest step
+    top = max(np.max(result[k]["_compute_ms"][1:], initial=0.0) for k in ("paced", "paced_velocity"))
+    ax.set_ylim(0, max(2.5 * h * 1e3, 1.05 * top))
     ax.set_xlabel("step")
     ax.set_ylabel("wall time (ms)")
-    ax.set_title(f"paced steps: {100 * r['late_step_share']:.0f} % slower than h, "
+    ax.set_title(f"paced: {100 * r['late_step_share']:.0f} % of the steps took longer than h; "
                  f"wall / simulated {r['wall_over_simulated']:.2f} and "
                  f"{result['paced_velocity']['wall_over_simulated']:.2f}", fontsize=9)
     ax.legend(fontsize=6.5, loc="upper center", bbox_to_anchor=(0.5, -0.16))

@@ -59,10 +59,10 @@ def run_model(name: str, artisynth: str | None, runs: Path, results: Path, anima
         records.append(rec)
         print(f"{task_name} on {model.name}: RMS tip error {rec.rms_tip_error * 1e3:.2f} mm of "
               f"{rec.peak_displacement * 1e3:.1f} mm peak", flush=True)
-    text, fig = peak_activation_table(records)
     title = {"artisynth": "the ArtiSynth tongue", "tongue": "the built-in tongue"}.get(name, name)
+    text, fig = peak_activation_table(records, model=title)
     write_atomic(results / f"fig2_{name}.md", (f"# Peak activations (%), {title}\n\n" + text + "\n").encode())
-    save_figure(fig, results / f"fig2_{name}.png", dpi=150)
+    save_figure(fig, results / f"fig2_{name}.png", dpi=100)
     return records
 
 

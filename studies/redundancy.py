@@ -313,7 +313,8 @@ def figures(out: Path, dpi: int = 90):
     crit = _load(out / "criteria.json")
     if crit and crit["cases"]:
         tasks = list(dict.fromkeys(c["task"] for c in crit["cases"]))
-        fig, axes = plt.subplots(len(tasks), 1, figsize=(9, 2.6 * len(tasks)), squeeze=False)
+        # constrained: the rotated muscle names of a unilateral panel ran into the next panel's title
+        fig, axes = plt.subplots(len(tasks), 1, figsize=(9, 2.8 * len(tasks)), squeeze=False, layout="constrained")
         for ax, t in zip(axes[:, 0], tasks):
             rows = [c for c in crit["cases"] if c["task"] == t]
             names = list(rows[0]["peak_activation"])

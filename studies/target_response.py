@@ -33,7 +33,7 @@ from hydrostat.control.targets import Targets
 from hydrostat.control.timing import PHASES
 from hydrostat.fe.assembly import Discretisation
 from hydrostat.fe.step import Simulator, StepSettings
-from hydrostat.output.io import save_figure, write_json
+from hydrostat.output.io import read_json, save_figure, write_json
 from hydrostat.output.provenance import machine
 from problems import chosen_model, model_and_named_task, study_parser
 
@@ -113,7 +113,8 @@ def figure(results: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(results), figsize=(5.0 * len(results), 4.0), squeeze=False)
+    fig, axes = plt.subplots(1, len(results), figsize=(5.0 * len(results), 4.3), squeeze=False,
+                             layout="constrained")
     for ax, r in zip(axes[0], results):
         k = np.array([c["target_rows"] for c in r["cases"]])
         for j, (m, style) in enumerate(zip(METHODS, ("o-", "s--"))):
@@ -127,12 +128,13 @@ def figure(results: list[dict], path: Path) -> None:
         ax.axvline(r["activations"] - ADJOINT_MARGIN + 0.5, color="0.6", ls=":", label="auto: adjoint to the left")
         ax.set_xlabel("target rows k (3 per point)")
         ax.set_ylabel(f"median per controlled step (ms), {r['step_matrix']} matrix")
-        ax.set_title(f"{r['task']}, {r['activations']} activations")
+        ax.set_title(f"{r['task']} on {r['model']}, {r['activations']} activations", fontsize=9)
         ax.set_ylim(0, None)
-        ax.legend(fontsize=7)
-    fig.suptitle(f"Target response: direct (m + 1 columns) against adjoint (k + 1, then the step) on "
-                 f"{results[0]['model']} ({results[0]['hexes']} hexes)", fontsize=10)
-    fig.tight_layout()
+    # below the panels: inside, the legend hid the direct H phase at the largest k
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=len(labels), fontsize=7)
+    fig.suptitle(f"Target response: direct (m + 1 columns) against adjoint (k + 1, then the step), "
+                 f"{results[0]['hexes']} hexes", fontsize=10)
     save_figure(fig, path, dpi=90)
 
 
@@ -147,7 +149,12 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--reps", type=v.option_integer(minimum=1), default=3, help="interleaved runs per case (≥ 1)")
     p.add_argument("--step-matrix", default="lagged", choices=("current", "lagged"))
     p.add_argument("--out", type=Path, default=OUT)
+    p.add_argument("--redraw", action="store_true", help="only redraw the figure from the JSON in --out")
     args = p.parse_args(argv)
+    if args.redraw:
+        results = read_json(args.out / "target_response.json")["tasks"]
+        figure(results, args.out / "target_response.png")
+        return results
     steps, reps = args.steps, args.reps
     points = args.points or [1, 2, 3, 5, 14]
     model = chosen_model(p, args)

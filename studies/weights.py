@@ -133,7 +133,7 @@ def main(argv=None):
     write_atomic(out / f"{args.model}.md", (f"# Regulariser sweep, {args.model} tongue\n\n"
                                             + markdown(rows) + "\n").encode())
     out.mkdir(parents=True, exist_ok=True)
-    save_figure(figure(rows, args.model), out / f"{args.model}.png", dpi=130)
+    save_figure(figure(rows, args.model), out / f"{args.model}.png", dpi=100)
     print(f"wrote {out}")
 
 

@@ -580,7 +580,7 @@ def _table_rows(task: str, peaks: Mapping[str, float], order: Sequence[str]) -> 
 
 
 def peak_activation_table(records: Sequence[Any], exciter_order: Sequence[str] = MUSCLE_ORDER,
-                          decimals: int = 0) -> tuple[str, Figure]:
+                          decimals: int = 0, model: str | None = None) -> tuple[str, Figure]:
     """The paper's Fig. 2: peak activation (%) per task (rows) and muscle (columns); markdown and a heat map.
 
     ``records``: RunRecords, run summaries (``RunRecord.summary()`` dicts) or
@@ -591,7 +591,8 @@ def peak_activation_table(records: Sequence[Any], exciter_order: Sequence[str] =
     ``exciter_order`` (base names; the beam's would be UL, LL, TRANS, VERT);
     a muscle a record lacks shows as "–". Values are printed with
     ``decimals`` decimals. An exciter whose base name is not a column is an
-    error, so that no activation silently drops out of the table.
+    error, so that no activation silently drops out of the table. ``model``: named in the heat map's title
+    (two models' maps look alike).
     """
     order = list(exciter_order)
     if not records:
@@ -631,13 +632,13 @@ def peak_activation_table(records: Sequence[Any], exciter_order: Sequence[str] =
         s.set_visible(False)
     cb = fig.colorbar(im, ax=ax, shrink=0.9, pad=0.02)
     cb.set_label("peak activation (%)")
-    fig.suptitle("peak activation per task and muscle (%)", fontsize=11)
+    fig.suptitle("peak activation per task and muscle (%)" + (f": {model}" if model else ""), fontsize=11)
     return text, fig
 
 
 # -- 6. all figures of a run ------------------------------------------------------------------------------
 def save_run_figures(model: Model, record: RunRecord, out_dir: str | Path, animation: bool = True,
-                     dpi: int = 150, progress: bool = True, animation_every: int = 1,
+                     dpi: int = 100, progress: bool = True, animation_every: int = 1,
                      animation_dpi: int = 80) -> dict[str, Path]:
     """Write a run's figures into ``out_dir``, each atomically; returns {name: path}.
 

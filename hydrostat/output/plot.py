@@ -153,7 +153,7 @@ def model_figure(model: Model, x: np.ndarray | None = None, targets: np.ndarray 
 
 
 def save_model_figure(model: Model, path: str | Path, x: np.ndarray | None = None,
-                      targets: np.ndarray | None = None, dpi: int = 150) -> Path:
+                      targets: np.ndarray | None = None, dpi: int = 100) -> Path:
     """Render :func:`model_figure` to ``path`` (format from its suffix, e.g. .png), atomically."""
     from .io import save_figure
 

@@ -259,3 +259,10 @@ def test_save_run_figures_writes_every_file(model, record, tmp_path):
                                                      "posture_final.png", "tip_tracking.png"]
     with Image.open(paths["movement"]) as im:
         assert im.n_frames == STEPS + 1
+
+
+def test_the_peak_heat_map_names_its_model_when_given():
+    peaks = {name: 0.1 for name in MUSCLE_ORDER}
+    assert peak_activation_table([("protrusion", peaks)])[1]._suptitle.get_text().endswith("muscle (%)")
+    _, fig = peak_activation_table([("protrusion", peaks)], model="the built-in tongue")
+    assert fig._suptitle.get_text() == "peak activation per task and muscle (%): the built-in tongue"

@@ -48,3 +48,40 @@ def test_a_quick_run_is_cached_apart_from_a_whole_one(tmp_path):
     assert study._finished(run, 3, {"steps": 3}) is not None
     assert study._finished(run, 4, {"steps": 4}) is None  # another length is not this run
     assert not (tmp_path / "tongue" / "protrusion" / "local").exists()
+
+
+def _study():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("horizon_study", SCRIPT)
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    return study
+
+
+@pytest.mark.parametrize("folder", ["horizon", "horizon/linearised"])
+def test_redraw_reproduces_the_committed_peak_tables_from_the_summary(folder, tmp_path):
+    """--redraw rebuilds the figures that need no run records from summary.json alone: its peak-activation
+    tables are the committed ones to the character."""
+    import shutil
+
+    results = Path(__file__).resolve().parents[2] / "results" / folder
+    shutil.copy(results / "summary.json", tmp_path / "summary.json")
+    assert _study().main(["--redraw", "--results", str(tmp_path)]) == 0
+    for name in ("artisynth", "tongue"):
+        assert (tmp_path / f"fig2_{name}.md").read_text() == (results / f"fig2_{name}.md").read_text()
+        for figure in ("error_effort", "compute", "fig2"):
+            assert (tmp_path / f"{figure}_{name}.png").stat().st_size > 10_000
+
+
+def test_a_figure_names_the_whole_movement_only_where_one_ran():
+    study = _study()
+    rows = [{"task": "protrusion", "method": m, "N": n, "rms_tip_error_m": 1e-3, "effort": 0.1, "objective": 1.0}
+            for m, n in (("local", None), ("horizon", 1), ("horizon", 5))]
+    title = study.model_title("tongue")
+
+    def suptitle(rows):
+        return study.error_effort_figure(rows, title)._suptitle.get_text()
+
+    assert "whole" not in suptitle(rows) and title in suptitle(rows)
+    assert "whole movement (stars)" in suptitle(rows + [{**rows[0], "method": "trajectory"}])
