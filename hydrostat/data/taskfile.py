@@ -219,6 +219,15 @@ def read_trajectories(path: str | Path, names: list[str], unit: str = "m", max_g
     for j, h in enumerate(header):
         m = _HEAD.fullmatch(h)
         name, u = m.group(1), m.group(2)
+        if not name:
+            # a column without a name is read by nobody: refused where it holds values (an empty one, a
+            # spreadsheet's trailing separator, is passed over)
+            held = next((line for line, r in rows[1:] if j < len(r) and r[j].strip()), None)
+            if held is not None:
+                after = f" (after {header[j - 1].strip()!r})" if j else ""
+                raise DataFileError(path, f"line {held}", f"column {j + 1}{after} has values but no name in the "
+                                                          f"header (line {hline}); name it or delete it")
+            continue
         if name in cols:
             raise DataFileError(path, f"line {hline}", f"column {name!r} appears twice")
         cols[name] = j

@@ -254,6 +254,18 @@ def test_rows_need_the_headers_field_count(tmp_path, beam):
     assert np.isnan(task.samples[3]).all() and np.isfinite(task.position(float(t))).all()
 
 
+def test_a_column_without_a_name_is_refused_where_it_holds_values(tmp_path):
+    """Nobody reads an unnamed column: its values would drop out unseen. An empty one (a spreadsheet's
+    trailing separator) is passed over."""
+    csv = tmp_path / "tr.csv"
+    csv.write_text("time,tip.x,tip.y,tip.z,\n0,0,0,0,\n0.01,0,0,0.001,\n")
+    t, X = read_trajectories(csv, ["tip"])
+    np.testing.assert_array_equal(X[:, 0, 2], [0.0, 0.001])
+    csv.write_text("time,tip.x,,tip.y,tip.z\n0,0,,0,0\n0.01,0,9,0,0.001\n")
+    with pytest.raises(DataFileError, match=r"tr\.csv, line 3: column 3 \(after 'tip\.x'\) has values but no name"):
+        read_trajectories(csv, ["tip"])
+
+
 def test_every_weight_zero_is_refused(tmp_path, beam):
     tip = beam.node_sets["tip"][:2]
     _, file = node_task_files(tmp_path, beam, nodes=tip)
