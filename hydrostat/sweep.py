@@ -16,7 +16,7 @@ record per case, in input order::
 - Cache: each case's record is ``<out>/cases/<key>.json`` with key =
   a hash of the full configuration and the function's name. A rerun reuses
   a record only if it finished ("ok") under the same code version (a hash
-  of the library's and the problems' files: source and shipped task data);
+  of the library's and the problems' files: sources and shipped task data);
   a record from other code is recomputed, and so are failed and lost cases.
   Before any case runs on a cluster, every worker is asked for its code
   version and whether the case function imports there: a worker running
@@ -48,12 +48,15 @@ from .output.io import _plain, strict_json, write_json
 WORKER_ENV = {"MKL_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "HYDROSTAT_THREADS": "1"}
 
 _VERSION: dict[tuple, str] = {}
-_VERSIONED = (".py", ".csv", ".toml", ".json")
+#: what an installed package holds: its sources and the package data pyproject.toml ships (a suffix hashed
+#: here but not shipped would give an installed worker another version than a source tree; tested)
+_VERSIONED = (".py", ".csv", ".toml")
 
 
 def code_version(packages: Iterable[str] = ("hydrostat", "problems")) -> str:
-    """Hash of the files of ``packages`` (sources and package data such as problems/examples' task files; not
-    bytecode) and hydrostat's version: changes with any change of the code or of the data it ships."""
+    """Hash of the files of ``packages`` (sources and package data such as problems/examples' task files,
+    by :data:`_VERSIONED` suffix; not bytecode) and hydrostat's version: changes with any change of the code
+    or of the data it ships."""
     packages = tuple(packages)
     if packages not in _VERSION:
         from . import __version__
@@ -130,14 +133,24 @@ def worker_identity(function) -> dict:
 
 def check_workers(client, function) -> None:
     """Refuse a cluster whose workers cannot run ``function`` or run other code than this process: their
-    records would be kept under this code's version, and a later sweep would take them as its own."""
-    try:
-        answers = client.run(worker_identity, function)
-    except Exception as e:  # noqa: BLE001 - e.g. a worker without hydrostat cannot even unpickle the check
-        raise HydrostatError(f"the dask workers cannot run hydrostat's sweep ({type(e).__name__}: {e}); install "
-                             "this hydrostat (with its problems package) where the workers run") from None
+    records would be kept under this code's version, and a later sweep would take them as its own. A
+    worker that fails the check for another reason (it is dying, its connection dropped) is passed over:
+    its cases are lost or run elsewhere, as dask decides. Workers that join later are not asked."""
+    import pickle
+    import warnings
+
+    answers = client.run(worker_identity, function, on_error="return")
     mine = code_version()
     for address, answer in sorted(answers.items()):
+        if isinstance(answer, (ImportError, pickle.UnpicklingError)):  # no hydrostat there, or another one
+            raise HydrostatError(f"the dask worker at {address} cannot run hydrostat's sweep "
+                                 f"({type(answer).__name__}: {answer}); install this hydrostat (with its problems "
+                                 "package) where the workers run")
+        if isinstance(answer, BaseException):
+            warnings.warn(f"the dask worker at {address} did not answer the sweep's check "
+                          f"({type(answer).__name__}: {answer}); its cases may be lost", RuntimeWarning,
+                          stacklevel=3)
+            continue
         if answer["error"]:
             raise HydrostatError(f"the dask worker at {address} cannot import the case function "
                                  f"{function_name(function)!r}: {answer['error']}")

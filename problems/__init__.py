@@ -1,6 +1,8 @@
 """Concrete models and tasks, reachable by name: ``problems.get_model("tongue")``."""
 from __future__ import annotations
 
+from pathlib import Path
+
 from hydrostat.errors import ModelError
 
 
@@ -102,6 +104,25 @@ def model_and_named_task(name: str, task_name: str, artisynth_dir: str | None = 
 
     model = get_model_with_exciters(model_spec(name, artisynth_dir), TASK_EXCITERS[task_name])
     return model, get_task(task_name, model, data_dir=artisynth_dir if name == "artisynth" else None)
+
+
+def model_option(refined: bool = False):
+    """An argparse ``type`` for a study's model names: the built-in models (beam, tongue), the ArtiSynth
+    tongue (artisynth), with ``refined`` also ``<name>-refined`` (every hex split into 8), or a model file
+    (.toml) that exists. A typo is refused by argparse with the names it takes, before any work."""
+    import argparse
+
+    names = [*MODELS, "artisynth"]
+    if refined:
+        names += ["tongue-refined", "artisynth-refined"]
+
+    def parse(text: str) -> str:
+        if text in names or (text.endswith(".toml") and Path(text).is_file()):
+            return text
+        raise argparse.ArgumentTypeError(f"{text!r} is not a model: choose from {', '.join(names)} "
+                                         "or give an existing .toml model file")
+    parse.__name__ = "model"
+    return parse
 
 
 def study_parser(doc: str, tasks):

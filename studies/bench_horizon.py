@@ -42,6 +42,7 @@ from hydrostat.fe.step import Simulator
 from hydrostat.output.io import write_json
 from hydrostat.output.provenance import machine
 from hydrostat.validate import distinct_option, option_integer
+from problems import model_option
 
 
 def _setup(name, artisynth):
@@ -161,7 +162,7 @@ def formulations(name, artisynth, N, repeats=5) -> dict:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
-    p.add_argument("--models", nargs="+", default=["artisynth", "tongue"], choices=("artisynth", "tongue"),
+    p.add_argument("--models", nargs="+", default=["artisynth", "tongue"], type=model_option(),
                    action=distinct_option())
     p.add_argument("--steps", type=option_integer(minimum=1), default=30)
     p.add_argument("--N", nargs="+", type=option_integer(minimum=1), default=[1, 2, 5, 10, 20],

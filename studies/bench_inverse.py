@@ -63,7 +63,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hydrostat.output.io import write_json
+from hydrostat.output.io import write_progress
 from hydrostat.output.provenance import machine
 from hydrostat.validate import distinct_option, option_integer
 from hydrostat.output.run import replay, track
@@ -82,7 +82,8 @@ def run_case(name: str, m: int, artisynth: str | None, steps: int | None = None,
     from problems.tasks import TASK_EXCITERS, get_task
 
     task_name = CASES[m]
-    base, _, refined = name.partition("-")
+    refined = name.endswith("-refined")
+    base = name.removesuffix("-refined")
     options = {"refine": 1} if refined else {}
     model = get_model_with_exciters(model_spec(base, artisynth), TASK_EXCITERS[task_name], **options)
     task = get_task(task_name, model, data_dir=artisynth if base == "artisynth" else None)
@@ -188,7 +189,7 @@ def _median_row(runs: list[dict]) -> dict:
 
 #: the table's name of each benchmarked model
 MODEL_LABELS = {"artisynth": "ArtiSynth tongue", "artisynth-refined": "ArtiSynth tongue refined",
-                "tongue": "built-in tongue"}
+                "tongue": "built-in tongue", "tongue-refined": "built-in tongue refined", "beam": "beam"}
 TABLE_HEADER = ("| model (hexes, DOF) | m | step matrix | forward ms | controlled step ms (assembly / factor / H / QP / "
                 "finish) | range of the runs | total ÷ factorisation | paper (2.2 GHz Core i7, 2012): forward / "
                 "controlled step ms |\n|---|---|---|---|---|---|---|---|")
@@ -230,7 +231,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
     p.add_argument("--models", nargs="+", default=["artisynth", "artisynth-refined", "tongue"],
-                   choices=("artisynth", "artisynth-refined", "tongue"), action=distinct_option())
+                   choices=tuple(MODEL_LABELS), action=distinct_option())
     p.add_argument("--refined-steps", type=option_integer(minimum=1), default=30,
                    help="steps of the refined tongue's runs")
     p.add_argument("--step-matrices", nargs="+", default=["current", "lagged"], choices=["current", "lagged"],
@@ -275,9 +276,9 @@ def main(argv=None):
                           f"  p95 {r['total_ms_p95']:.1f} ms  late {100 * r['late_step_share']:.0f} %"
                           if r["total_ms_p95"] is not None else ""), flush=True)
         if m == 11:  # an interrupted benchmark keeps the 11-activation rows
-            write_json(Path(args.out), {"cases": [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows],
-                                        "growth": [], "paper": PAPER, "complete": False,
-                                        "machine": machine(load_start)})
+            write_progress(Path(args.out), {"cases": [{k: v for k, v in r.items() if not k.startswith("_")}
+                                                      for r in rows],
+                                            "growth": [], "paper": PAPER, "machine": machine(load_start)}, False)
     print(f"paper ({PAPER['cpu']}, {PAPER['dof']} DOF): forward {PAPER['forward_ms']:.0f} ms, controller "
           f"{PAPER['controller_ms']['11']:.0f} ms (11) / {PAPER['controller_ms']['22']:.0f} ms (22): "
           f"controller/forward 3.7 / 6.2, real time ×{(104 + 386) / 10:.0f} / ×{(104 + 643) / 10:.0f}")
@@ -292,10 +293,10 @@ def main(argv=None):
             print(f"growth {small['hexes']} → {large['hexes']} hexes, m = {m}, {step_matrix}: total ∝ "
                   f"n^{g['total_exponent']:.2f} (per repeat: median n^{np.median(g['total_exponent_runs']):.2f}, "
                   f"{min(g['total_exponent_runs']):.2f}–{max(g['total_exponent_runs']):.2f})")
-    write_json(Path(args.out), {
+    write_progress(Path(args.out), {
         "cases": [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows], "growth": growth, "paper": PAPER,
-        "complete": True, "machine": machine(load_start),
-    })
+        "machine": machine(load_start),
+    }, complete=True)
 
 
 if __name__ == "__main__":

@@ -27,6 +27,7 @@ from hydrostat.fe.step import Simulator
 from hydrostat.output.io import save_figure, write_json
 from hydrostat.output.optimise import optimise
 from hydrostat.validate import distinct_option, option_integer, option_real
+from problems import model_option
 
 
 def run(name, artisynth, grid, max_iter, tol, out: Path | None, decrease_tol: float = 0.0) -> dict:
@@ -89,7 +90,7 @@ def convergence_figure(cases: list[dict]):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
-    p.add_argument("--models", nargs="+", default=["artisynth", "tongue"], choices=("artisynth", "tongue"),
+    p.add_argument("--models", nargs="+", default=["artisynth", "tongue"], type=model_option(),
                    action=distinct_option())
     p.add_argument("--grid", type=option_real(minimum=0.0, strict_minimum=True), default=0.05)
     p.add_argument("--max-iter", type=option_integer(minimum=1), default=30)

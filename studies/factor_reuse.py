@@ -52,11 +52,12 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
-from hydrostat.errors import HydrostatError
 from hydrostat.fe.linsolve import make_solver
-from hydrostat.output.io import save_figure
+from hydrostat.output.io import save_figure, write_progress
 from hydrostat.output.provenance import machine
 from hydrostat.validate import distinct_option, option_integer, option_real
+from problems import model_option
+from problems.tasks import TASK_NAMES
 
 TASKS = ("protrusion", "upward-bending", "left-lateral-bending")
 AGES = (1, 2, 5, 10)
@@ -462,10 +463,10 @@ def run_task(model_name: str, task_name: str, artisynth: str | None, ages, steps
     from hydrostat.control.controller import ControllerSettings, TrackingController
     from hydrostat.fe.step import Simulator
 
-    base, _, refined = model_name.partition("-")  # "artisynth-refined": the tongue refined once (5920 hexes)
-    if refined not in ("", "refined"):
-        raise HydrostatError(f"model {model_name!r}: the only suffix is -refined (e.g. artisynth-refined)")
-    options = {"refine": 1} if refined == "refined" else {}
+    # "artisynth-refined": the tongue refined once (5920 hexes)
+    refined = model_name.endswith("-refined")
+    base = model_name.removesuffix("-refined")
+    options = {"refine": 1} if refined else {}
     model = get_model_with_exciters(model_spec(base, artisynth), TASK_EXCITERS.get(task_name), **options)
     task = get_task(task_name, model, data_dir=artisynth if base == "artisynth" else None)
     sim = Simulator(model)
@@ -779,8 +780,8 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
     p.add_argument("--models", nargs="+", default=["artisynth", "tongue"], action=distinct_option(),
-                   choices=("artisynth", "tongue", "artisynth-refined"), help="artisynth, tongue, or artisynth-refined (the ArtiSynth tongue with every hex split into 8)")
-    p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS, action=distinct_option())
+                   type=model_option(refined=True), help="artisynth, tongue, or artisynth-refined (the ArtiSynth tongue with every hex split into 8)")
+    p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASK_NAMES, action=distinct_option())
     p.add_argument("--ages", nargs="+", type=option_integer(minimum=1), default=list(AGES), action=distinct_option(),
                    help="steps a factorisation is kept before it is renewed (each ≥ 1)")
     p.add_argument("--steps", type=option_integer(minimum=1), default=None,
@@ -805,12 +806,13 @@ def main(argv=None):
     cases = []
 
     def save(complete: bool):  # after every case: an interrupted study keeps the cases it finished
-        write_results(out / "factor_reuse.json", {
-            "tolerance": TOL, "ages": args.ages, "complete": complete,
+        write_progress(out / "factor_reuse.json", {
+            "tolerance": TOL, "ages": args.ages,
             "cases": compact([{**c, "steps": to_table(c["steps"])} for c in cases]),
             "command": " ".join(["python studies/factor_reuse.py", *(argv if argv is not None else sys.argv[1:])]),
             "machine": machine(load_start, threads={k: os.environ.get(k) for k in ("HYDROSTAT_THREADS",
-                                                                                    "MKL_NUM_THREADS")})})
+                                                                                    "MKL_NUM_THREADS")})},
+                       complete, writer=write_results)
 
     for name in args.models:
         if name.partition("-")[0] == "artisynth" and not args.artisynth:

@@ -56,6 +56,7 @@ from hydrostat.output.io import read_json, save_figure, write_atomic, write_json
 from hydrostat.output.plot import group_colour
 from hydrostat.output.run import RunRecord, track
 from hydrostat.validate import distinct_option, option_integer
+from problems import model_option
 
 TASKS = ("protrusion", "upward-bending", "left-lateral-bending")
 HORIZONS = (1, 2, 5, 10, 20)
@@ -90,23 +91,33 @@ def _finished(run: Path, steps: int, made_with: dict) -> RunRecord | None:
     return rec if rec.n_steps == steps and info.get("made_with") == made_with else None
 
 
-def run_case(name, task_name, method, N, artisynth, runs: Path, steps=None):
-    """One case, from the cache when it is complete; returns (record, case info)."""
+def _case_run(name, task_name, method, N, artisynth, runs: Path, steps=None):
+    """Where a case is cached and what it is made with: (model, task, controller settings, simulator, run
+    folder, steps, made_with). The folder is the study integrator's: a whole-movement optimisation runs on
+    the implicit map either way, but its warm start is a run on the study's map."""
     model, task, settings = _setup(name, task_name, artisynth)
     warm = TRAJECTORY_WARM_START if method == "trajectory" else None
     label = method if N is None else f"{method}_N{N}"
     if warm not in (None, "local"):
         label = f"{method}_from_N{warm}"
-    # whole-movement optimisation always runs on the implicit map: one cache for both integrators
     plant = "implicit" if method == "trajectory" else INTEGRATOR
-    run = runs / (name if plant == "linearised" or method == "trajectory" else f"{name}-implicit") / task_name / label
+    run = runs / (name if INTEGRATOR == "linearised" else f"{name}-implicit") / task_name / label
     sim = Simulator(model, StepSettings(integrator=plant))
     whole = int(np.ceil(task.duration / sim.settings.h - 1e-9))
     n_steps = steps or whole
     if n_steps != whole:  # (a shorter run, --quick, has its own folder: a whole run's record is not it)
         run = run.with_name(f"{run.name}_{n_steps}steps")
     made_with = {"steps": n_steps} if method != "trajectory" else {
-        "steps": n_steps, "max_iter": TRAJECTORY_ITERATIONS, "warm_start": warm, "grid": TRAJECTORY_GRID}
+        "steps": n_steps, "max_iter": TRAJECTORY_ITERATIONS, "warm_start": warm, "grid": TRAJECTORY_GRID,
+        "warm_start_integrator": INTEGRATOR}
+    return model, task, settings, sim, run, n_steps, made_with
+
+
+def run_case(name, task_name, method, N, artisynth, runs: Path, steps=None):
+    """One case, from the cache when it is complete; returns (record, case info)."""
+    model, task, settings, sim, run, n_steps, made_with = _case_run(name, task_name, method, N, artisynth, runs,
+                                                                    steps)
+    warm = TRAJECTORY_WARM_START if method == "trajectory" else None
     rec = _finished(run, n_steps, made_with)
     if rec is not None:
         return rec, json.loads((run / "case.json").read_text())
@@ -356,23 +367,27 @@ def _best_start(rows, name, task_name, args, runs: Path, steps, local, one) -> s
     if not hz:
         return "local"
     best = min(hz, key=lambda r: r["objective"])
-    for cached in sorted((runs / name / task_name).glob("trajectory_from_N*")):
-        start = cached.name.removeprefix("trajectory_from_N")
-        if not (start.isdigit() and (cached / "case.json").is_file()):  # (run_case checks that it fits)
+    # a finished optimisation made as this run would make it (steps, iterations, grid, the warm start's map)
+    # is taken; anything else is left alone: trying it here would run a whole optimisation per candidate
+    for N in sorted({r["N"] for r in hz}):
+        globals()["TRAJECTORY_WARM_START"] = str(N)
+        *_, run, n_steps, made_with = _case_run(name, task_name, "trajectory", None, args.artisynth, runs, steps)
+        rec = _finished(run, n_steps, made_with)
+        if rec is None:
             continue
-        globals()["TRAJECTORY_WARM_START"] = start
-        rec, info = run_case(name, task_name, "trajectory", None, args.artisynth, runs, steps)
+        info = json.loads((run / "case.json").read_text())
         if case_row(name, task_name, "trajectory", None, rec, info, local, args.artisynth, one)["objective"] \
                 <= best["objective"]:
-            return start
+            return str(N)
     return str(best["N"])
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--artisynth", default=os.environ.get("HYDROSTAT_ARTISYNTH_DIR"))
-    p.add_argument("--models", nargs="+", default=["artisynth", "tongue"], choices=("artisynth", "tongue"),
+    p.add_argument("--models", nargs="+", default=["artisynth", "tongue"], type=model_option(),
                    action=distinct_option())
+    # the paper's three: the figures and tables lay the tasks out in this order
     p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS, action=distinct_option())
     p.add_argument("--N", nargs="+", type=option_integer(minimum=1), default=None, action=distinct_option(),
                    help=f"horizon lengths (default {' '.join(map(str, HORIZONS))}; --quick: 1 5)")
@@ -467,4 +482,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

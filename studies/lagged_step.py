@@ -37,7 +37,7 @@ from hydrostat.control.controller import TrackingController
 from hydrostat.control.timing import PHASES
 from hydrostat.fe.assembly import Discretisation
 from hydrostat.fe.step import Simulator, State, StepSettings
-from hydrostat.output.io import save_figure, write_json
+from hydrostat.output.io import save_figure, write_progress
 from hydrostat.output.provenance import machine
 from problems import chosen_model, study_parser
 
@@ -213,9 +213,9 @@ def main(argv=None) -> list[dict]:
     results = []
 
     def save(complete: bool):  # after every task: an interrupted study keeps the tasks it finished
-        write_json(args.out / "lagged_step.json", {
+        write_progress(args.out / "lagged_step.json", {
             "cases": [{**r, "series": {k: np.asarray(v).tolist() for k, v in r["series"].items()}} for r in results],
-            "complete": complete, "machine": machine(load_start)})
+            "machine": machine(load_start)}, complete)
 
     for i, t in enumerate(args.tasks):
         with warnings.catch_warnings():

@@ -33,7 +33,7 @@ from hydrostat.control.targets import Targets
 from hydrostat.control.timing import PHASES
 from hydrostat.fe.assembly import Discretisation
 from hydrostat.fe.step import Simulator, StepSettings
-from hydrostat.output.io import read_json, save_figure, write_json
+from hydrostat.output.io import read_json, save_figure, write_progress
 from hydrostat.output.provenance import machine
 from problems import chosen_model, model_and_named_task, study_parser
 
@@ -166,8 +166,8 @@ def main(argv=None) -> list[dict]:
             results.append(run_task(model, t, args.artisynth, points, steps, reps, args.step_matrix,
                                     cap=args.points is None))
         # after every task: an interrupted study keeps the tasks it finished
-        write_json(args.out / "target_response.json", {"tasks": results, "complete": i == len(args.tasks) - 1,
-                                                       "machine": machine(load_start)})
+        write_progress(args.out / "target_response.json", {"tasks": results, "machine": machine(load_start)},
+                       complete=i == len(args.tasks) - 1)
     figure(results, args.out / "target_response.png")
     for r in results:
         for c in r["cases"]:

@@ -251,6 +251,42 @@ def test_code_version_follows_the_package_data_too(tmp_path, monkeypatch):
     first = version()
     (pkg / "__pycache__" / "x.cpython.pyc").write_bytes(b"bytecode")
     (pkg / ".task.csv.swp").write_bytes(b"an editor's")
+    (pkg / "notes.json").write_text("{}")  # not shipped, so not hashed
     assert version() == first  # bytecode and an editor's files are not what a case ran
     (pkg / "task.csv").write_text("t,x\n0,1\n")
     assert version() != first
+
+
+class _FakeClient:
+    def __init__(self, answers):
+        self.answers = answers
+
+    def run(self, function, *args, on_error="raise"):
+        assert on_error == "return"  # one worker's failure must not stop the check of the others
+        return self.answers
+
+
+def test_the_worker_check_refuses_a_missing_hydrostat_and_passes_over_a_dying_worker():
+    from hydrostat.sweep import check_workers, code_version
+
+    ok = {"code_version": code_version(), "error": None}
+    with pytest.raises(HydrostatError, match=r"worker at tcp://b:1 cannot run hydrostat's sweep \(ModuleNotFound"):
+        check_workers(_FakeClient({"tcp://a:1": ok, "tcp://b:1": ModuleNotFoundError("No module named 'hydrostat'")}),
+                      "problems.cases:tracking_case")
+    with pytest.warns(RuntimeWarning, match="tcp://b:1 did not answer"):
+        check_workers(_FakeClient({"tcp://a:1": ok, "tcp://b:1": OSError("connection reset")}),
+                      "problems.cases:tracking_case")
+
+
+def test_the_code_version_hashes_what_an_installed_package_ships():
+    """Every package-data pattern of pyproject.toml is hashed, and nothing else but sources: an installed
+    worker and a source tree then agree on the version."""
+    import tomllib
+    from pathlib import Path
+
+    from hydrostat.sweep import _VERSIONED
+
+    project = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())
+    shipped = {pattern.removeprefix("*") for patterns in project["tool"]["setuptools"]["package-data"].values()
+               for pattern in patterns}
+    assert set(_VERSIONED) == {".py"} | shipped

@@ -52,6 +52,25 @@ def write_json(path: Path, obj) -> None:
     write_atomic(path, (strict_json(obj, where=Path(path).name) + "\n").encode())
 
 
+def partial_path(path: Path) -> Path:
+    """Where :func:`write_progress` keeps a run's results until it completes: ``<stem>.partial<suffix>``."""
+    path = Path(path)
+    return path.with_name(f"{path.stem}.partial{path.suffix}")
+
+
+def write_progress(path: Path, obj: dict, complete: bool, writer=None) -> Path:
+    """A long run's results after each finished piece, with ``complete`` in them: while it runs, in
+    :func:`partial_path` (an interrupted run keeps what it finished and leaves the last complete results at
+    ``path`` as they were); when complete, at ``path``, and the partial file goes. ``writer(path, obj)``:
+    how to write (default :func:`write_json`). Returns the path written."""
+    path = Path(path)
+    target = path if complete else partial_path(path)
+    (writer or write_json)(target, {**obj, "complete": bool(complete)})
+    if complete:
+        partial_path(path).unlink(missing_ok=True)
+    return target
+
+
 def strict_json(obj, where: str = "value", indent: int | None = 2) -> str:
     _refuse_non_finite(obj, where)
     return json.dumps(obj, indent=indent, default=_plain, allow_nan=False)

@@ -45,3 +45,15 @@ def test_write_json_refuses_a_non_finite_number_by_where_it_is_and_keeps_the_old
     with pytest.raises(HydrostatError, match=r"r\.json\.rows\[0\]\.rms = nan"):
         write_json(path, {"rows": [{"rms": math.nan}]})
     assert json.loads(path.read_text()) == {"ok": 1.0}
+
+
+def test_progress_goes_to_a_partial_file_until_the_run_completes(tmp_path):
+    from hydrostat.output.io import partial_path, write_progress
+
+    path = tmp_path / "bench.json"
+    write_json(path, {"cases": ["old", "complete"]})
+    assert write_progress(path, {"cases": [1]}, complete=False) == partial_path(path) == tmp_path / "bench.partial.json"
+    assert json.loads(partial_path(path).read_text()) == {"cases": [1], "complete": False}
+    assert json.loads(path.read_text()) == {"cases": ["old", "complete"]}
+    write_progress(path, {"cases": [1, 2]}, complete=True)
+    assert json.loads(path.read_text()) == {"cases": [1, 2], "complete": True} and not partial_path(path).exists()

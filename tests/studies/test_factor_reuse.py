@@ -137,9 +137,9 @@ def test_the_fresh_path_solves_the_response_unrefined_only_under_a_response_tole
         assert out["1"]["iterations"][0] is not None
 
 
-def test_an_unknown_model_suffix_is_refused():
+def test_an_unknown_model_is_refused():
     from hydrostat.errors import HydrostatError
 
-    with pytest.raises(HydrostatError, match="-refined"):
+    with pytest.raises(HydrostatError, match="unknown model 'beam-coarse'"):
         _study().run_task("beam-coarse", "protrusion", None, ages=(1,), steps=1, detail_every=10, timing=False,
                           progress=False)

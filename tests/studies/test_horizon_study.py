@@ -85,3 +85,30 @@ def test_a_figure_names_the_whole_movement_only_where_one_ran():
 
     assert "whole" not in suptitle(rows) and title in suptitle(rows)
     assert "whole movement (stars)" in suptitle(rows + [{**rows[0], "method": "trajectory"}])
+
+
+def test_the_best_warm_start_takes_only_an_optimisation_made_as_this_run_would_make_it(tmp_path, monkeypatch):
+    """'best' looks at the cache, never computes: a cached optimisation made otherwise (steps, iterations,
+    another map's warm start) is not run again to be judged."""
+    from types import SimpleNamespace
+
+    study = _study()
+    rows = [{"method": "horizon", "N": n, "objective": j} for n, j in ((2, 3.0), (5, 2.0), (10, 2.5))]
+    args = SimpleNamespace(artisynth=None)
+
+    def never(*a, **k):
+        raise AssertionError("the warm start's choice ran a case")
+
+    monkeypatch.setattr(study, "run_case", never)
+    seen = []
+    monkeypatch.setattr(study, "_finished", lambda run, steps, made_with: seen.append((run.name, made_with)))
+    assert study._best_start(rows, "tongue", "protrusion", args, tmp_path, 30, None, None) == "5"
+    assert [name for name, _ in seen] == ["trajectory_from_N2_30steps", "trajectory_from_N5_30steps",
+                                          "trajectory_from_N10_30steps"]
+    assert all(m["steps"] == 30 and m["warm_start_integrator"] == study.INTEGRATOR for _, m in seen)
+    # a finished one at or below every horizon's J is taken
+    monkeypatch.setattr(study, "_finished", lambda run, steps, made_with: "record" if "N10" in run.name else None)
+    (tmp_path / "tongue" / "protrusion" / "trajectory_from_N10_30steps").mkdir(parents=True)
+    (tmp_path / "tongue" / "protrusion" / "trajectory_from_N10_30steps" / "case.json").write_text("{}")
+    monkeypatch.setattr(study, "case_row", lambda *a, **k: {"objective": 1.5})
+    assert study._best_start(rows, "tongue", "protrusion", args, tmp_path, 30, None, None) == "10"

@@ -13,13 +13,16 @@ REFUSED = [
     ("factor_reuse", ["--detail-every", "0"], r"--detail-every.*must be an integer ≥ 1"),
     ("factor_reuse", ["--response-tolerance", "0"], r"--response-tolerance.*'0'"),
     ("factor_reuse", ["--tasks", "swallow"], r"invalid choice: 'swallow'"),
-    ("factor_reuse", ["--models", "brain"], r"invalid choice: 'brain'"),
+    ("factor_reuse", ["--models", "brain"], r"--models: 'brain' is not a model: choose from beam, tongue, artisynth"),
+    ("factor_reuse", ["--models", "beam-refined"], r"'beam-refined' is not a model"),
+    ("horizon", ["--models", "tongue", "absent.toml"], r"'absent\.toml' is not a model.*existing \.toml"),
+    ("bench_trajectory", ["--models", "tongue", "tongue"], r"'tongue' is given twice"),
     ("bench_forward", ["--steps", "0"], r"--steps.*must be an integer ≥ 1"),
     ("bench_forward", ["--repeats", "-1"], r"--repeats.*must be an integer ≥ 1"),
     ("bench_inverse", ["--repeats", "0"], r"--repeats.*must be an integer ≥ 1"),
     ("bench_inverse", ["--refined-steps", "x"], r"--refined-steps.*'x'"),
     ("bench_inverse", ["--models", "tongue", "tongue"], r"'tongue' is given twice"),
-    ("bench_inverse", ["--models", "beam"], r"invalid choice: 'beam'"),
+    ("bench_inverse", ["--models", "brain"], r"invalid choice: 'brain'"),
     ("bench_horizon", ["--steps", "0"], r"--steps.*must be an integer ≥ 1"),
     ("bench_horizon", ["--N", "5", "5"], r"--N: 5 is given twice"),
     ("bench_horizon", ["--N", "0"], r"--N.*must be an integer ≥ 1"),
@@ -37,7 +40,11 @@ REFUSED = [
 
 
 @pytest.mark.parametrize("script, argv, message", REFUSED, ids=[f"{s}{' '.join(a)}" for s, a, _ in REFUSED])
-def test_a_bad_option_is_refused_by_name_before_any_work(script, argv, message, capsys):
+def test_a_bad_option_is_refused_by_name_before_any_work(script, argv, message, capsys, monkeypatch):
+    def wrote(path, data):  # an option that is not refused must not run a study into results/
+        raise AssertionError(f"{script} {' '.join(argv)} was not refused: it wrote {path}")
+
+    monkeypatch.setattr("hydrostat.output.io.write_atomic", wrote)
     with pytest.raises(SystemExit) as e:
         load_study(script).main(argv)
     assert e.value.code == 2
@@ -65,7 +72,31 @@ def test_an_interrupted_study_keeps_the_tasks_it_finished(script, file, key, tmp
         return {"task": task, "series": {"t": [0.0, 0.01]}}
 
     monkeypatch.setattr(study, "run_task", run_task)
+    (tmp_path / file).write_text('{"the": "last complete run"}')
     with pytest.raises(KeyboardInterrupt):
         study.main(["--model", "tongue", "--tasks", "protrusion", study.TASKS[-1], "--out", str(tmp_path)])
-    data = json.loads((tmp_path / file).read_text())
-    assert [r["task"] for r in data[key]] == ["protrusion"] and data["complete"] is False
+    partial = json.loads((tmp_path / file.replace(".json", ".partial.json")).read_text())
+    assert [r["task"] for r in partial[key]] == ["protrusion"] and partial["complete"] is False
+    assert json.loads((tmp_path / file).read_text()) == {"the": "last complete run"}  # left as it was
+
+
+def test_the_studies_take_every_model_and_task_their_code_builds(tmp_path, capsys):
+    """What the command lines accept is what the studies run: the beam, a model file, the refined tongues
+    where a study refines, every task a study's code sets up."""
+    import argparse
+
+    from problems import model_option
+
+    for name in ("beam", "tongue", "artisynth"):
+        assert model_option()(name) == name
+    assert model_option(refined=True)("tongue-refined") == "tongue-refined"
+    with pytest.raises(argparse.ArgumentTypeError, match="'tongue-refined' is not a model"):
+        model_option()("tongue-refined")
+    model_file = tmp_path / "mine.toml"
+    model_file.write_text("")
+    assert model_option()(str(model_file)) == str(model_file)
+    # factor_reuse takes the beam and right lateral bending: only the count below is refused
+    with pytest.raises(SystemExit):
+        load_study("factor_reuse").main(["--models", "beam", "--tasks", "right-lateral-bending", "--steps", "0"])
+    err = capsys.readouterr().err
+    assert "--steps" in err and "--models" not in err.split("error:")[1] and "--tasks" not in err.split("error:")[1]
