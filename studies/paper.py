@@ -24,13 +24,24 @@ import warnings
 from pathlib import Path
 
 from hydrostat.output.figures import peak_activation_table, save_run_figures
-from hydrostat.output.io import save_figure, write_atomic, write_json
+from hydrostat.output.io import read_json, save_figure, write_atomic, write_json
 from hydrostat.validate import distinct_option
 from hydrostat.output.run import track
 from hydrostat.fe.step import Simulator
 
 TASKS = ("protrusion", "upward-bending", "left-lateral-bending")
 LIGHT = ("summary.json", "activations.csv", "tracking.csv")
+
+
+def redact(obj, data_dir: str, name: str = "$HYDROSTAT_ARTISYNTH_DIR"):
+    """``obj`` with every string that is the ArtiSynth data folder ``data_dir`` (as given or resolved) as
+    ``name``: results/ holds no path of the machine they were made on."""
+    paths = {str(data_dir), str(Path(data_dir).resolve())}
+    if isinstance(obj, dict):
+        return {k: redact(v, data_dir, name) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [redact(v, data_dir, name) for v in obj]
+    return name if isinstance(obj, str) and obj in paths else obj
 
 
 def run_model(name: str, artisynth: str | None, runs: Path, results: Path, animation: bool) -> list:
@@ -56,6 +67,8 @@ def run_model(name: str, artisynth: str | None, runs: Path, results: Path, anima
             print(f"  wrote {path}")
         for f in LIGHT:
             shutil.copyfile(run_dir / f, dest / f)
+        if artisynth:  # the committed copy names the data folder as the user does, not this machine's path
+            write_json(dest / "summary.json", redact(read_json(dest / "summary.json"), artisynth))
         records.append(rec)
         print(f"{task_name} on {model.name}: RMS tip error {rec.rms_tip_error * 1e3:.2f} mm of "
               f"{rec.peak_displacement * 1e3:.1f} mm peak", flush=True)

@@ -100,3 +100,17 @@ def test_the_studies_take_every_model_and_task_their_code_builds(tmp_path, capsy
         load_study("factor_reuse").main(["--models", "beam", "--tasks", "right-lateral-bending", "--steps", "0"])
     err = capsys.readouterr().err
     assert "--steps" in err and "--models" not in err.split("error:")[1] and "--tasks" not in err.split("error:")[1]
+
+
+def test_the_paper_study_commits_no_path_of_its_machine(tmp_path):
+    """The run summaries copied into results/paper name the data folder as the user does."""
+    paper = load_study("paper")
+    data = tmp_path / "data"
+    data.mkdir()
+    summary = {"provenance": {"task": {"data_dir": str(data), "files": [str(data), "tasks/a.txt"]}}, "n": 1}
+    assert paper.redact(summary, str(data)) == {
+        "provenance": {"task": {"data_dir": "$HYDROSTAT_ARTISYNTH_DIR",
+                                "files": ["$HYDROSTAT_ARTISYNTH_DIR", "tasks/a.txt"]}}, "n": 1}
+    root = __import__("pathlib").Path(__file__).resolve().parents[2] / "results" / "paper"
+    for path in root.glob("*/*/summary.json"):
+        assert '"data_dir": "/' not in path.read_text(), path
