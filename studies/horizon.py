@@ -92,9 +92,10 @@ def _finished(run: Path, steps: int, made_with: dict) -> RunRecord | None:
 
 
 def _case_run(name, task_name, method, N, artisynth, runs: Path, steps=None):
-    """Where a case is cached and what it is made with: (model, task, controller settings, simulator, run
-    folder, steps, made_with). The folder is the study integrator's: a whole-movement optimisation runs on
-    the implicit map either way, but its warm start is a run on the study's map."""
+    """Where a case is cached and what it is made with: (model, task, controller settings, step settings,
+    run folder, steps, made_with). The folder is the study integrator's: a whole-movement optimisation runs
+    on the implicit map either way, but its warm start is a run on the study's map. No simulator is built:
+    the 'best' warm start asks this of every candidate and runs none of them."""
     model, task, settings = _setup(name, task_name, artisynth)
     warm = TRAJECTORY_WARM_START if method == "trajectory" else None
     label = method if N is None else f"{method}_N{N}"
@@ -102,25 +103,26 @@ def _case_run(name, task_name, method, N, artisynth, runs: Path, steps=None):
         label = f"{method}_from_N{warm}"
     plant = "implicit" if method == "trajectory" else INTEGRATOR
     run = runs / (name if INTEGRATOR == "linearised" else f"{name}-implicit") / task_name / label
-    sim = Simulator(model, StepSettings(integrator=plant))
-    whole = int(np.ceil(task.duration / sim.settings.h - 1e-9))
+    step = StepSettings(integrator=plant)
+    whole = int(np.ceil(task.duration / step.h - 1e-9))
     n_steps = steps or whole
     if n_steps != whole:  # (a shorter run, --quick, has its own folder: a whole run's record is not it)
         run = run.with_name(f"{run.name}_{n_steps}steps")
     made_with = {"steps": n_steps} if method != "trajectory" else {
         "steps": n_steps, "max_iter": TRAJECTORY_ITERATIONS, "warm_start": warm, "grid": TRAJECTORY_GRID,
         "warm_start_integrator": INTEGRATOR}
-    return model, task, settings, sim, run, n_steps, made_with
+    return model, task, settings, step, run, n_steps, made_with
 
 
 def run_case(name, task_name, method, N, artisynth, runs: Path, steps=None):
     """One case, from the cache when it is complete; returns (record, case info)."""
-    model, task, settings, sim, run, n_steps, made_with = _case_run(name, task_name, method, N, artisynth, runs,
-                                                                    steps)
-    warm = TRAJECTORY_WARM_START if method == "trajectory" else None
+    model, task, settings, step, run, n_steps, made_with = _case_run(name, task_name, method, N, artisynth,
+                                                                     runs, steps)
+    warm = made_with.get("warm_start")
     rec = _finished(run, n_steps, made_with)
     if rec is not None:
         return rec, json.loads((run / "case.json").read_text())
+    sim = Simulator(model, step)
     t0 = time.perf_counter()
     info = {}
     with warnings.catch_warnings():
