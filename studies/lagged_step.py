@@ -38,6 +38,7 @@ from hydrostat.control.timing import PHASES
 from hydrostat.fe.assembly import Discretisation
 from hydrostat.fe.step import Simulator, State, StepSettings
 from hydrostat.output.io import save_figure, write_progress
+from hydrostat.validate import option_integer
 from hydrostat.output.provenance import machine
 from problems import chosen_model, study_parser
 
@@ -193,8 +194,9 @@ def figure(results: list[dict], path: Path) -> None:
 
 def main(argv=None) -> list[dict]:
     p = study_parser(__doc__, TASKS)
-    p.add_argument("--steps", type=int, default=100)
-    p.add_argument("--reps", type=int, default=2)
+    p.add_argument("--steps", type=option_integer(minimum=2), default=100, help="steps per task (≥ 2)")
+    p.add_argument("--reps", type=option_integer(minimum=1), default=2,
+                   help="interleaved controlled runs per mode (≥ 1)")
     p.add_argument("--out", type=Path, default=OUT)
     p.add_argument("--redraw", action="store_true", help="only redraw the figure from the JSON in --out")
     args = p.parse_args(argv)
@@ -204,10 +206,6 @@ def main(argv=None) -> list[dict]:
         results = json.loads((args.out / "lagged_step.json").read_text())["cases"]
         figure(results, args.out / "lagged_step.png")
         return results
-    from hydrostat import validate as v
-
-    v.integer("--steps", args.steps, "steps per task", minimum=2)
-    v.integer("--reps", args.reps, "interleaved controlled runs per mode", minimum=1)
     model = chosen_model(p, args)
     load_start = os.getloadavg()
     results = []

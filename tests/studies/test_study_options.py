@@ -32,6 +32,8 @@ REFUSED = [
     ("bench_trajectory", ["--tol=-1e-4"], r"--tol.*'-1e-4'"),
     ("bench_trajectory", ["--decrease-tol", "-1"], r"--decrease-tol.*'-1'"),
     ("bench_kernel", ["--calls", "0"], r"--calls.*must be an integer ≥ 1"),
+    ("lagged_step", ["--steps", "1"], r"--steps.*must be an integer ≥ 2"),
+    ("lagged_step", ["--reps", "0"], r"--reps.*must be an integer ≥ 1"),
     ("live_drag", ["--model", "tongue", "--speed-table", "--period", "1"], r"--speed-table.*drop --period"),
     ("live_drag", ["--model", "tongue", "--speed-table", "--wa", "1e-3"], r"--speed-table.*drop --wa"),
     ("live_drag", ["--model", "tongue", "--speed-table", "--velocity-window", "50"],
