@@ -8,6 +8,7 @@ it is an independent check of where a damped simulation must come to rest.
 """
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import casadi as ca
@@ -29,32 +30,47 @@ class StaticResult:
     residual: float
 
 
+# One residual and one Jacobian function per discretisation: building the symbolic Jacobian of a tongue
+# costs seconds, several times one Newton solve, and callers solve many loads on one model
+_RESIDUALS: "weakref.WeakKeyDictionary[Discretisation, tuple[ca.Function, ca.Function]]" = \
+    weakref.WeakKeyDictionary()
+
+
+def _residual_functions(disc: Discretisation) -> tuple[ca.Function, ca.Function]:
+    """r(w, a, f) and ∂r/∂w(w, a, f) for w = (q, λ) and a reduced load f."""
+    if disc not in _RESIDUALS:
+        sm = SymbolicModel(disc)
+        n, nc, m = disc.n, disc.n_constraints, disc.m
+        q, lam = ca.MX.sym("q", n), ca.MX.sym("lam", nc)
+        a, f_ext = ca.MX.sym("a", m), ca.MX.sym("f_ext", n)
+        f, V, dV = sm.tissue(q)
+        r = f + sm.fibre_force(q, a) + f_ext
+        if nc:
+            r = ca.vertcat(r + sm.constraint_force(dV, lam), ca.reshape(V - sm.V0, nc, 1))
+        w = ca.vertcat(q, lam)
+        _RESIDUALS[disc] = (ca.Function("static_residual", [w, a, f_ext], [r]),
+                            ca.Function("static_jacobian", [w, a, f_ext], [ca.jacobian(r, w)]))
+    return _RESIDUALS[disc]
+
+
 def solve_static(disc: Discretisation, a=None, f_ext=None, tol: float = 1e-10, max_iter: int = 50,
                  x0: np.ndarray | None = None) -> StaticResult:
     """Newton iterations until ‖residual‖∞ ≤ tol·(1 + ‖f_ext‖∞) (N and m³)."""
-    sm = SymbolicModel(disc)
     n, nc, m = disc.n, disc.n_constraints, disc.m
     a = np.zeros(m) if a is None else np.asarray(a, dtype=float)
     fe = np.zeros(3 * disc.n_nodes) if f_ext is None else np.asarray(f_ext, dtype=float).ravel()
-    q = ca.MX.sym("q", n)
-    lam = ca.MX.sym("lam", nc)
-    f, V, dV = sm.tissue(q)
-    r = f + sm.fibre_force(q, a) + disc.reduce(fe)
-    if nc:
-        r = ca.vertcat(r + sm.constraint_force(dV, lam), ca.reshape(V - sm.V0, nc, 1))
-    w = ca.vertcat(q, lam)
-    F = ca.Function("static", [w], [r, ca.jacobian(r, w)])
+    f_red = disc.reduce(fe)
+    residual, jacobian = _residual_functions(disc)
     x_start = disc.model.mesh.nodes if x0 is None else x0
     wk = np.concatenate([disc.reduce(x_start.ravel()), np.zeros(nc)])
-    scale = 1.0 + np.abs(disc.reduce(fe)).max()
+    scale = 1.0 + np.abs(f_red).max()
     res = np.inf
     for it in range(1, max_iter + 1):
-        rv, Jv = F(wk)
-        rv = np.asarray(rv).ravel()
+        rv = np.asarray(residual(wk, a, f_red)).ravel()
         res = np.abs(rv).max()
         if res <= tol * scale:
             break
-        wk = wk - spla.spsolve(Jv.sparse().tocsc(), rv)
+        wk = wk - spla.spsolve(jacobian(wk, a, f_red).sparse().tocsc(), rv)
         if not np.isfinite(wk).all():
             raise SimulationError("static Newton iteration diverged", it, None)
     else:

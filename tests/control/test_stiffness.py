@@ -15,10 +15,11 @@ from hydrostat.fe.stiffness import linear_model_error, load_vector, max_stiffnes
 from problems.beam import beam
 
 
-def finite_static_stiffness(sim, nodes, d, a, load):
-    """2F / (δ(+F) − δ(−F)) from two static Newton solves about the equilibrium under a."""
+def finite_static_stiffness(sim, nodes, d, a, load, eq=None):
+    """2F / (δ(+F) − δ(−F)) from two static Newton solves about the equilibrium under a (or eq, solved
+    before under the same a)."""
     disc = sim.disc
-    eq = solve_static(disc, a, tol=1e-12)
+    eq = solve_static(disc, a, tol=1e-12) if eq is None else eq
     b = load_vector(disc, nodes, d)
     q = [disc.reduce(solve_static(disc, a, f_ext=s * disc.expand(load * b), x0=eq.x, tol=1e-13).x.ravel())
          for s in (1, -1)]
@@ -123,8 +124,9 @@ def test_measurement_matches_finite_static_solve_on_the_built_in_tongue():
     model = get_model("tongue")
     sim = Simulator(model)
     tip = model.node_sets["tip"]
+    eq = solve_static(sim.disc, np.zeros(sim.m), tol=1e-12)
     for d in ((1, 0, 0), (0, 0, 1)):
-        k_fd, _ = finite_static_stiffness(sim, tip, d, np.zeros(sim.m), 1e-4)
+        k_fd, _ = finite_static_stiffness(sim, tip, d, np.zeros(sim.m), 1e-4, eq)
         assert abs(stiffness(sim, tip, d) - k_fd) / k_fd < 0.02
 
 

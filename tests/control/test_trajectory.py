@@ -302,13 +302,18 @@ def test_other_reduced_optimisers_reach_the_same_point(optimised, small, optimis
 
 
 @pytest.mark.slow
-def test_full_space_transcription_agrees_with_the_reduced_method(small, optimised):
+def test_full_space_transcription_agrees_with_the_reduced_method():
     """Direct transcription of step_residual (Ipopt, exact Hessian) and the reduced method (simulation +
-    adjoint, SQP) solve the same problem: objective to 1e-6 relative and activations to 1e-4 (both solved to
-    a stationarity of 1e-7 or better)."""
-    model, task = small
-    _, red, _ = optimised
-    _, full = _optimise(model, task, 5, method="full", tol=1e-8, max_iter=100)
-    assert full.success
+    adjoint, SQP) solve the same problem: objective to 1e-6 relative and activations to 1e-5 (both solved to
+    a stationarity of 1e-7 or better; they agree to ~1e-9). On an 8-hex beam over 2 steps, whose second step
+    depends on the first: the transcription's exact Hessian through CasADi's MX graph costs ~1.5 s an
+    iteration here, and ~13 s on the 16-hex beam over 5 steps."""
+    model = beam(divisions=(2, 2, 2), longitudinal_force=2.0, transverse_force=2.0, vertical_force=2.0)
+    task = get_task("upward-bending", model)
+    _, red = _optimise(model, task, 2)
+    _, full = _optimise(model, task, 2, method="full", tol=1e-8, max_iter=100)
+    assert red.success and full.success
     assert abs(full.objective - red.objective) <= 1e-6 * red.objective
-    np.testing.assert_allclose(full.alpha, red.alpha, rtol=0, atol=1e-4)
+    np.testing.assert_allclose(full.alpha, red.alpha, rtol=0, atol=1e-5)
+
+
