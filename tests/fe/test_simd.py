@@ -58,12 +58,23 @@ def test_hex_kernel_agrees_with_the_map_on_a_distorted_patch(material, incomp, l
 def test_segment_kernel_agrees_with_the_map(lanes, monkeypatch, rng):
     """The fibre segments' kernel (comparisons and if_else of the force-length curve, a structurally zero
     passive stiffness) on the beam, stretched and compressed so every branch of f_L is taken; from one lane
-    to more segments than the beam has (one padded block)."""
-    if lanes is not None:
-        monkeypatch.setenv("HYDROSTAT_SIMD_LANES", lanes)
+    to more segments than the beam has (one padded block). Only the segment kernel is built at the other
+    lane counts (a Discretisation would compile its hex kernel at each too, ~1 min on a slow machine)."""
+    from functools import partial
+
+    from hydrostat.fe import kernels
+    from hydrostat.fe.assembly import _Kernel
+
     model = beam(divisions=(4, 2, 2))
     plain, vector = _discretisations(model, monkeypatch)
+    if lanes is not None:
+        monkeypatch.setenv("HYDROSTAT_SIMD_LANES", lanes)
+        pas = model.passive_fibres
+        vector.segment_kernel = _Kernel(partial(kernels.segment_kernel_function, pas), ("segment", pas.key()),
+                                        vector.n_segments, True, hot=True)
+        vector.segment_kernel.set_arg(2, vector.segments.rest_length[:, None])
     assert vector.segment_kernel.simd is not None
+    assert vector.segment_kernel.simd.lanes == simd.native_lanes()
     X = model.mesh.nodes
     for stretch in (0.5, 0.9, 1.0, 1.3, 1.7):
         x = X * np.array([stretch, 1.0, 1.0]) + 1e-4 * rng.standard_normal(X.shape)
