@@ -13,7 +13,10 @@ is also compiled into its data p ↦ (Q, c, f₀, C, g₀):
 
 evaluated once per step and handed to the QP solver (CasADi's conic), which also
 gives the objective's scale without evaluating the expressions again; the
-reported value is the terms' own expression at the solution. Ipopt takes the problem
+reported value is the terms' own expression at the solution. Both the data and
+the solvers are called through their buffers
+(:class:`~hydrostat.control.buffered.BufferedFunction`): a keyword call's
+conversions had cost more than the solve. Ipopt takes the problem
 as written, also a non-quadratic one. Each step passes only new values and the
 previous solution as a warm start, which qpOASES (from its own last active set) and
 OSQP use, Ipopt only for its primal start (without ``warm_start_init_point`` it drops
@@ -37,6 +40,7 @@ import casadi as ca
 import numpy as np
 
 from ..errors import HydrostatError
+from .buffered import BufferedFunction
 from .terms import StageContext, StepData, Term, checked_terms, declared_variables, quadratic_in
 
 #: QP plugins that ship with casadi and solve this dense box-constrained QP,
@@ -107,16 +111,27 @@ QPResult.objective = property(_objective_value, doc="The objective at the soluti
 @dataclass(frozen=True)
 class QuadraticData:
     """One step's quadratic problem, min ½ xᵀQx + cᵀx + f₀ s.t. lbg ≤ C x + g₀ ≤ ubg and the bounds on x
-    (:meth:`ActivationProblem.quadratic`)."""
+    (:meth:`ActivationProblem.quadratic`). Q and C are held as their nonzeros in the sparsity of
+    :attr:`ActivationProblem.qp_structure`, which is what the QP solvers take."""
 
-    Q: ca.DM
+    Q_nonzeros: np.ndarray
     c: np.ndarray
     f0: float
-    C: ca.DM
+    C_nonzeros: np.ndarray
     g0: np.ndarray
     scale: float
     """1 / the largest diagonal entry of Q: the solvers get the objective times this (their tolerances
     are absolute, the data's units are not)."""
+    structure: dict
+    """The sparsity of Q (``h``) and C (``a``)."""
+
+    @property
+    def Q(self) -> ca.DM:
+        return ca.DM(self.structure["h"], self.Q_nonzeros)
+
+    @property
+    def C(self) -> ca.DM:
+        return ca.DM(self.structure["a"], self.C_nonzeros)
 
     def objective(self, x: np.ndarray) -> float:
         """½ xᵀQx + cᵀx + f₀: the objective to an absolute error of ~eps·|f₀| (expanded about x = 0), so not
@@ -236,9 +251,13 @@ class ActivationProblem:
             zero = ca.SX.zeros(x.sparsity())
             Q, c = ca.hessian(f, x)
             # at x = 0 (exact for a quadratic f and an affine g): the data depend on p only
-            outs = [ca.substitute(e, x, zero) for e in (Q, c, f, ca.jacobian(gv, x), gv)]
+            data = (Q, ca.densify(c), ca.densify(f), ca.jacobian(gv, x), ca.densify(gv))  # (dense: full buffers)
+            outs = [ca.substitute(e, x, zero) for e in data]
             self.qp_data = ca.Function("qp_data", [p], outs, ["p"], ["Q", "c", "f0", "C", "g0"], {"cse": True})
             self.qp_structure = {"h": outs[0].sparsity(), "a": outs[3].sparsity()}
+            rows, cols = outs[0].sparsity().get_triplet()
+            self._diagonal = np.flatnonzero(np.asarray(rows) == np.asarray(cols))
+            self._qp_data_call: BufferedFunction | None = None
 
     @property
     def needs_step_data(self) -> bool:
@@ -271,10 +290,12 @@ class ActivationProblem:
 
     def quadratic(self, p: np.ndarray) -> "QuadraticData":
         """The quadratic problem at parameters p (:attr:`qp_data`; a quadratic problem only)."""
-        Q, c, f0, C, g0 = self.qp_data(p)
-        peak = np.abs(np.asarray(ca.diag(Q))).max(initial=0.0)
-        return QuadraticData(Q, np.asarray(c, dtype=float).ravel(), float(f0), C,
-                             np.asarray(g0, dtype=float).ravel(), 1.0 / peak if peak > 0 else 1.0)
+        if self._qp_data_call is None:
+            self._qp_data_call = BufferedFunction(self.qp_data)
+        d = self._qp_data_call(p=p)
+        peak = np.abs(d["Q"][self._diagonal]).max(initial=0.0)
+        return QuadraticData(d["Q"], d["c"], float(d["f0"][0]), d["C"], d["g0"], 1.0 / peak if peak > 0 else 1.0,
+                             self.qp_structure)
 
     def scale(self, p: np.ndarray, a: np.ndarray | None = None) -> float:
         """1 / the largest Hessian diagonal entry of the objective at parameters p (and decision vector a)."""
@@ -326,6 +347,7 @@ class SolverChain:
                     "(as MinMax does), or use solver='ipopt' (--solver ipopt) with no QP fallbacks")
         self.order = order
         self._solvers: dict[str, ca.Function] = {}
+        self._calls: dict[str, BufferedFunction] = {}  # (each solver called through its buffers: module doc)
         self._warm: dict[str, dict] = {}
         self.log: list[str] = []
 
@@ -341,12 +363,17 @@ class SolverChain:
         for name in self.order:
             try:
                 fn = self._function(name)
-                first = name not in self._warm
+                call = self._calls.get(name)
+                fresh = call is None or call.fn is not fn
+                if fresh:  # (qpOASES prints its banner when a memory of it is made, as the buffer's is)
+                    with _silenced_stdout():
+                        call = self._calls[name] = BufferedFunction(fn)
+                first = fresh or name not in self._warm
                 args = {**self._arguments(name, *data), **self._warm.get(name, {})}
                 with warnings.catch_warnings(), (_silenced_stdout() if first else contextlib.nullcontext()):
                     warnings.simplefilter("ignore")
-                    sol = fn(**args)
-                stats = fn.stats()
+                    sol = call(**args)
+                stats = call.stats()
                 status = str(stats.get("return_status", stats.get("success")))
                 if not stats.get("success", False) or not np.isfinite(np.asarray(sol["x"], dtype=float)).all():
                     raise RuntimeError(f"status {status}")
@@ -390,8 +417,8 @@ class ActivationSolver(SolverChain):
         pb = self.problem
         if name == "ipopt":
             return dict(p=np.r_[p, scale], lbx=pb.x_lower, ubx=pb.x_upper, lbg=pb.lbg, ubg=pb.ubg)
-        return dict(h=scale * data.Q, g=scale * data.c, a=data.C, lba=pb.lbg - data.g0, uba=pb.ubg - data.g0,
-                    lbx=pb.x_lower, ubx=pb.x_upper)
+        return dict(h=scale * data.Q_nonzeros, g=scale * data.c, a=data.C_nonzeros, lba=pb.lbg - data.g0,
+                    uba=pb.ubg - data.g0, lbx=pb.x_lower, ubx=pb.x_upper)
 
     def _warm_start(self, sol):
         warm = {"x0": sol["x"], "lam_x0": sol["lam_x"]}
