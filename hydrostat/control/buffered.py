@@ -17,8 +17,18 @@ import casadi as ca
 import numpy as np
 
 
+def _vectors(a: tuple, b: tuple) -> bool:
+    return 1 in a and 1 in b
+
+
 class BufferedFunction:
-    """``fn`` evaluated into preallocated arrays: ``call(**inputs)`` → {output name: nonzeros}."""
+    """``fn`` evaluated into preallocated arrays: ``call(**inputs)`` → {output name: nonzeros}.
+
+    A failure is what a keyword call makes of it: a Function built with CasADi's ``error_on_fail`` (a
+    solver's default) raises RuntimeError, one built without it returns, and :meth:`stats` says how it went
+    (``success``, ``return_status``). One object is one memory: not for calls from several threads at once
+    (make one per thread).
+    """
 
     def __init__(self, fn: ca.Function):
         self.fn = fn
@@ -41,9 +51,15 @@ class BufferedFunction:
     def __setstate__(self, state):
         self.__init__(state["fn"])
 
+    def _refuse(self, i: int, shape) -> ValueError:
+        sp = self.fn.sparsity_in(i)
+        return ValueError(f"{self.fn.name()}: input {self.fn.name_in(i)} has shape {sp.shape} ({sp.nnz()} "
+                          f"nonzeros), got {shape}")
+
     def _set(self, i: int, value) -> None:
-        """Input i from a DM (any sparsity: projected onto the input's), a scalar (broadcast), the input's
-        nonzeros (1-D, nnz long) or a dense array of its shape (column-major, as CasADi stores it)."""
+        """Input i from a DM of its shape (any sparsity: projected onto the input's), a scalar (broadcast), a
+        numpy array of its shape, or its nonzeros (1-D, nnz long: column-major for a dense matrix, as CasADi
+        stores it). A vector may come as a row or a column; any other shape is refused, as a call does."""
         fn, out = self.fn, self._args[i]
         sp = fn.sparsity_in(i)
         if not isinstance(value, (np.ndarray, float, int)):
@@ -52,44 +68,48 @@ class BufferedFunction:
                 if dm.is_scalar():
                     out.fill(float(dm))
                     return
-                if dm.shape != sp.shape and dm.numel() == sp.numel():  # (a row for a column)
+                if dm.shape != sp.shape and dm.numel() == sp.numel() and _vectors(dm.shape, sp.shape):
                     dm = ca.reshape(dm, *sp.shape)
                 if dm.shape != sp.shape:
-                    raise ValueError(f"{fn.name()}: input {fn.name_in(i)} has shape {sp.shape}, got {dm.shape}")
+                    raise self._refuse(i, dm.shape)
                 dm = ca.project(dm, sp)
             out[:] = np.asarray(dm.nonzeros(), dtype=float)
             return
         a = np.asarray(value, dtype=float)
         if a.size == 1 and out.size != 1:
             out.fill(float(a.ravel()[0]))
-        elif a.ndim <= 1 and a.size == out.size:
+            return
+        if a.ndim <= 1 and a.size == out.size:
             out[:] = a
-        elif a.size == sp.numel() and sp.is_dense():
-            out[:] = a.reshape(sp.shape).ravel(order="F") if a.ndim == 2 else a.ravel()
-        elif a.size == sp.numel():
-            dense = a.reshape(sp.shape, order="F") if a.ndim <= 1 else a.reshape(sp.shape)
-            rows, cols = sp.get_triplet()
-            out[:] = dense[rows, cols]
+            return
+        if a.shape != sp.shape:
+            if a.size != sp.numel() or not _vectors(a.shape if a.ndim == 2 else (a.size, 1), sp.shape):
+                raise self._refuse(i, a.shape)
+            a = a.reshape(sp.shape)
+        if sp.is_dense():
+            out[:] = a.ravel(order="F")
         else:
-            raise ValueError(f"{fn.name()}: input {fn.name_in(i)} takes {sp.numel()} values "
-                             f"({sp.nnz()} nonzeros), got an array of shape {a.shape}")
+            rows, cols = sp.get_triplet()
+            out[:] = a[rows, cols]
 
     def __call__(self, **inputs) -> dict[str, np.ndarray]:
         """Evaluate with ``inputs`` by name (the rest at their defaults); the outputs' nonzeros, copied (the
-        buffers are overwritten by the next call). A failed evaluation raises RuntimeError, as a call does."""
+        buffers are overwritten by the next call). An input refused leaves none of this call's in place."""
         given = set()
-        for name, value in inputs.items():
-            i = self._index.get(name)
-            if i is None:
-                raise KeyError(f"{self.fn.name()} has no input {name!r}; its inputs: {', '.join(self._index)}")
-            self._set(i, value)
-            given.add(i)
+        try:
+            for name, value in inputs.items():
+                i = self._index.get(name)
+                if i is None:
+                    raise KeyError(f"{self.fn.name()} has no input {name!r}; its inputs: {', '.join(self._index)}")
+                given.add(i)
+                self._set(i, value)
+        except Exception:
+            self._given |= given  # (reset to the defaults at the next call)
+            raise
         for i in self._given - given:
             self._args[i].fill(self._defaults[i])
         self._given = given
         self._run()
-        if self._buffer.ret():
-            raise RuntimeError(f"{self.fn.name()} returned status {self._buffer.ret()}")
         return {name: r.copy() for name, r in zip(self._names_out, self._res)}
 
     def stats(self) -> dict:

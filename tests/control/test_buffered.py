@@ -15,7 +15,7 @@ def fn():
     D = ca.SX.sym("D", 2, 3)
     v = ca.SX.sym("v", 3)
     out = ca.mtimes(D, ca.mtimes(S, v))
-    return ca.Function("f", [S, D, v], [out, ca.diag(S) * v, ca.sum1(v)], ["S", "D", "v"], ["y", "d", "s"],
+    return ca.Function("f", [S, D, v], [out, 2 * S, ca.sum1(v)], ["S", "D", "v"], ["y", "d", "s"],
                        {"default_in": [0.0, 0.0, 2.0]})
 
 
@@ -63,25 +63,67 @@ def test_outputs_are_copies_not_the_buffers(fn, rng):
     np.testing.assert_array_equal(first, kept)
 
 
-def test_refusals_name_the_input(fn):
+def test_refusals_name_the_input_and_leave_nothing_behind(fn, rng):
+    """Unknown names and shapes a keyword call refuses (a transposed matrix, a 1-D array that is neither the
+    nonzeros nor a vector) are refused; the inputs of the refused call do not stay in the buffers."""
     call = BufferedFunction(fn)
     with pytest.raises(KeyError, match="no input 'w'.*S, D, v"):
         call(w=1.0)
-    with pytest.raises(ValueError, match="input D takes 6 values"):
+    with pytest.raises(ValueError, match=r"input D has shape \(2, 3\) \(6 nonzeros\), got \(5,\)"):
         call(D=np.ones(5))
-    with pytest.raises(ValueError, match=r"input D has shape \(2, 3\)"):
-        call(D=ca.DM.ones(3, 3))
+    with pytest.raises(ValueError, match=r"input D has shape \(2, 3\).*got \(3, 2\)"):
+        call(D=np.ones((3, 2)))
+    with pytest.raises(ValueError, match=r"input D has shape \(2, 3\).*got \(3, 2\)"):
+        call(D=ca.DM.ones(3, 2))
+    with pytest.raises(ValueError, match=r"input S has shape \(3, 3\) \(6 nonzeros\), got \(9,\)"):
+        call(S=np.ones(9))
+    S, D = ca.DM(ca.Sparsity.lower(3), rng.standard_normal(6)), rng.standard_normal((2, 3))
+    with pytest.raises(ValueError):
+        call(v=[10.0, 10.0, 10.0], D=np.ones(5))
+    assert call(S=S, D=D)["s"][0] == 6.0  # v back at its default, 2
 
 
-def test_a_failing_evaluation_raises_as_a_call_does():
-    x = ca.SX.sym("x", 2)
-    solver = ca.nlpsol("s", "ipopt", {"x": x, "f": ca.sumsqr(x)},
-                       {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes"})
-    call = BufferedFunction(solver)
-    with pytest.raises(RuntimeError, match="LBX"):
-        call(lbx=1.0, ubx=0.0)
-    out = call(lbx=-1.0, ubx=1.0, x0=[0.5, 0.5])  # and the next call works
-    assert call.stats()["success"] and np.abs(out["x"]).max() < 1e-8
+def _infeasible_qp(error_on_fail):
+    """x ∈ [0, 1]², x₁ + x₂ ≥ 3: qpOASES returns a non-zero status."""
+    return ca.conic("infeasible", "qpoases", {"h": ca.Sparsity.diag(2), "a": ca.Sparsity.dense(1, 2)},
+                    {"printLevel": "none", "error_on_fail": error_on_fail})
+
+
+def test_a_failed_solve_raises_or_reports_as_the_function_was_built():
+    """error_on_fail (CasADi's option): with it the buffered call raises as the keyword call does, without
+    it both return and report the same status."""
+    inputs = dict(h=np.ones(2), g=np.zeros(2), a=np.ones((1, 2)), lba=3.0, uba=np.inf, lbx=0.0, ubx=1.0)
+    quiet = _infeasible_qp(False)
+    quiet(**inputs)
+    expected = quiet.stats()["return_status"]
+    call = BufferedFunction(_infeasible_qp(False))
+    call(**inputs)
+    assert not call.stats()["success"] and call.stats()["return_status"] == expected
+    loud = _infeasible_qp(True)
+    with pytest.raises(RuntimeError):
+        loud(**inputs)
+    with pytest.raises(RuntimeError, match="conic process failed"):
+        BufferedFunction(_infeasible_qp(True))(**inputs)
+
+
+def test_warm_started_qp_solves_agree_with_keyword_calls_bit_for_bit(rng):
+    """The chain's use: a sequence of qpOASES solves with a sparse Hessian and a constraint, each warm-started
+    from the last; the buffered calls (one memory of their own) give the keyword calls' answers exactly."""
+    m = 6
+    structure = {"h": ca.Sparsity.banded(m, 1), "a": ca.Sparsity.dense(1, m)}
+    kw = ca.conic("qp", "qpoases", structure, {"printLevel": "none"})
+    call = BufferedFunction(ca.conic("qp", "qpoases", structure, {"printLevel": "none"}))
+    A = rng.standard_normal((4, m))
+    H = ca.project(ca.DM(A.T @ A + np.eye(m)), structure["h"])
+    warm_kw, warm_buf = {}, {}
+    for _ in range(4):
+        inputs = dict(h=H, g=rng.standard_normal(m), a=np.ones((1, m)), lba=-0.5, uba=0.5, lbx=0.0, ubx=1.0)
+        ref = {k: np.asarray(v).ravel() for k, v in kw(**inputs, **warm_kw).items()}
+        got = call(**inputs, **warm_buf)
+        for k in ("x", "lam_x", "lam_a", "cost"):
+            np.testing.assert_array_equal(got[k], ref[k])
+        warm_kw = {"x0": ref["x"], "lam_x0": ref["lam_x"], "lam_a0": ref["lam_a"]}
+        warm_buf = {"x0": got["x"], "lam_x0": got["lam_x"], "lam_a0": got["lam_a"]}
 
 
 def test_it_pickles_as_its_function(fn, rng):

@@ -313,6 +313,7 @@ def test_full_space_transcription_agrees_with_the_reduced_method():
     _, red = _optimise(model, task, 2)
     _, full = _optimise(model, task, 2, method="full", tol=1e-8, max_iter=100)
     assert red.success and full.success
+    assert red.alpha.max() > 1e-3  # (4.2e-3: some muscle works, the agreement is not of two zeros)
     assert abs(full.objective - red.objective) <= 1e-6 * red.objective
     np.testing.assert_allclose(full.alpha, red.alpha, rtol=0, atol=1e-5)
 
