@@ -83,7 +83,8 @@ class BufferedFunction:
             out[:] = a
             return
         if a.shape != sp.shape:
-            if a.size != sp.numel() or not _vectors(a.shape if a.ndim == 2 else (a.size, 1), sp.shape):
+            if a.ndim > 2 or a.size != sp.numel() or not _vectors(a.shape if a.ndim == 2 else (a.size, 1),
+                                                                    sp.shape):
                 raise self._refuse(i, a.shape)
             a = a.reshape(sp.shape)
         if sp.is_dense():

@@ -257,7 +257,7 @@ class ActivationProblem:
             self.qp_structure = {"h": outs[0].sparsity(), "a": outs[3].sparsity()}
             rows, cols = outs[0].sparsity().get_triplet()
             self._diagonal = np.flatnonzero(np.asarray(rows) == np.asarray(cols))
-            self._qp_data_call: BufferedFunction | None = None
+            self._qp_data_call = BufferedFunction(self.qp_data)
 
     @property
     def needs_step_data(self) -> bool:
@@ -290,8 +290,6 @@ class ActivationProblem:
 
     def quadratic(self, p: np.ndarray) -> "QuadraticData":
         """The quadratic problem at parameters p (:attr:`qp_data`; a quadratic problem only)."""
-        if self._qp_data_call is None:
-            self._qp_data_call = BufferedFunction(self.qp_data)
         d = self._qp_data_call(p=p)
         peak = np.abs(d["Q"][self._diagonal]).max(initial=0.0)
         return QuadraticData(d["Q"], d["c"], float(d["f0"][0]), d["C"], d["g0"], 1.0 / peak if peak > 0 else 1.0,

@@ -155,6 +155,16 @@ def _vectorised(factory, key: tuple, n: int):
     return SimdKernel(built, n, threads=_map_threads(n, built.instructions))
 
 
+def segment_kernel(passive, segments, jit: bool = True) -> _Kernel:
+    """The fibre segments' kernel for passive law ``passive``, their rest lengths set (a hot kernel: built
+    for the lane count :func:`~hydrostat.fe.simd.native_lanes` says now)."""
+    kernel = _Kernel(partial(kernels.segment_kernel_function, passive), ("segment", passive.key()), len(segments),
+                     jit, hot=True)
+    if len(segments):
+        kernel.set_arg(2, segments.rest_length[:, None])
+    return kernel
+
+
 @dataclass
 class TissueState:
     """Tissue quantities at one configuration (free-dof ordering where reduced)."""
@@ -241,10 +251,7 @@ class Discretisation:
         self._force_kernel_args = (partial(kernels.element_force_function, mat, inc), ("hex_force", mat.key(),
                                                                                       inc.key(mat)), E, jit, True)
         self._force_kernel = None
-        self.segment_kernel = _Kernel(partial(kernels.segment_kernel_function, pas), ("segment", pas.key()), S, jit,
-                                      hot=True)
-        if S:
-            self.segment_kernel.set_arg(2, self.segments.rest_length[:, None])
+        self.segment_kernel = segment_kernel(pas, self.segments, jit)
 
         self._geometry_kernel = _Kernel(kernels.hex_geometry_function, ("hex_geometry",), E, jit, hot=True)
 

@@ -75,6 +75,8 @@ def test_refusals_name_the_input_and_leave_nothing_behind(fn, rng):
         call(D=np.ones((3, 2)))
     with pytest.raises(ValueError, match=r"input D has shape \(2, 3\).*got \(3, 2\)"):
         call(D=ca.DM.ones(3, 2))
+    with pytest.raises(ValueError, match=r"input v has shape \(3, 1\).*got \(1, 1, 3\)"):
+        call(v=np.ones((1, 1, 3)))
     with pytest.raises(ValueError, match=r"input S has shape \(3, 3\) \(6 nonzeros\), got \(9,\)"):
         call(S=np.ones(9))
     S, D = ca.DM(ca.Sparsity.lower(3), rng.standard_normal(6)), rng.standard_normal((2, 3))

@@ -60,19 +60,13 @@ def test_segment_kernel_agrees_with_the_map(lanes, monkeypatch, rng):
     passive stiffness) on the beam, stretched and compressed so every branch of f_L is taken; from one lane
     to more segments than the beam has (one padded block). Only the segment kernel is built at the other
     lane counts (a Discretisation would compile its hex kernel at each too, ~1 min on a slow machine)."""
-    from functools import partial
-
-    from hydrostat.fe import kernels
-    from hydrostat.fe.assembly import _Kernel
+    from hydrostat.fe.assembly import segment_kernel
 
     model = beam(divisions=(4, 2, 2))
     plain, vector = _discretisations(model, monkeypatch)
     if lanes is not None:
         monkeypatch.setenv("HYDROSTAT_SIMD_LANES", lanes)
-        pas = model.passive_fibres
-        vector.segment_kernel = _Kernel(partial(kernels.segment_kernel_function, pas), ("segment", pas.key()),
-                                        vector.n_segments, True, hot=True)
-        vector.segment_kernel.set_arg(2, vector.segments.rest_length[:, None])
+        vector.segment_kernel = segment_kernel(model.passive_fibres, vector.segments)
     assert vector.segment_kernel.simd is not None
     assert vector.segment_kernel.simd.lanes == simd.native_lanes()
     X = model.mesh.nodes
